@@ -75,6 +75,8 @@ __all__ = [
     "EXECUTED_STEPS_KEY",
     "EPISODE_KEY",
     "TASK_KEY",
+    "STEP_KEY",
+    "INDEX_KEY",
 ]
 
 #: Full simulator observation (object poses, goal, ...), the privileged-state context.
@@ -110,3 +112,7 @@ EXECUTED_STEPS_KEY: NestedKey = (EDAR_KEY, "executed_steps")
 EPISODE_KEY: NestedKey = "episode"
 #: Integer task id inside a dataset (int64).
 TASK_KEY: NestedKey = "task_id"
+#: Step of a frame inside its episode (int64), 0 at the episode's first frame.
+STEP_KEY: NestedKey = "step_count"
+#: Row of a frame in its dataset storage (int64); TorchRL's replay buffers write it on sample.
+INDEX_KEY: NestedKey = "index"
