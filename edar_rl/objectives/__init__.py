@@ -1,1 +1,13 @@
-"""objectives."""
+"""Losses (TorchRL ``LossModule``s) and optimiser recipes."""
+
+from __future__ import annotations
+
+from edar_rl.objectives.edar_loss import (
+    PAPER_LAMBDA,
+    EDARLoss,
+    effect_cosine_loss,
+    make_edar_optimizer,
+    masked_action_mse,
+)
+
+__all__ = ["EDARLoss", "PAPER_LAMBDA", "effect_cosine_loss", "make_edar_optimizer", "masked_action_mse"]

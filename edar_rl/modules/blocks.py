@@ -1,0 +1,108 @@
+"""Transformer building blocks shared by EDAR's encoder and decoder.
+
+Pre-norm blocks with RMSNorm everywhere (paper, Appendix A) and a GELU
+feed-forward with a configurable expansion ratio. Attention masks are boolean,
+``True`` meaning "may attend", the convention of
+:func:`torch.nn.functional.scaled_dot_product_attention`.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+__all__ = ["SelfAttention", "FeedForward", "TransformerBlock", "DualBranchBlock"]
+
+
+class SelfAttention(nn.Module):
+    """Multi-head self-attention with an optional boolean mask.
+
+    Shape:
+        - x: ``(B, L, D)``
+        - mask: ``(L, L)`` bool, ``True`` where query row may attend key column.
+        - output: ``(B, L, D)``
+    """
+
+    def __init__(self, dim: int, num_heads: int) -> None:
+        super().__init__()
+        if dim % num_heads != 0:
+            raise ValueError(f"hidden dim {dim} must be divisible by num_heads {num_heads}.")
+        self.num_heads = num_heads
+        self.qkv = nn.Linear(dim, 3 * dim)
+        self.proj = nn.Linear(dim, dim)
+
+    def forward(self, x: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+        B, L, D = x.shape
+        qkv = self.qkv(x).view(B, L, 3, self.num_heads, D // self.num_heads)
+        q, k, v = qkv.permute(2, 0, 3, 1, 4)  # each (B, heads, L, D/heads)
+        out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)  # (B, heads, L, D/heads)
+        return self.proj(out.transpose(1, 2).reshape(B, L, D))
+
+
+class FeedForward(nn.Module):
+    """Position-wise MLP ``D -> ratio*D -> D`` with GELU.
+
+    Shape:
+        - x: ``(B, L, D)`` -> ``(B, L, D)``
+    """
+
+    def __init__(self, dim: int, ratio: int = 4) -> None:
+        super().__init__()
+        self.fc1 = nn.Linear(dim, ratio * dim)
+        self.fc2 = nn.Linear(ratio * dim, dim)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.fc2(F.gelu(self.fc1(x)))
+
+
+class TransformerBlock(nn.Module):
+    """Pre-norm block: ``x + Attn(RMSNorm(x))`` then ``x + FFN(RMSNorm(x))``.
+
+    Shape:
+        - x: ``(B, L, D)``, mask ``(L, L)`` bool or ``None`` -> ``(B, L, D)``
+    """
+
+    def __init__(self, dim: int, num_heads: int, ffn_ratio: int = 4) -> None:
+        super().__init__()
+        self.norm_attn = nn.RMSNorm(dim)
+        self.attn = SelfAttention(dim, num_heads)
+        self.norm_ffn = nn.RMSNorm(dim)
+        self.ffn = FeedForward(dim, ffn_ratio)
+
+    def forward(self, x: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+        x = x + self.attn(self.norm_attn(x), mask)
+        return x + self.ffn(self.norm_ffn(x))
+
+
+class DualBranchBlock(nn.Module):
+    """EDAR decoder layer: one shared self-attention, token-type feed-forward branches.
+
+    The first ``num_action_positions`` tokens (latent tokens and action queries)
+    go through ``FFN_act``, the rest (visual positions) through ``FFN_vis``
+    (paper, Eq. "Dual-target decoding"). Token types are contiguous, so the
+    split is a slice rather than a gather.
+
+    Shape:
+        - x: ``(B, L, D)`` with ``L = num_action_positions + num_visual_positions``
+        - mask: ``(L, L)`` bool or ``None``
+        - output: ``(B, L, D)``
+    """
+
+    def __init__(self, dim: int, num_heads: int, ffn_ratio: int, num_action_positions: int) -> None:
+        super().__init__()
+        self.num_action_positions = num_action_positions
+        self.norm_attn = nn.RMSNorm(dim)
+        self.attn = SelfAttention(dim, num_heads)
+        self.norm_act = nn.RMSNorm(dim)
+        self.ffn_act = FeedForward(dim, ffn_ratio)
+        self.norm_vis = nn.RMSNorm(dim)
+        self.ffn_vis = FeedForward(dim, ffn_ratio)
+
+    def forward(self, x: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+        x = x + self.attn(self.norm_attn(x), mask)
+        n = self.num_action_positions
+        x_act, x_vis = x[:, :n], x[:, n:]  # (B, K+H, D), (B, N, D)
+        x_act = x_act + self.ffn_act(self.norm_act(x_act))
+        x_vis = x_vis + self.ffn_vis(self.norm_vis(x_vis))
+        return torch.cat([x_act, x_vis], dim=1)
