@@ -77,6 +77,7 @@ __all__ = [
     "TASK_KEY",
     "STEP_KEY",
     "INDEX_KEY",
+    "EPISODE_INDEX_KEY",
 ]
 
 #: Full simulator observation (object poses, goal, ...), the privileged-state context.
@@ -116,3 +117,5 @@ TASK_KEY: NestedKey = "task_id"
 STEP_KEY: NestedKey = "step_count"
 #: Row of a frame in its dataset storage (int64); TorchRL's replay buffers write it on sample.
 INDEX_KEY: NestedKey = "index"
+#: Env-side episode index (int64 ``[*B, 1]``): which fixed goal / initial state the env runs.
+EPISODE_INDEX_KEY: NestedKey = "episode_index"
