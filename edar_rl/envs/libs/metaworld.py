@@ -1,0 +1,662 @@
+"""Meta-World v3 as a TorchRL environment with the edar_rl observation layout.
+
+GitHub: https://github.com/Farama-Foundation/Metaworld — Paper: Yu et al., 2019,
+*Meta-World: A Benchmark and Evaluation for Multi-Task and Meta Reinforcement Learning*
+(https://arxiv.org/abs/1910.10897).
+
+Every step emits (keys from :mod:`edar_rl.keys`)::
+
+    observation/image      uint8   [M, 3, S, S]   IMAGE_KEY, corner cameras, upright (if render=True)
+    observation/state      float32 [4]            STATE_KEY, hand xyz + gripper opening (the paper's 4-d state)
+    observation/sim_state  float32 [39]           SIM_STATE_KEY, Meta-World's full observation (goal visible)
+    language_instruction   str                    INSTRUCTION_KEY
+    episode_index          int64   [1]            EPISODE_INDEX_KEY, which fixed goal this episode uses
+    success                bool    [1]            SUCCESS_KEY, True from the first successful step on
+    reward                 float32 [1]            Meta-World's dense (v2) reward
+    done/terminated/truncated bool [1]
+
+with a ``[4]`` action in ``[-1, 1]`` (xyz delta + gripper effort).
+
+Goals. Meta-World defines 50 fixed goals per task (``metaworld.MT1(task, seed)``); episode
+``i`` of task ``T`` always uses goal ``i % 50`` of the set drawn with ``goal_seed``, whatever the
+process, worker or order the episode runs in. An env instance walks through
+``episode_index, episode_index + episode_stride, ...`` on successive resets; give worker ``w``
+of ``W`` ``episode_index=w, episode_stride=W`` (what :func:`make_metaworld_env` does) and the
+union of the episodes is the same for any ``W``. ``env.reset(episode_index=i)`` or
+:meth:`MetaWorldWrapper.set_episode_index` pick an episode explicitly (through a
+``ParallelEnv``, ``env.set_episode_index(i)`` is dispatched to every worker, and
+``env.reset(list_of_kwargs=[{"episode_index": i} for i in ...])`` sets one per worker).
+The emitted ``episode_index`` lets an evaluator keep exactly the episodes it asked for.
+
+Rendering. Rendering dominates the cost of a step on CPU, so by default (``render_quality=
+"fast"``) MSAA is off (``model.vis.quality.offsamples = 0`` before the first render) and
+shadows and reflections are off; ``"default"`` keeps the simulator's own settings. The corner
+cameras render rotated by 180 degrees: they are turned upright. Rendering can be switched off at
+run time (``env.set_render_images(False)``; the image entry is then all zeros) and a frame can
+be rendered on demand with :meth:`MetaWorldWrapper.render_views`, so a chunk executor can
+render only at chunk boundaries.
+
+.. note::
+    Headless rendering needs an OpenGL backend: ``MUJOCO_GL=egl`` (or ``osmesa``). On Linux
+    without a display this module sets ``MUJOCO_GL=egl`` if the variable is unset and MuJoCo
+    is not imported yet.
+"""
+
+from __future__ import annotations
+
+import atexit
+import functools
+import importlib.util
+import logging
+import os
+import sys
+import warnings
+import weakref
+from collections.abc import Callable, Sequence
+from typing import Any, Literal
+
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.utils import NestedKey
+from tensordict.nn import TensorDictModuleBase
+from torchrl.data.tensor_specs import Bounded, Categorical, Composite, NonTensor, Unbounded
+from torchrl.envs import EnvBase, ParallelEnv, SerialEnv
+from torchrl.envs.common import _EnvWrapper
+
+from edar_rl.envs.libs.metaworld_tasks import check_task, resolve_tasks, task_instruction
+from edar_rl.keys import (
+    ACTION_KEY,
+    EPISODE_INDEX_KEY,
+    IMAGE_KEY,
+    INSTRUCTION_KEY,
+    SIM_STATE_KEY,
+    STATE_KEY,
+    SUCCESS_KEY,
+)
+
+if sys.platform.startswith("linux") and not os.environ.get("DISPLAY") and "mujoco" not in sys.modules:
+    # MuJoCo picks its GL backend at import; without a display GLFW cannot create a context.
+    os.environ.setdefault("MUJOCO_GL", "egl")
+
+_has_metaworld = importlib.util.find_spec("metaworld") is not None
+
+logger = logging.getLogger(__name__)
+
+__all__ = [
+    "MetaWorldWrapper",
+    "MetaWorldEnv",
+    "MetaWorldExpertPolicy",
+    "make_metaworld_env",
+    "scripted_expert",
+    "run_expert_episode",
+    "metaworld_goals",
+    "DEFAULT_CAMERAS",
+    "NUM_GOALS",
+]
+
+_INSTALL_LINE = 'pip install "edar-rl[metaworld]"  (or: pip install metaworld==3.1.1)'
+
+#: The two corner cameras used by default (the views of the paper's multi-view setting).
+DEFAULT_CAMERAS: tuple[str, ...] = ("corner", "corner2")
+#: Meta-World renders these cameras upside down (rotated by 180 degrees).
+_INVERTED_CAMERAS = frozenset({"corner", "corner2", "corner3", "corner4"})
+#: Number of fixed goals Meta-World draws per task (``metaworld._N_GOALS``).
+NUM_GOALS = 50
+
+
+_RENDERERS: weakref.WeakSet = weakref.WeakSet()
+_ATEXIT_REGISTERED = False
+
+
+def _close_renderers() -> None:
+    # A renderer garbage-collected after EGL's own atexit teardown raises in __del__.
+    for renderer in list(_RENDERERS):
+        try:
+            renderer.close()
+        except Exception:  # noqa: BLE001 - best effort at interpreter exit
+            pass
+
+
+def _require_metaworld() -> None:
+    if not _has_metaworld:
+        raise ImportError(f"Meta-World is not installed. Install it with: {_INSTALL_LINE}")
+
+
+@functools.lru_cache(maxsize=64)
+def metaworld_goals(task: str, goal_seed: int = 0) -> tuple[Any, ...]:
+    """The 50 fixed goals (``metaworld.Task`` objects) of ``task`` drawn with ``goal_seed``.
+
+    These are exactly ``metaworld.MT1(task, seed=goal_seed).train_tasks``; cached per process.
+
+    Args:
+        task: a Meta-World v3 task name.
+        goal_seed: the seed of the goal set (Meta-World's benchmark seed).
+
+    Returns:
+        A tuple of 50 tasks; episode ``i`` uses entry ``i % 50``.
+    """
+    _require_metaworld()
+    import metaworld
+
+    check_task(task)
+    return tuple(metaworld.MT1(task, seed=goal_seed).train_tasks)
+
+
+class MetaWorldWrapper(_EnvWrapper):
+    """Wraps a built Meta-World v3 simulator (``SawyerXYZEnv``) as a TorchRL env.
+
+    See the module docstring for the emitted layout, the goal protocol and rendering.
+
+    Args:
+        env: an unwrapped Meta-World v3 env, e.g. ``metaworld.env_dict.ALL_V3_ENVIRONMENTS[task]()``.
+
+    Keyword Args:
+        task (str): the task name (for goals and the instruction). Defaults to the env's own.
+        camera_names (sequence of str or None): cameras stacked under ``IMAGE_KEY``. ``None`` or
+            empty: no images. Defaults to :data:`DEFAULT_CAMERAS`.
+        image_size (int): rendered square size in pixels. Defaults to ``64``.
+        render (bool): emit images. ``False`` drops ``IMAGE_KEY`` from the specs. Defaults to ``True``.
+        render_quality ("fast" | "default"): ``"fast"`` turns MSAA, shadows and reflections off
+            (10x faster on CPU); ``"default"`` keeps the simulator's settings. Defaults to ``"fast"``.
+        upright (bool): rotate the corner cameras by 180 degrees so the table is at the bottom.
+            Defaults to ``True``.
+        max_episode_steps (int): truncation horizon. Defaults to ``500`` (Meta-World's).
+        terminate_on_success (bool): set ``terminated`` at the first successful step. Defaults
+            to ``False`` (the episode runs to the horizon; ``success`` stays latched).
+        episode_index (int): the first episode this instance runs. Defaults to ``0``.
+        episode_stride (int): increment of the episode index between resets. Defaults to ``1``.
+        goal_seed (int): seed of the 50-goal set (see :func:`metaworld_goals`). Defaults to ``0``.
+        instruction (str): overrides the task's English instruction.
+        image_key, state_key, sim_state_key, instruction_key, success_key, episode_index_key
+            (NestedKey): output keys, defaults from :mod:`edar_rl.keys`.
+        device: device of the output tensordicts.
+
+    Examples:
+        >>> from metaworld.env_dict import ALL_V3_ENVIRONMENTS
+        >>> env = MetaWorldWrapper(ALL_V3_ENVIRONMENTS["reach-v3"](), task="reach-v3", image_size=32)
+        >>> env.reset()[IMAGE_KEY].shape
+        torch.Size([2, 3, 32, 32])
+    """
+
+    git_url = "https://github.com/Farama-Foundation/Metaworld"
+    libname = "metaworld"
+
+    @property
+    def lib(self):
+        import metaworld
+
+        return metaworld
+
+    def __init__(
+        self,
+        env=None,
+        *,
+        task: str | None = None,
+        camera_names: Sequence[str] | None = DEFAULT_CAMERAS,
+        image_size: int = 64,
+        render: bool = True,
+        render_quality: Literal["fast", "default"] = "fast",
+        upright: bool = True,
+        max_episode_steps: int = 500,
+        terminate_on_success: bool = False,
+        episode_index: int = 0,
+        episode_stride: int = 1,
+        goal_seed: int = 0,
+        instruction: str | None = None,
+        image_key: NestedKey = IMAGE_KEY,
+        state_key: NestedKey = STATE_KEY,
+        sim_state_key: NestedKey = SIM_STATE_KEY,
+        instruction_key: NestedKey = INSTRUCTION_KEY,
+        success_key: NestedKey = SUCCESS_KEY,
+        episode_index_key: NestedKey = EPISODE_INDEX_KEY,
+        **kwargs,
+    ):
+        if env is not None:
+            kwargs["env"] = env
+        if render_quality not in ("fast", "default"):
+            raise ValueError(f"render_quality must be 'fast' or 'default', got {render_quality!r}.")
+        if int(image_size) < 1:
+            raise ValueError(f"image_size must be a positive int, got {image_size}.")
+        if int(max_episode_steps) < 1:
+            raise ValueError(f"max_episode_steps must be >= 1, got {max_episode_steps}.")
+        if int(episode_stride) < 1:
+            raise ValueError(f"episode_stride must be >= 1, got {episode_stride}.")
+        if int(episode_index) < 0:
+            raise ValueError(f"episode_index must be >= 0, got {episode_index}.")
+        cams = tuple(camera_names) if camera_names else ()
+        # attributes are set before super().__init__: _EnvWrapper.__getattr__ forwards unknown
+        # names to the simulator, which would hide a typo here.
+        self.task = task
+        self.camera_names = cams
+        self.image_size = int(image_size)
+        self.render = bool(render) and len(cams) > 0
+        self.render_images = self.render
+        self.render_quality = render_quality
+        self.upright = bool(upright)
+        self.max_episode_steps = int(max_episode_steps)
+        self.terminate_on_success = bool(terminate_on_success)
+        self.episode_stride = int(episode_stride)
+        self.goal_seed = int(goal_seed)
+        self.instruction = instruction
+        self.image_key = image_key
+        self.state_key = state_key
+        self.sim_state_key = sim_state_key
+        self.instruction_key = instruction_key
+        self.success_key = success_key
+        self.episode_index_key = episode_index_key
+        self._next_episode_index = int(episode_index)
+        self._current_episode_index = int(episode_index)
+        self._elapsed = 0
+        self._success = False
+        self._renderer = None
+        super().__init__(**kwargs)
+
+    # -- construction ---------------------------------------------------------------------
+    def _check_kwargs(self, kwargs: dict):
+        if "env" not in kwargs:
+            raise TypeError("MetaWorldWrapper needs a Meta-World env: MetaWorldWrapper(env, task=...).")
+
+    def _build_env(self, env):
+        if self.task is None:
+            from metaworld.env_dict import ALL_V3_ENVIRONMENTS
+
+            names = [k for k, cls in ALL_V3_ENVIRONMENTS.items() if type(env) is cls]
+            if not names:
+                raise ValueError(
+                    f"Could not infer the Meta-World task of {type(env).__name__}: pass task=... "
+                    "(e.g. task='reach-v3')."
+                )
+            self.task = names[0]
+        check_task(self.task)
+        if self.instruction is None:
+            self.instruction = task_instruction(self.task)
+        # Meta-World raises past max_path_length: let our horizon be the one that counts.
+        env.max_path_length = self.max_episode_steps
+        bad = [c for c in self.camera_names if c not in {env.model.camera(i).name for i in range(env.model.ncam)}]
+        if bad:
+            valid = [env.model.camera(i).name for i in range(env.model.ncam)]
+            raise ValueError(f"Unknown camera(s) {bad} for Meta-World; valid cameras: {valid}.")
+        return env
+
+    def _make_specs(self, env) -> None:
+        s = self.image_size
+        obs = Composite(
+            {
+                self.state_key: Unbounded(shape=(4,), dtype=torch.float32, device=self.device),
+                self.sim_state_key: Unbounded(shape=(39,), dtype=torch.float32, device=self.device),
+            },
+            shape=(),
+            device=self.device,
+        )
+        if self.render:
+            obs[self.image_key] = Bounded(
+                low=0,
+                high=255,
+                shape=(len(self.camera_names), 3, s, s),
+                dtype=torch.uint8,
+                device=self.device,
+            )
+        obs[self.instruction_key] = NonTensor(shape=(), example_data=self.instruction, device=self.device)
+        obs[self.success_key] = Categorical(2, dtype=torch.bool, shape=(1,), device=self.device)
+        obs[self.episode_index_key] = Unbounded(shape=(1,), dtype=torch.int64, device=self.device)
+        self.observation_spec = obs
+        self.action_spec = Bounded(low=-1.0, high=1.0, shape=(4,), dtype=torch.float32, device=self.device)
+        self.reward_spec = Unbounded(shape=(1,), dtype=torch.float32, device=self.device)
+        self.done_spec = Composite(
+            done=Categorical(2, dtype=torch.bool, shape=(1,), device=self.device),
+            terminated=Categorical(2, dtype=torch.bool, shape=(1,), device=self.device),
+            truncated=Categorical(2, dtype=torch.bool, shape=(1,), device=self.device),
+            shape=(),
+            device=self.device,
+        )
+
+    def _init_env(self) -> None:
+        self._goals = metaworld_goals(self.task, self.goal_seed)
+
+    def _set_seed(self, seed: int | None) -> None:
+        # Goals and initial states depend on (task, episode_index, goal_seed) only, so that an
+        # evaluation does not change with the number of workers (ParallelEnv seeds each worker
+        # differently). The seed reaches the simulator's own generators.
+        if seed is not None:
+            self._env.seed(int(seed))
+
+    # -- public controls --------------------------------------------------------------------
+    def set_episode_index(self, episode_index: int) -> None:
+        """Make the next reset run episode ``episode_index`` (then continue with the stride)."""
+        if int(episode_index) < 0:
+            raise ValueError(f"episode_index must be >= 0, got {episode_index}.")
+        self._next_episode_index = int(episode_index)
+
+    def set_render_images(self, render_images: bool) -> None:
+        """Switch rendering on or off at run time (images are zeros while off)."""
+        if render_images and not self.render:
+            raise RuntimeError(
+                "This env was built with render=False (or without cameras): it has no image entry. "
+                "Build it with render=True and camera_names=... to switch rendering on."
+            )
+        self.render_images = bool(render_images)
+
+    @property
+    def current_episode_index(self) -> int:
+        """The episode index of the running episode."""
+        return self._current_episode_index
+
+    def render_views(self) -> torch.Tensor:
+        """Render every camera of the current state now.
+
+        Returns:
+            uint8 tensor ``[M, 3, S, S]``, upright.
+        """
+        import mujoco
+
+        if not self.camera_names:
+            raise RuntimeError("No camera to render: build the env with camera_names=('corner', 'corner2').")
+        if self._renderer is None:
+            model = self._env.model
+            if self.render_quality == "fast":
+                # must precede the renderer's GL context: the offscreen buffer is sized then
+                model.vis.quality.offsamples = 0
+            model.vis.global_.offwidth = max(model.vis.global_.offwidth, self.image_size)
+            model.vis.global_.offheight = max(model.vis.global_.offheight, self.image_size)
+            self._renderer = mujoco.Renderer(model, self.image_size, self.image_size)
+            _RENDERERS.add(self._renderer)
+            global _ATEXIT_REGISTERED
+            if not _ATEXIT_REGISTERED:
+                # registered after the GL context exists, so it runs before EGL's teardown
+                atexit.register(_close_renderers)
+                _ATEXIT_REGISTERED = True
+            if self.render_quality == "fast":
+                self._renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
+                self._renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
+        frames = []
+        for cam in self.camera_names:
+            self._renderer.update_scene(self._env.data, camera=cam)
+            frame = self._renderer.render()  # (S, S, 3), a fresh array
+            if self.upright and cam in _INVERTED_CAMERAS:
+                frame = frame[::-1, ::-1]
+            frames.append(frame)
+        views = np.ascontiguousarray(np.stack(frames).transpose(0, 3, 1, 2))  # (M, 3, S, S)
+        return torch.from_numpy(views)
+
+    # -- reset / step -----------------------------------------------------------------------
+    def _read_obs(self, obs: np.ndarray) -> TensorDict:
+        sim = torch.as_tensor(obs, dtype=torch.float32)
+        out = TensorDict(
+            {
+                self.state_key: sim[:4].clone(),
+                self.sim_state_key: sim,
+                self.success_key: torch.tensor([self._success]),
+                self.episode_index_key: torch.tensor([self._current_episode_index]),
+            },
+            batch_size=(),
+        )
+        out.set_non_tensor(self.instruction_key, self.instruction)
+        if self.render:
+            if self.render_images:
+                out.set(self.image_key, self.render_views())
+            else:
+                s = self.image_size
+                out.set(self.image_key, torch.zeros(len(self.camera_names), 3, s, s, dtype=torch.uint8))
+        if self.device is not None:
+            out = out.to(self.device)
+        return out
+
+    def _reset(self, tensordict: TensorDictBase | None = None, *, episode_index: int | None = None, **kwargs):
+        if episode_index is not None:
+            self.set_episode_index(episode_index)
+        index = self._next_episode_index
+        self._next_episode_index = index + self.episode_stride
+        self._current_episode_index = index
+        self._env.set_task(self._goals[index % len(self._goals)])
+        obs, _ = self._env.reset()
+        self._elapsed = 0
+        self._success = False
+        out = self._read_obs(obs)
+        out.update(self.full_done_spec.zero())
+        return out
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        action = tensordict.get("action").detach().to("cpu", torch.float32).numpy()
+        # the simulator takes any float; the benchmark's action space is [-1, 1]
+        action = np.clip(action, -1.0, 1.0)
+        obs, reward, _, _, info = self._env.step(action)
+        self._elapsed += 1
+        self._success = self._success or bool(info["success"])
+        terminated = self.terminate_on_success and self._success
+        truncated = (not terminated) and self._elapsed >= self.max_episode_steps
+        out = self._read_obs(obs)
+        out.set("reward", torch.tensor([float(reward)], dtype=torch.float32, device=self.device))
+        out.set("terminated", torch.tensor([terminated], device=self.device))
+        out.set("truncated", torch.tensor([truncated], device=self.device))
+        out.set("done", torch.tensor([terminated or truncated], device=self.device))
+        return out
+
+    def close(self, *, raise_if_closed: bool = True) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+        super().close(raise_if_closed=raise_if_closed)
+
+
+class MetaWorldEnv(MetaWorldWrapper):
+    """Meta-World v3 env built from a task name.
+
+    Args:
+        task: a Meta-World v3 task name (``"reach-v3"``...; see
+            :mod:`edar_rl.envs.libs.metaworld_tasks` for MT10/MT50 and the difficulty groups).
+
+    Keyword Args:
+        seed (int, optional): seeds the simulator's generators (goals do not depend on it,
+            see ``goal_seed``).
+        **kwargs: see :class:`MetaWorldWrapper`.
+
+    Examples:
+        >>> env = MetaWorldEnv("button-press-topdown-v3", image_size=32, terminate_on_success=True)
+        >>> td = env.rollout(3)
+        >>> td["next", "observation", "state"].shape
+        torch.Size([3, 4])
+    """
+
+    def __init__(self, task: str, *, seed: int | None = None, **kwargs):
+        _require_metaworld()
+        check_task(task)
+        super().__init__(task=task, **kwargs)
+        if seed is not None:
+            self.set_seed(seed)
+
+    def _check_kwargs(self, kwargs: dict):
+        if "env" in kwargs:
+            raise TypeError("MetaWorldEnv builds its simulator from the task name: use MetaWorldWrapper(env) to wrap one.")
+
+    def _build_env(self):  # type: ignore[override]
+        from metaworld.env_dict import ALL_V3_ENVIRONMENTS
+
+        return super()._build_env(ALL_V3_ENVIRONMENTS[self.task]())
+
+
+def make_metaworld_env(
+    tasks: str | Sequence[str],
+    *,
+    envs_per_task: int = 1,
+    serial: bool = False,
+    episode_index: int = 0,
+    **env_kwargs,
+) -> EnvBase:
+    """A batched env with one (or ``envs_per_task``) Meta-World env per task.
+
+    The ``envs_per_task`` envs of one task split its episodes: env ``j`` runs
+    ``episode_index + j, episode_index + j + envs_per_task, ...``, so the episodes a task gets
+    do not depend on how many envs run it.
+
+    Args:
+        tasks: task names or a set name (``"MT10"``, ``"MT50"``, ``"easy"``, ``"medium"``,
+            ``"hard"``, ``"very_hard"``).
+        envs_per_task: workers per task.
+        serial: a :class:`~torchrl.envs.SerialEnv` (same process) instead of a
+            :class:`~torchrl.envs.ParallelEnv`.
+        episode_index: the first episode index of every task.
+        **env_kwargs: forwarded to :class:`MetaWorldEnv`.
+
+    Returns:
+        A batched env with batch size ``[len(tasks) * envs_per_task]``, tasks in order, each
+        task's envs contiguous.
+
+    Examples:
+        >>> env = make_metaworld_env(["reach-v3", "push-v3"], serial=True, render=False)
+        >>> env.reset()["observation", "sim_state"].shape
+        torch.Size([2, 39])
+    """
+    names = resolve_tasks(tasks)
+    if envs_per_task < 1:
+        raise ValueError(f"envs_per_task must be >= 1, got {envs_per_task}.")
+    makers = [
+        functools.partial(
+            MetaWorldEnv,
+            name,
+            episode_index=episode_index + j,
+            episode_stride=envs_per_task,
+            **env_kwargs,
+        )
+        for name in names
+        for j in range(envs_per_task)
+    ]
+    cls = SerialEnv if serial else ParallelEnv
+    # every worker's specs are equal except the instruction string: let each report its own
+    return cls(len(makers), makers, **({} if serial else {"metadata_from_workers": True}))
+
+
+# -- scripted experts -------------------------------------------------------------------------
+def scripted_expert(task: str) -> Callable[[np.ndarray], np.ndarray]:
+    """Meta-World's scripted expert of ``task`` as ``sim_state[39] -> action[4]``.
+
+    Wraps ``metaworld.policies.ENV_POLICY_MAP[task]``; the experts read the full 39-d
+    observation (goal included), i.e. :data:`~edar_rl.keys.SIM_STATE_KEY`.
+
+    Args:
+        task: a Meta-World v3 task name.
+
+    Returns:
+        A function mapping a ``float`` array ``[39]`` to a ``float32`` action ``[4]`` in ``[-1, 1]``.
+
+    Examples:
+        >>> expert = scripted_expert("reach-v3")
+        >>> expert(np.zeros(39)).shape
+        (4,)
+    """
+    _require_metaworld()
+    from metaworld.policies import ENV_POLICY_MAP
+
+    check_task(task)
+    policy = ENV_POLICY_MAP[task]()
+
+    def act(sim_state: np.ndarray) -> np.ndarray:
+        obs = np.asarray(sim_state, dtype=np.float64).reshape(39)
+        with warnings.catch_warnings():
+            # the experts use large P-gains on purpose and warn about it on every call
+            warnings.filterwarnings("ignore", message=r"Constant\(s\) may be too high")
+            action = policy.get_action(obs)
+        return np.clip(action, -1.0, 1.0).astype(np.float32)
+
+    return act
+
+
+class MetaWorldExpertPolicy(TensorDictModuleBase):
+    """The scripted experts as a TorchRL policy (reads the sim state, writes the action).
+
+    Works on unbatched and batched tensordicts (``SerialEnv``/``ParallelEnv`` over tasks):
+    row ``b`` uses ``tasks[b]``.
+
+    Args:
+        tasks: one task name for every row, or one per row of a flat batch.
+        noise_std: std of Gaussian noise added to the expert action (then clipped to [-1, 1]),
+            for diverse demonstrations. ``0`` gives the plain expert.
+        generator: the noise generator (seed it for reproducible noisy demos).
+        sim_state_key: where the 39-d observation is read.
+        action_key: where the action is written.
+
+    Examples:
+        >>> env = MetaWorldEnv("reach-v3", render=False, terminate_on_success=True)
+        >>> td = env.rollout(500, MetaWorldExpertPolicy("reach-v3"))
+        >>> bool(td["next", "success"].any())
+        True
+    """
+
+    def __init__(
+        self,
+        tasks: str | Sequence[str],
+        *,
+        noise_std: float = 0.0,
+        generator: torch.Generator | None = None,
+        sim_state_key: NestedKey = SIM_STATE_KEY,
+        action_key: NestedKey = ACTION_KEY,
+    ):
+        super().__init__()
+        self.tasks = (tasks,) if isinstance(tasks, str) else tuple(tasks)
+        self._experts = [scripted_expert(t) for t in self.tasks]
+        self.noise_std = float(noise_std)
+        self.generator = generator
+        self.sim_state_key = sim_state_key
+        self.action_key = action_key
+        self.in_keys = [sim_state_key]
+        self.out_keys = [action_key]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        sim = tensordict.get(self.sim_state_key, None)
+        if sim is None:
+            raise KeyError(
+                f"MetaWorldExpertPolicy reads {self.sim_state_key!r}, which is missing; keys present: "
+                f"{list(tensordict.keys(True, True))}."
+            )
+        flat = sim.detach().to("cpu", torch.float64).reshape(-1, sim.shape[-1]).numpy()
+        if len(self._experts) not in (1, flat.shape[0]):
+            raise ValueError(f"{len(self._experts)} tasks for a batch of {flat.shape[0]} rows.")
+        experts = self._experts * flat.shape[0] if len(self._experts) == 1 else self._experts
+        action = torch.from_numpy(np.stack([e(row) for e, row in zip(experts, flat)]))
+        if self.noise_std > 0:
+            noise = torch.randn(action.shape, generator=self.generator) * self.noise_std
+            action = (action + noise).clamp(-1.0, 1.0)
+        tensordict.set(self.action_key, action.reshape(*sim.shape[:-1], 4).to(sim.device))
+        return tensordict
+
+
+def run_expert_episode(
+    env: MetaWorldWrapper,
+    *,
+    episode_index: int | None = None,
+    max_steps: int | None = None,
+    stop_on_success: bool = True,
+    noise_std: float = 0.0,
+    generator: torch.Generator | None = None,
+) -> TensorDictBase:
+    """Run one scripted-expert episode in ``env`` and return the trajectory.
+
+    Args:
+        env: a (non-batched) :class:`MetaWorldEnv` / :class:`MetaWorldWrapper`.
+        episode_index: which episode (goal) to run; default: the env's next one.
+        max_steps: cap on the steps (default: the env's horizon).
+        stop_on_success: end the episode at the first success (its last step then has
+            ``terminated=True``), as demonstrations usually do.
+        noise_std: Gaussian action noise (see :class:`MetaWorldExpertPolicy`).
+        generator: noise generator.
+
+    Returns:
+        A TorchRL rollout ``[T]`` (TED layout, ``("next", ...)`` entries).
+
+    Examples:
+        >>> env = MetaWorldEnv("reach-v3", image_size=32)
+        >>> traj = run_expert_episode(env, episode_index=3)
+        >>> bool(traj["next", "success"][-1])
+        True
+    """
+    if env.batch_size != torch.Size([]):
+        raise ValueError(f"run_expert_episode needs an unbatched env, got batch size {tuple(env.batch_size)}.")
+    policy = MetaWorldExpertPolicy(env.task, noise_std=noise_std, generator=generator, sim_state_key=env.sim_state_key)
+    horizon = env.max_episode_steps if max_steps is None else min(int(max_steps), env.max_episode_steps)
+    td = env.reset(episode_index=episode_index) if episode_index is not None else env.reset()
+    previous = env.terminate_on_success
+    env.terminate_on_success = previous or stop_on_success
+    try:
+        return env.rollout(horizon, policy, auto_reset=False, tensordict=td, break_when_any_done=True)
+    finally:
+        env.terminate_on_success = previous
