@@ -1,1 +1,62 @@
-"""vision."""
+"""Frozen image encoders, context-token transforms and the feature cache.
+
+* :mod:`~edar_rl.vision.encoders`: :class:`ImageEncoder` (uint8 views
+  ``[B, M, 3, H, W]`` -> tokens ``[B, M * P, D]``), the offline
+  :class:`RandomConvEncoder` (not pretrained, no download, the default),
+  :class:`DINOv3Encoder` / :class:`DINOv2Encoder` through ``transformers``, and
+  :func:`make_image_encoder`.
+* :mod:`~edar_rl.vision.transforms`: :class:`VisualTokens` and :class:`StateTokens`,
+  TorchRL transforms writing ``VISUAL_TOKENS_KEY``.
+* :mod:`~edar_rl.vision.cache`: :func:`build_feature_cache` / :class:`FeatureCache`,
+  per-frame tokens of a dataset on disk, and :class:`CachedVisualTokens`.
+"""
+
+from __future__ import annotations
+
+from edar_rl.vision.cache import (
+    CacheMismatchError,
+    CachedVisualTokens,
+    FeatureCache,
+    build_feature_cache,
+    cache_key,
+)
+from edar_rl.vision.encoders import (
+    DINOV2_DEFAULT_ID,
+    DINOV3_DEFAULT_ID,
+    DINOEncoder,
+    DINOv2Encoder,
+    DINOv3Encoder,
+    ImageEncoder,
+    RandomConvEncoder,
+    WeightsNotAvailableError,
+    available_encoders,
+    make_image_encoder,
+)
+from edar_rl.vision.transforms import (
+    METAWORLD_STATE_SEGMENTS,
+    StateTokens,
+    VisualTokens,
+    split_state_into_tokens,
+)
+
+__all__ = [
+    "ImageEncoder",
+    "RandomConvEncoder",
+    "DINOEncoder",
+    "DINOv3Encoder",
+    "DINOv2Encoder",
+    "DINOV3_DEFAULT_ID",
+    "DINOV2_DEFAULT_ID",
+    "WeightsNotAvailableError",
+    "make_image_encoder",
+    "available_encoders",
+    "VisualTokens",
+    "StateTokens",
+    "METAWORLD_STATE_SEGMENTS",
+    "split_state_into_tokens",
+    "build_feature_cache",
+    "FeatureCache",
+    "CacheMismatchError",
+    "CachedVisualTokens",
+    "cache_key",
+]
