@@ -253,7 +253,12 @@ class TestBatched:
         td = env.reset()
         assert td[IMAGE_KEY].shape == (2, 1, 3, 16, 16)
         assert list(td[INSTRUCTION_KEY]) == [TASK_INSTRUCTIONS["reach-v3"], TASK_INSTRUCTIONS["push-v3"]]
-        collector = Collector(env, MetaWorldExpertPolicy(["reach-v3", "push-v3"]), frames_per_batch=20, total_frames=40, auto_register_policy_transforms=False
+        collector = Collector(
+            env,
+            MetaWorldExpertPolicy(["reach-v3", "push-v3"]),
+            frames_per_batch=20,
+            total_frames=40,
+            auto_register_policy_transforms=False,
         )
         batches = list(collector)
         collector.shutdown()
