@@ -57,3 +57,13 @@ class StandInImageEnv(EnvBase):
 
     def _set_seed(self, seed: int | None) -> None:
         torch.manual_seed(0 if seed is None else seed)
+
+
+def make_visual_tokens_env(num_views: int = 2) -> EnvBase:
+    """The stand-in env followed by VisualTokens with a small offline encoder (picklable factory)."""
+    from torchrl.envs import TransformedEnv
+
+    from edar_rl.vision import RandomConvEncoder, VisualTokens
+
+    encoder = RandomConvEncoder(image_size=32, patch_size=8, embed_dim=16, hidden_dim=8, token_grid=2)
+    return TransformedEnv(StandInImageEnv(num_views=num_views), VisualTokens(encoder))
