@@ -1,0 +1,46 @@
+#!/usr/bin/env bash
+# One entry point that sets itself up: `./run.sh demo` runs the main job, `./run.sh test` the test suite.
+# It creates .venv inside the checkout on first use (or when pyproject.toml changes) and installs the
+# project with the pins measured on CPU machines (torch==2.13.0 on the same pip line as the rest, so pip
+# never pulls a multi-GB CUDA build).
+set -euo pipefail
+cd "$(dirname "$0")"
+
+PYTHON=${PYTHON:-python3.11}
+command -v "$PYTHON" >/dev/null 2>&1 || PYTHON=python3
+EXTRAS=${EDAR_EXTRAS:-metaworld,sb3,lerobot,test}
+export MUJOCO_GL=${MUJOCO_GL:-egl}
+export PYOPENGL_PLATFORM=${PYOPENGL_PLATFORM:-$MUJOCO_GL}
+export HF_HUB_OFFLINE=${HF_HUB_OFFLINE:-1}
+export TOKENIZERS_PARALLELISM=false
+
+setup() {
+  # Headless MuJoCo rendering needs Mesa's EGL; install it when the machine lacks it (Debian, as root).
+  if ! ldconfig -p 2>/dev/null | grep -q "libEGL.so.1"; then
+    if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
+      echo "[run.sh] installing Mesa EGL for headless rendering" >&2
+      apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libegl1 libegl-mesa0 libgl1-mesa-dri >/dev/null
+    else
+      echo "[run.sh] libEGL not found: install Mesa EGL (Debian: apt-get install libegl1 libegl-mesa0 libgl1-mesa-dri) or set MUJOCO_GL=osmesa" >&2
+    fi
+  fi
+  local stamp_want stamp_have=""
+  stamp_want="$(sha256sum pyproject.toml | cut -d' ' -f1) $EXTRAS"
+  [ -f .venv/.edar-stamp ] && stamp_have=$(cat .venv/.edar-stamp)
+  if [ ! -x .venv/bin/python ] || [ "$stamp_want" != "$stamp_have" ]; then
+    echo "[run.sh] setting up .venv (first run takes a few minutes)" >&2
+    [ -x .venv/bin/python ] || "$PYTHON" -m venv .venv
+    .venv/bin/python -m pip install -q --upgrade pip
+    .venv/bin/python -m pip install -q "torch==2.13.0" -e ".[${EXTRAS}]"
+    echo "$stamp_want" > .venv/.edar-stamp
+  fi
+}
+
+cmd=${1:-}
+[ $# -gt 0 ] && shift
+case "$cmd" in
+  demo)  setup; exec .venv/bin/edar-rl demo "$@" ;;
+  test)  setup; exec .venv/bin/python -m pytest -q "$@" ;;
+  setup) setup ;;
+  *) echo "usage: ./run.sh demo|test|setup [args...]" >&2; exit 2 ;;
+esac
