@@ -1,1 +1,32 @@
-"""policies."""
+"""Downstream policies: the latent flow-matching actor and the baselines sharing its backbone."""
+
+from __future__ import annotations
+
+from edar_rl.policies.backbone import FlowBackboneConfig, FlowTransformer
+from edar_rl.policies.flow_matching import euler_integrate, interpolate, sample_time, target_velocity
+from edar_rl.policies.instruction import (
+    HashedInstructionEncoder,
+    InstructionEmbedding,
+    InstructionEncoder,
+    TransformersInstructionEncoder,
+    minilm_instruction_encoder,
+)
+from edar_rl.policies.latent_flow import ActionInterface, FlowPolicyActor, LatentFlowPolicy, default_out_key
+
+__all__ = [
+    "ActionInterface",
+    "FlowBackboneConfig",
+    "FlowTransformer",
+    "FlowPolicyActor",
+    "LatentFlowPolicy",
+    "default_out_key",
+    "sample_time",
+    "interpolate",
+    "target_velocity",
+    "euler_integrate",
+    "InstructionEncoder",
+    "HashedInstructionEncoder",
+    "TransformersInstructionEncoder",
+    "minilm_instruction_encoder",
+    "InstructionEmbedding",
+]

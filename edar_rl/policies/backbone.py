@@ -1,0 +1,208 @@
+"""The policy backbone: a compact transformer velocity field ``v_psi(Z_tau, tau, c)``.
+
+One network serves every action interface of the paper's controlled comparison
+(EDAR latents ``[K, d_latent]``, raw chunks ``[H, A]``, the action-only
+baseline's latents): the interface is only ``(num_tokens, token_dim)``. The
+paper plugs EDAR into SmolVLA / pi0 / FLOWER; this backbone is our CPU-sized
+stand-in with the same conditioning (visual tokens, proprio state, language
+instruction) so a larger backbone can be dropped in behind the same signature.
+
+Token sequence (full bidirectional attention, RMSNorm pre-norm blocks shared
+with EDAR, :mod:`edar_rl.modules.blocks`)::
+
+    [ Pi_x(X_t) (N tokens) | Pi_s(state) | Pi_e(instruction) | time | Pi_a(Z_tau) (T tokens) ]
+
+Every condition is optional (dimension 0 disables it), so the same class is also
+an unconditional flow for tests.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, replace
+from typing import Any, Literal
+
+import torch
+from torch import nn
+
+from edar_rl.modules.blocks import TransformerBlock
+
+__all__ = ["FlowBackboneConfig", "FlowTransformer", "timestep_embedding"]
+
+PresetName = Literal["paper", "cpu_small", "cpu_tiny"]
+
+_PRESETS: dict[str, dict[str, int]] = {
+    # The paper's policies are SmolVLA / FLOWER (hundreds of M parameters); "paper"
+    # here is the width of EDAR itself (8 layers x 512, 8 heads, FFN 4x), a GPU config.
+    "paper": {"hidden_dim": 512, "depth": 8, "num_heads": 8, "ffn_ratio": 4},
+    "cpu_small": {"hidden_dim": 128, "depth": 4, "num_heads": 4, "ffn_ratio": 4},
+    "cpu_tiny": {"hidden_dim": 32, "depth": 2, "num_heads": 2, "ffn_ratio": 2},
+}
+
+
+@dataclass(frozen=True)
+class FlowBackboneConfig:
+    """Sizes of :class:`FlowTransformer`.
+
+    Args:
+        num_tokens: ``T``, action tokens predicted (``K`` latents or ``H`` chunk steps).
+        token_dim: per-token width (``d_latent`` or ``A``).
+        context_dim: ``D`` of the visual tokens, 0 for no visual condition.
+        num_context_tokens: ``N``, number of visual tokens (fixed, positions are learned).
+        state_dim: proprio state width ``S``, 0 for none.
+        instruction_dim: instruction embedding width ``E``, 0 for none.
+        hidden_dim: transformer width.
+        depth: number of transformer blocks.
+        num_heads: attention heads.
+        ffn_ratio: feed-forward expansion.
+    """
+
+    num_tokens: int
+    token_dim: int
+    context_dim: int = 0
+    num_context_tokens: int = 0
+    state_dim: int = 0
+    instruction_dim: int = 0
+    hidden_dim: int = 128
+    depth: int = 4
+    num_heads: int = 4
+    ffn_ratio: int = 4
+
+    def __post_init__(self) -> None:
+        if self.num_tokens < 1 or self.token_dim < 1:
+            raise ValueError(
+                f"num_tokens and token_dim must be >= 1, got {self.num_tokens} and {self.token_dim}."
+            )
+        if (self.context_dim > 0) != (self.num_context_tokens > 0):
+            raise ValueError(
+                "context_dim and num_context_tokens must both be > 0 (visual condition) or both 0 "
+                f"(none), got context_dim={self.context_dim}, num_context_tokens={self.num_context_tokens}."
+            )
+
+    @classmethod
+    def from_preset(cls, name: PresetName, **fields: Any) -> FlowBackboneConfig:
+        """Builds a config from a named size preset, then applies ``fields``.
+
+        Args:
+            name: ``"paper"``, ``"cpu_small"`` or ``"cpu_tiny"``.
+            **fields: the interface sizes (``num_tokens``, ``token_dim``, condition dims) and any override.
+
+        Examples:
+            >>> cfg = FlowBackboneConfig.from_preset("cpu_tiny", num_tokens=4, token_dim=4)
+            >>> cfg.hidden_dim
+            32
+        """
+        if name not in _PRESETS:
+            raise ValueError(f"Unknown preset {name!r}; choose one of {sorted(_PRESETS)}.")
+        return cls(**{**_PRESETS[name], **fields})
+
+    def replace(self, **fields: Any) -> FlowBackboneConfig:
+        """Returns a copy with ``fields`` changed."""
+        return replace(self, **fields)
+
+    def to_dict(self) -> dict[str, int]:
+        """JSON-serialisable fields."""
+        return asdict(self)
+
+
+def timestep_embedding(tau: torch.Tensor, dim: int, max_period: float = 10_000.0) -> torch.Tensor:
+    """Sinusoidal embedding of ``tau`` in ``[0, 1]`` (scaled by 1000 as in DDPM/DiT).
+
+    Shape:
+        - tau: ``(B,)`` -> ``(B, dim)``
+    """
+    half = dim // 2
+    freqs = torch.exp(
+        -math.log(max_period) * torch.arange(half, device=tau.device, dtype=torch.float32) / half
+    )
+    args = 1000.0 * tau.float()[:, None] * freqs[None]  # (B, half)
+    emb = torch.cat([torch.cos(args), torch.sin(args)], dim=-1)
+    if dim % 2:
+        emb = torch.cat([emb, torch.zeros_like(emb[:, :1])], dim=-1)
+    return emb.to(tau.dtype)
+
+
+class FlowTransformer(nn.Module):
+    """Velocity field ``v_psi(Z_tau, tau, c)`` over action tokens.
+
+    Args:
+        config: the sizes.
+
+    Shape:
+        - z_tau: ``(B, T, token_dim)``
+        - tau: ``(B,)`` in ``[0, 1]``
+        - context: ``(B, N, context_dim)`` or ``None`` when ``context_dim == 0``
+        - state: ``(B, state_dim)`` or ``None``
+        - instruction: ``(B, instruction_dim)`` or ``None``
+        - output: ``(B, T, token_dim)``
+
+    Examples:
+        >>> cfg = FlowBackboneConfig.from_preset("cpu_tiny", num_tokens=4, token_dim=3, state_dim=5)
+        >>> net = FlowTransformer(cfg)
+        >>> net(torch.zeros(2, 4, 3), torch.rand(2), state=torch.zeros(2, 5)).shape
+        torch.Size([2, 4, 3])
+    """
+
+    def __init__(self, config: FlowBackboneConfig) -> None:
+        super().__init__()
+        self.config = config
+        d = config.hidden_dim
+        self.action_in = nn.Linear(config.token_dim, d)
+        self.action_pos = nn.Parameter(torch.zeros(1, config.num_tokens, d))
+        self.time_mlp = nn.Sequential(nn.Linear(d, d), nn.SiLU(), nn.Linear(d, d))
+        self.context_in = nn.Linear(config.context_dim, d) if config.context_dim else None
+        self.context_pos = (
+            nn.Parameter(torch.zeros(1, config.num_context_tokens, d)) if config.context_dim else None
+        )
+        self.state_in = nn.Linear(config.state_dim, d) if config.state_dim else None
+        self.instruction_in = nn.Linear(config.instruction_dim, d) if config.instruction_dim else None
+        self.blocks = nn.ModuleList(
+            TransformerBlock(d, config.num_heads, config.ffn_ratio) for _ in range(config.depth)
+        )
+        self.norm_out = nn.RMSNorm(d)
+        self.head = nn.Linear(d, config.token_dim)
+        nn.init.normal_(self.action_pos, std=0.02)
+        if self.context_pos is not None:
+            nn.init.normal_(self.context_pos, std=0.02)
+        # Zero-initialised head: the untrained field is v = 0, so sampling returns z0
+        # (a standard flow/DiT choice that keeps early training stable).
+        nn.init.zeros_(self.head.weight)
+        nn.init.zeros_(self.head.bias)
+
+    def _check(self, name: str, value: torch.Tensor | None, dim: int) -> None:
+        if dim and value is None:
+            raise ValueError(f"FlowTransformer was built with {name}_dim={dim} but got {name}=None.")
+        if not dim and value is not None:
+            raise ValueError(
+                f"FlowTransformer was built without a {name} condition ({name}_dim=0) but got a {name} "
+                "tensor; rebuild the config with its dimension."
+            )
+
+    def forward(
+        self,
+        z_tau: torch.Tensor,
+        tau: torch.Tensor,
+        context: torch.Tensor | None = None,
+        state: torch.Tensor | None = None,
+        instruction: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        cfg = self.config
+        self._check("context", context, cfg.context_dim)
+        self._check("state", state, cfg.state_dim)
+        self._check("instruction", instruction, cfg.instruction_dim)
+        time = self.time_mlp(timestep_embedding(tau, cfg.hidden_dim))  # (B, d)
+        tokens = []
+        if self.context_in is not None:
+            tokens.append(self.context_in(context) + self.context_pos)  # (B, N, d)
+        if self.state_in is not None:
+            tokens.append(self.state_in(state)[:, None])  # (B, 1, d)
+        if self.instruction_in is not None:
+            tokens.append(self.instruction_in(instruction)[:, None])  # (B, 1, d)
+        tokens.append(time[:, None])  # (B, 1, d)
+        # The time embedding is also added to every action token: a single time token
+        # alone makes the field's tau-dependence pass through attention only.
+        actions = self.action_in(z_tau) + self.action_pos + time[:, None]  # (B, T, d)
+        x = torch.cat([*tokens, actions], dim=1)  # (B, L, d)
+        for block in self.blocks:
+            x = block(x)
+        return self.head(self.norm_out(x[:, -cfg.num_tokens :]))  # (B, T, token_dim)
