@@ -1,0 +1,552 @@
+"""CALVIN's ``PlayTableSimEnv`` as a TorchRL environment with the edar_rl observation layout.
+
+GitHub: https://github.com/mees/calvin_env (simulator), https://github.com/mees/calvin (benchmark)
+— Paper: Mees et al., 2022, *CALVIN: A Benchmark for Language-Conditioned Policy Learning for
+Long-Horizon Robot Manipulation Tasks* (https://arxiv.org/abs/2112.03227).
+
+Installation. ``calvin_env`` is not on PyPI; install it from its repository, without its
+(unpinned, tactile-sensor) dependencies, after the extra that carries the PyPI ones::
+
+    pip install "edar-rl[calvin]"
+    git clone --recursive https://github.com/mees/calvin_env.git
+    pip install --no-deps -e calvin_env   # keep the clone: its constructor reads the git commit
+
+Layout (keys from :mod:`edar_rl.keys`)::
+
+    observation/image      uint8   [M, 3, S, S]  IMAGE_KEY: rgb_static, rgb_gripper (resized to S if needed)
+    observation/state      float32 [15]          STATE_KEY: robot_obs (tcp pos, tcp euler, gripper width,
+                                                  7 joints, last gripper action)
+    observation/sim_state  float32 [39]          SIM_STATE_KEY: robot_obs ++ scene_obs (24-d)
+    language_instruction   str                   INSTRUCTION_KEY: the current subtask's instruction
+    episode_index          int64   [1]           EPISODE_INDEX_KEY
+    success                bool    [1]           SUCCESS_KEY: the task oracle says the current subtask is done
+    reward                 float32 [1]           the success indicator (CALVIN has no reward)
+
+with a relative 7-d action in ``[-1, 1]``: ``(dx, dy, dz, droll, dpitch, dyaw, gripper)``. The
+first six are clipped to ``[-1, 1]`` (nothing inside CALVIN clips them) and the gripper is
+snapped to exactly ``+1`` (open, ``>= 0``) or ``-1`` (close), which is what the robot expects.
+
+Success. CALVIN's task oracle (``calvin_env.envs.tasks.Tasks``) compares the scene *at the start
+of the subtask* with the current one. :meth:`CalvinWrapper.set_subtask` starts a new subtask
+from the current scene (how the 5-instruction chains of the official evaluation run: the scene
+is not reset between subtasks); ``reset`` starts one from a (given) initial state. The official
+protocol's 360 steps per subtask and stop at success are the defaults.
+
+.. note::
+    Rendering goes through pybullet's EGL plugin (``use_egl``) or its CPU TinyRenderer. One
+    CALVIN env per process: pybullet connection ids are reused, so run several envs in a
+    :class:`~torchrl.envs.ParallelEnv`, never in a ``SerialEnv``.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import logging
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from tensordict import TensorDict, TensorDictBase
+from tensordict.utils import NestedKey
+from torchrl.data.tensor_specs import Bounded, Categorical, Composite, NonTensor, Unbounded
+from torchrl.envs.common import _EnvWrapper
+
+from edar_rl.keys import (
+    EPISODE_INDEX_KEY,
+    IMAGE_KEY,
+    INSTRUCTION_KEY,
+    SIM_STATE_KEY,
+    STATE_KEY,
+    SUCCESS_KEY,
+)
+
+_has_calvin = importlib.util.find_spec("calvin_env") is not None
+
+logger = logging.getLogger(__name__)
+
+__all__ = [
+    "CalvinWrapper",
+    "CalvinEnv",
+    "CALVIN_INSTRUCTIONS",
+    "CALVIN_INSTALL",
+    "CALVIN_MAX_SUBTASK_STEPS",
+    "convert_calvin_action",
+]
+
+#: How to install the simulator (used in every "missing calvin_env" error).
+CALVIN_INSTALL = (
+    'pip install "edar-rl[calvin]" && git clone --recursive https://github.com/mees/calvin_env.git '
+    "&& pip install --no-deps -e calvin_env"
+)
+#: Steps per subtask in the official evaluation (``EP_LEN`` in calvin_models' evaluate_policy.py).
+CALVIN_MAX_SUBTASK_STEPS = 360
+
+#: The validation instruction of each of the 34 evaluation subtasks
+#: (calvin_models/conf/annotations/new_playtable_validation.yaml).
+CALVIN_INSTRUCTIONS: dict[str, str] = {
+    "rotate_red_block_right": "take the red block and rotate it to the right",
+    "rotate_red_block_left": "take the red block and rotate it to the left",
+    "rotate_blue_block_right": "take the blue block and rotate it to the right",
+    "rotate_blue_block_left": "take the blue block and rotate it to the left",
+    "rotate_pink_block_right": "take the pink block and rotate it to the right",
+    "rotate_pink_block_left": "take the pink block and rotate it to the left",
+    "push_red_block_right": "go push the red block right",
+    "push_red_block_left": "go push the red block left",
+    "push_blue_block_right": "go push the blue block right",
+    "push_blue_block_left": "go push the blue block left",
+    "push_pink_block_right": "go push the pink block right",
+    "push_pink_block_left": "go push the pink block left",
+    "move_slider_left": "push the sliding door to the left side",
+    "move_slider_right": "push the sliding door to the right side",
+    "open_drawer": "pull the handle to open the drawer",
+    "close_drawer": "push the handle to close the drawer",
+    "lift_red_block_table": "grasp and lift the red block",
+    "lift_blue_block_table": "grasp and lift the blue block",
+    "lift_pink_block_table": "grasp and lift the pink block",
+    "lift_red_block_slider": "lift the red block from the sliding cabinet",
+    "lift_blue_block_slider": "lift the blue block from the sliding cabinet",
+    "lift_pink_block_slider": "lift the pink block from the sliding cabinet",
+    "lift_red_block_drawer": "take the red block from the drawer",
+    "lift_blue_block_drawer": "take the blue block from the drawer",
+    "lift_pink_block_drawer": "take the pink block from the drawer",
+    "place_in_slider": "store the grasped block in the sliding cabinet",
+    "place_in_drawer": "store the grasped block in the drawer",
+    "push_into_drawer": "slide the block that it falls into the drawer",
+    "stack_block": "stack the blocks",
+    "unstack_block": "remove the stacked block",
+    "turn_on_lightbulb": "use the switch to turn on the light bulb",
+    "turn_off_lightbulb": "use the switch to turn off the light bulb",
+    "turn_on_led": "press the button to turn on the led light",
+    "turn_off_led": "press the button to turn off the led light",
+}
+
+
+def _require_calvin() -> None:
+    if not _has_calvin:
+        raise ImportError(f"calvin_env is not installed (it is not on PyPI). Install it with: {CALVIN_INSTALL}")
+
+
+def convert_calvin_action(action: np.ndarray | torch.Tensor) -> np.ndarray:
+    """Turn a policy action into what ``PlayTableSimEnv.step`` expects.
+
+    Args:
+        action: a relative 7-d action ``(dpos[3], deuler[3], gripper)``.
+
+    Returns:
+        ``float64 [7]``: the first six clipped to ``[-1, 1]``, the gripper exactly ``+1`` (open,
+        input ``>= 0``) or ``-1`` (close).
+    """
+    a = np.asarray(action.detach().cpu() if isinstance(action, torch.Tensor) else action, dtype=np.float64)
+    if a.shape != (7,):
+        raise ValueError(f"CALVIN takes a relative 7-d action, got shape {a.shape}.")
+    out = np.clip(a, -1.0, 1.0)
+    out[6] = 1.0 if a[6] >= 0 else -1.0
+    return out
+
+
+class CalvinWrapper(_EnvWrapper):
+    """Wraps a built ``calvin_env.envs.play_table_env.PlayTableSimEnv``.
+
+    Args:
+        env: the simulator (built with ``use_scene_info=True``: the oracle reads the scene info).
+
+    Keyword Args:
+        task_oracle: ``calvin_env.envs.tasks.Tasks`` (``hydra.utils.instantiate(cfg.tasks)``); needed
+            for ``success`` whenever a subtask is set.
+        subtask (str, optional): the first subtask (a key of :data:`CALVIN_INSTRUCTIONS`). ``None``:
+            free play (``success`` is always False, the instruction empty).
+        instruction (str, optional): overrides the subtask's instruction.
+        camera_names (sequence of str): CALVIN camera names stacked under ``IMAGE_KEY``, in order.
+            Defaults to ``("static", "gripper")``.
+        image_size (int): side of the emitted views; frames of another size are resized
+            (bilinear, antialiased). Defaults to ``64``.
+        render (bool): emit images. Defaults to ``True``.
+        initial_states (sequence of (robot_obs, scene_obs), optional): episode ``i`` resets to
+            ``initial_states[i % len]``; ``None`` uses the scene's default reset.
+        max_episode_steps (int): truncation horizon per subtask. Defaults to 360.
+        terminate_on_success (bool): end the episode when the oracle reports success. Defaults to True.
+        episode_index (int): first episode index. Defaults to ``0``.
+        episode_stride (int): increment of the episode index between resets. Defaults to ``1``.
+        image_key, state_key, sim_state_key, instruction_key, success_key, episode_index_key: output keys.
+        device: device of the output tensordicts.
+
+    Examples:
+        >>> env = CalvinEnv("open_drawer", image_size=64)   # doctest: +SKIP
+        >>> env.reset()["observation", "image"].shape        # doctest: +SKIP
+        torch.Size([2, 3, 64, 64])
+    """
+
+    git_url = "https://github.com/mees/calvin_env"
+    libname = "calvin_env"
+
+    @property
+    def lib(self):
+        import calvin_env
+
+        return calvin_env
+
+    def __init__(
+        self,
+        env=None,
+        *,
+        task_oracle: Any = None,
+        subtask: str | None = None,
+        instruction: str | None = None,
+        camera_names: Sequence[str] = ("static", "gripper"),
+        image_size: int = 64,
+        render: bool = True,
+        initial_states: Sequence[tuple[np.ndarray, np.ndarray]] | None = None,
+        max_episode_steps: int = CALVIN_MAX_SUBTASK_STEPS,
+        terminate_on_success: bool = True,
+        episode_index: int = 0,
+        episode_stride: int = 1,
+        image_key: NestedKey = IMAGE_KEY,
+        state_key: NestedKey = STATE_KEY,
+        sim_state_key: NestedKey = SIM_STATE_KEY,
+        instruction_key: NestedKey = INSTRUCTION_KEY,
+        success_key: NestedKey = SUCCESS_KEY,
+        episode_index_key: NestedKey = EPISODE_INDEX_KEY,
+        **kwargs,
+    ):
+        if env is not None:
+            kwargs["env"] = env
+        if int(max_episode_steps) < 1:
+            raise ValueError(f"max_episode_steps must be >= 1, got {max_episode_steps}.")
+        if int(episode_stride) < 1 or int(episode_index) < 0:
+            raise ValueError("episode_index must be >= 0 and episode_stride >= 1.")
+        self.task_oracle = task_oracle
+        self.camera_names = tuple(camera_names)
+        self.image_size = int(image_size)
+        self.render = bool(render) and len(self.camera_names) > 0
+        self.render_images = self.render
+        self.initial_states = list(initial_states) if initial_states is not None else None
+        self.max_episode_steps = int(max_episode_steps)
+        self.terminate_on_success = bool(terminate_on_success)
+        self.episode_stride = int(episode_stride)
+        self.image_key = image_key
+        self.state_key = state_key
+        self.sim_state_key = sim_state_key
+        self.instruction_key = instruction_key
+        self.success_key = success_key
+        self.episode_index_key = episode_index_key
+        self._next_episode_index = int(episode_index)
+        self._current_episode_index = int(episode_index)
+        self.subtask: str | None = None
+        self.instruction: str = ""
+        self._start_info: dict | None = None
+        self._elapsed = 0
+        self._success = False
+        self._set_subtask_fields(subtask, instruction)
+        super().__init__(**kwargs)
+
+    # -- construction -----------------------------------------------------------------------
+    def _check_kwargs(self, kwargs: dict):
+        if "env" not in kwargs:
+            raise TypeError("CalvinWrapper needs a PlayTableSimEnv: CalvinWrapper(env, task_oracle=...).")
+
+    def _build_env(self, env):
+        missing = [n for n in ("reset", "step", "get_info", "get_state_obs") if not hasattr(env, n)]
+        if missing:
+            raise TypeError(f"{type(env).__name__} is not a CALVIN PlayTableSimEnv: it lacks {missing}.")
+        if self.render:
+            available = [getattr(c, "name", None) for c in getattr(env, "cameras", [])]
+            bad = [c for c in self.camera_names if c not in available]
+            if bad:
+                raise ValueError(
+                    f"Camera(s) {bad} are not in the CALVIN env; its cameras: {available}. Build it with "
+                    "cameras=static_and_gripper or pass camera_names=... ."
+                )
+        return env
+
+    def _make_specs(self, env) -> None:
+        state = env.get_state_obs()
+        n_robot = int(np.asarray(state["robot_obs"]).shape[-1])
+        n_scene = int(np.asarray(state["scene_obs"]).shape[-1])
+        obs = Composite(
+            {
+                self.state_key: Unbounded(shape=(n_robot,), dtype=torch.float32, device=self.device),
+                self.sim_state_key: Unbounded(shape=(n_robot + n_scene,), dtype=torch.float32, device=self.device),
+            },
+            shape=(),
+            device=self.device,
+        )
+        if self.render:
+            s = self.image_size
+            obs[self.image_key] = Bounded(
+                low=0, high=255, shape=(len(self.camera_names), 3, s, s), dtype=torch.uint8, device=self.device
+            )
+        obs[self.instruction_key] = NonTensor(shape=(), example_data=self.instruction, device=self.device)
+        obs[self.success_key] = Categorical(2, dtype=torch.bool, shape=(1,), device=self.device)
+        obs[self.episode_index_key] = Unbounded(shape=(1,), dtype=torch.int64, device=self.device)
+        self.observation_spec = obs
+        self.action_spec = Bounded(low=-1.0, high=1.0, shape=(7,), dtype=torch.float32, device=self.device)
+        self.reward_spec = Bounded(low=0.0, high=1.0, shape=(1,), dtype=torch.float32, device=self.device)
+        self.done_spec = Composite(
+            done=Categorical(2, dtype=torch.bool, shape=(1,), device=self.device),
+            terminated=Categorical(2, dtype=torch.bool, shape=(1,), device=self.device),
+            truncated=Categorical(2, dtype=torch.bool, shape=(1,), device=self.device),
+            shape=(),
+            device=self.device,
+        )
+
+    def _init_env(self) -> None:
+        if self.subtask is not None and self.task_oracle is None:
+            raise ValueError(
+                "A subtask needs the task oracle: pass task_oracle=hydra.utils.instantiate(cfg.tasks) "
+                "(CalvinEnv builds it for you)."
+            )
+
+    def _set_seed(self, seed: int | None) -> None:
+        if seed is not None and hasattr(self._env, "seed"):
+            self._env.seed(int(seed))
+
+    # -- subtask bookkeeping -------------------------------------------------------------------
+    def _set_subtask_fields(self, subtask: str | None, instruction: str | None) -> None:
+        if subtask is not None and subtask not in CALVIN_INSTRUCTIONS and instruction is None:
+            raise ValueError(
+                f"Unknown CALVIN subtask {subtask!r} (pass instruction=... for a custom one). "
+                f"Known subtasks: {sorted(CALVIN_INSTRUCTIONS)}."
+            )
+        self.subtask = subtask
+        if instruction is not None:
+            self.instruction = instruction
+        else:
+            self.instruction = CALVIN_INSTRUCTIONS[subtask] if subtask is not None else ""
+
+    def set_subtask(self, subtask: str | None, instruction: str | None = None) -> TensorDictBase:
+        """Start a new subtask from the current scene (no reset), as in a CALVIN chain.
+
+        The oracle's reference becomes the current scene, the step budget restarts and
+        ``success`` clears.
+
+        Args:
+            subtask: the subtask name (a key of :data:`CALVIN_INSTRUCTIONS`), ``None`` for free play.
+            instruction: overrides its instruction.
+
+        Returns:
+            The current observation (a root tensordict like ``reset``'s, with cleared done flags),
+            to feed the policy for the new subtask.
+        """
+        if subtask is not None and self.task_oracle is None:
+            raise ValueError("set_subtask needs a task_oracle (see CalvinWrapper's arguments).")
+        self._set_subtask_fields(subtask, instruction)
+        self._start_info = self._env.get_info()
+        self._elapsed = 0
+        self._success = False
+        out = self._read_obs(self._observe())
+        out.update(self.full_done_spec.zero())
+        return out
+
+    def set_episode_index(self, episode_index: int) -> None:
+        """Make the next reset run episode ``episode_index``."""
+        if int(episode_index) < 0:
+            raise ValueError(f"episode_index must be >= 0, got {episode_index}.")
+        self._next_episode_index = int(episode_index)
+
+    def set_render_images(self, render_images: bool) -> None:
+        """Switch camera rendering on/off at run time (images are zeros while off)."""
+        if render_images and not self.render:
+            raise RuntimeError("This env was built with render=False: it has no image entry.")
+        self.render_images = bool(render_images)
+
+    # -- simulator I/O -----------------------------------------------------------------------
+    def _cameras_by_name(self) -> list:
+        by_name = {c.name: c for c in self._env.cameras}
+        return [by_name[n] for n in self.camera_names]
+
+    def render_views(self) -> torch.Tensor:
+        """Render the chosen cameras now: uint8 ``[M, 3, S, S]``."""
+        frames = []
+        for cam in self._cameras_by_name():
+            rgb, _ = cam.render()
+            frame = torch.from_numpy(np.ascontiguousarray(rgb[..., :3], dtype=np.uint8)).permute(2, 0, 1)
+            if frame.shape[-2:] != (self.image_size, self.image_size):
+                frame = F.interpolate(
+                    frame[None].float(), size=(self.image_size, self.image_size), mode="bilinear", antialias=True
+                )[0].round().clamp(0, 255).to(torch.uint8)
+            frames.append(frame)
+        return torch.stack(frames)
+
+    def _sim_call(self, fn, *args, **kwargs):
+        # PlayTableSimEnv renders every camera in reset/step (8-15 steps/s instead of 300-600):
+        # hide them for the call and render only ours, only when asked.
+        cameras = self._env.cameras
+        self._env.cameras = []
+        try:
+            return fn(*args, **kwargs)
+        finally:
+            self._env.cameras = cameras
+
+    def _observe(self) -> dict:
+        return self._env.get_state_obs()
+
+    def _read_obs(self, obs: dict) -> TensorDict:
+        robot = torch.as_tensor(np.asarray(obs["robot_obs"]), dtype=torch.float32)
+        scene = torch.as_tensor(np.asarray(obs["scene_obs"]), dtype=torch.float32)
+        out = TensorDict(
+            {
+                self.state_key: robot,
+                self.sim_state_key: torch.cat([robot, scene]),
+                self.success_key: torch.tensor([self._success]),
+                self.episode_index_key: torch.tensor([self._current_episode_index]),
+            },
+            batch_size=(),
+        )
+        out.set_non_tensor(self.instruction_key, self.instruction)
+        if self.render:
+            if self.render_images:
+                out.set(self.image_key, self.render_views())
+            else:
+                s = self.image_size
+                out.set(self.image_key, torch.zeros(len(self.camera_names), 3, s, s, dtype=torch.uint8))
+        return out.to(self.device) if self.device is not None else out
+
+    def _check_success(self, info: dict) -> bool:
+        if self.subtask is None:
+            return False
+        done = self.task_oracle.get_task_info_for_set(self._start_info, info, {self.subtask})
+        return self.subtask in done
+
+    def _reset(
+        self,
+        tensordict: TensorDictBase | None = None,
+        *,
+        episode_index: int | None = None,
+        robot_obs: np.ndarray | None = None,
+        scene_obs: np.ndarray | None = None,
+        subtask: str | None = None,
+        instruction: str | None = None,
+        **kwargs,
+    ) -> TensorDictBase:
+        if episode_index is not None:
+            self.set_episode_index(episode_index)
+        index = self._next_episode_index
+        self._next_episode_index = index + self.episode_stride
+        self._current_episode_index = index
+        if subtask is not None or instruction is not None:
+            self._set_subtask_fields(subtask if subtask is not None else self.subtask, instruction)
+        if robot_obs is None and scene_obs is None and self.initial_states:
+            robot_obs, scene_obs = self.initial_states[index % len(self.initial_states)]
+        self._sim_call(self._env.reset, robot_obs=robot_obs, scene_obs=scene_obs)
+        self._start_info = self._env.get_info()
+        self._elapsed = 0
+        self._success = False
+        out = self._read_obs(self._observe())
+        out.update(self.full_done_spec.zero())
+        return out
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        action = convert_calvin_action(tensordict.get("action"))
+        obs, _, _, info = self._sim_call(self._env.step, action)
+        self._elapsed += 1
+        self._success = self._success or self._check_success(info)
+        terminated = self.terminate_on_success and self._success
+        truncated = (not terminated) and self._elapsed >= self.max_episode_steps
+        out = self._read_obs(obs)
+        out.set("reward", torch.tensor([float(self._success)], device=self.device))
+        out.set("terminated", torch.tensor([terminated], device=self.device))
+        out.set("truncated", torch.tensor([truncated], device=self.device))
+        out.set("done", torch.tensor([terminated or truncated], device=self.device))
+        return out
+
+
+def _compose_calvin_config(conf_dir: Path, overrides: list[str]):
+    """Compose calvin_env's Hydra config, also from inside a running Hydra app."""
+    from hydra import compose, initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+
+    gh = GlobalHydra.instance()
+    previous = gh.hydra if gh.is_initialized() else None
+    if previous is not None:
+        gh.clear()
+    try:
+        with initialize_config_dir(config_dir=str(conf_dir), version_base=None):
+            return compose(config_name="config_data_collection", overrides=overrides)
+    finally:
+        if previous is not None:
+            GlobalHydra.instance().clear()
+            GlobalHydra.instance().initialize(previous)
+
+
+class CalvinEnv(CalvinWrapper):
+    """CALVIN env built from calvin_env's own Hydra config.
+
+    Composes ``conf/config_data_collection.yaml`` of the installed ``calvin_env`` with
+    ``cameras=static_and_gripper`` (no tactile sensor), ``env.show_gui=false``,
+    ``env.use_scene_info=true`` (the oracle needs it) and the cameras rendered at
+    ``image_size``, then builds the task oracle from ``conf/tasks/new_playtable_tasks.yaml``.
+
+    Args:
+        subtask: the first subtask (see :data:`CALVIN_INSTRUCTIONS`), or ``None`` for free play.
+
+    Keyword Args:
+        scene (str): a scene config of calvin_env (``"calvin_scene_D"`` is the ABCD->D evaluation
+            scene). Defaults to ``"calvin_scene_D"``.
+        conf_dir (str or Path, optional): calvin_env's ``conf`` folder. Defaults to the one next to
+            the installed package.
+        use_egl (bool): pybullet's EGL renderer (GPU/Mesa) instead of its CPU TinyRenderer.
+            Defaults to ``False`` (works everywhere).
+        overrides (list of str): extra Hydra overrides.
+        seed (int, optional): the simulator seed.
+        **kwargs: see :class:`CalvinWrapper`.
+
+    Raises:
+        ImportError: ``calvin_env`` is not installed (the message gives the install line).
+    """
+
+    def __init__(
+        self,
+        subtask: str | None = None,
+        *,
+        scene: str = "calvin_scene_D",
+        conf_dir: str | Path | None = None,
+        use_egl: bool = False,
+        overrides: Sequence[str] = (),
+        seed: int | None = None,
+        **kwargs,
+    ):
+        _require_calvin()
+        self._build_args = dict(
+            scene=scene, conf_dir=conf_dir, use_egl=use_egl, overrides=list(overrides), seed=seed
+        )
+        super().__init__(subtask=subtask, **kwargs)
+
+    def _check_kwargs(self, kwargs: dict):
+        if "env" in kwargs:
+            raise TypeError("CalvinEnv builds its simulator: use CalvinWrapper(env) to wrap one.")
+
+    def _build_env(self):  # type: ignore[override]
+        import calvin_env
+        import hydra
+
+        args = self._build_args
+        conf_dir = Path(args["conf_dir"]) if args["conf_dir"] is not None else Path(calvin_env.__file__).parents[1] / "conf"
+        if not (conf_dir / "config_data_collection.yaml").exists():
+            raise FileNotFoundError(
+                f"calvin_env's config folder was not found at {conf_dir}: install calvin_env editable from "
+                f"its clone ({CALVIN_INSTALL}) or pass conf_dir=<clone>/conf."
+            )
+        s = self.image_size
+        overrides = [
+            "cameras=static_and_gripper",
+            f"scene={args['scene']}",
+            "use_vr=false",
+            "env.show_gui=false",
+            "env.use_scene_info=true",
+            f"env.use_egl={str(bool(args['use_egl'])).lower()}",
+            f"cameras.static.width={s}",
+            f"cameras.static.height={s}",
+            f"cameras.gripper.width={s}",
+            f"cameras.gripper.height={s}",
+        ]
+        if args["seed"] is not None:
+            overrides.append(f"env.seed={int(args['seed'])}")
+        overrides += args["overrides"]
+        cfg = _compose_calvin_config(conf_dir, overrides)
+        env = hydra.utils.instantiate(cfg.env, show_gui=False, use_vr=False, use_scene_info=True)
+        if self.task_oracle is None:
+            self.task_oracle = hydra.utils.instantiate(cfg.tasks)
+        return super()._build_env(env)
