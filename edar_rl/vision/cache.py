@@ -10,9 +10,13 @@ memory-mapped TensorDict on disk. Training then looks tokens up by index
 replay-buffer transform :class:`CachedVisualTokens`) and never touches an image.
 
 **Coupling with the dataset (kept small on purpose).** The source is anything
-that holds frames as a TensorDict with batch size ``[T]``: a memmap TensorDict
-(or its directory), a TorchRL ``TensorStorage``/``LazyMemmapStorage`` (or the
-directory its ``dumps`` wrote), or a ``ReplayBuffer``. It must have uint8 images
+that holds frames as a TensorDict with batch size ``[T]``: an edar_rl dataset
+(:class:`edar_rl.data.format.EdarDataset` or its directory, whose ``frames/`` is
+read), a memmap TensorDict (or its directory), a TorchRL
+``TensorStorage``/``LazyMemmapStorage`` (or the directory its ``dumps`` wrote), or
+a ``ReplayBuffer``. The resulting :attr:`FeatureCache.tokens` (``[T, N, D]``) or
+:attr:`FeatureCache.data` (holding ``VISUAL_TOKENS_KEY``) is what
+``edar_rl.data.chunks.ChunkDataset(..., context="tokens", token_cache=...)`` takes. It must have uint8 images
 ``[T, M, 3, H, W]`` at ``image_key``; if it also has the int64 episode index at
 ``EPISODE_KEY`` ``[T]``, the cache keeps a copy so that ``t + H`` can be clamped
 to the end of ``t``'s episode. Row ``i`` of the cache is frame ``i`` of the
@@ -133,6 +137,8 @@ class _FrameSource:
         if isinstance(source, (str, os.PathLike)):
             path = Path(source)
             self.description = str(path)
+            if (path / "frames" / "meta.json").is_file():  # an edar_rl dataset directory
+                path = path / "frames"
             if not (path / "meta.json").is_file():
                 raise FileNotFoundError(
                     f"'{path}' is not a memory-mapped TensorDict directory (no meta.json). "
@@ -143,6 +149,10 @@ class _FrameSource:
             if metadata.is_file():  # a TorchRL storage dump: only the first `len` rows are filled
                 length = int(json.loads(metadata.read_text())["len"])
             source = TensorDict.load_memmap(path)
+        if not isinstance(source, TensorDictBase) and isinstance(getattr(source, "frames", None), TensorDictBase):
+            # edar_rl.data.EdarDataset (or anything exposing its frames the same way)
+            self.description = f"{type(source).__name__}({getattr(source, 'path', '')})"
+            source = source.frames
         if isinstance(source, ReplayBuffer):
             source = source.storage
         if isinstance(source, TensorStorage):
@@ -401,7 +411,8 @@ def build_feature_cache(
 
     Args:
         source: frames ``[T]`` with uint8 images ``[T, M, 3, H, W]`` at
-            ``image_key``: a TensorDict (memmap or not), a TorchRL
+            ``image_key``: an edar_rl dataset (``EdarDataset`` or its
+            directory), a TensorDict (memmap or not), a TorchRL
             ``TensorStorage``/``LazyMemmapStorage``, a ``ReplayBuffer``, or the
             directory of a memmap TensorDict / storage dump.
         encoder: the frozen image encoder.

@@ -220,3 +220,37 @@ class TestFeatureCacheLookups:
         assert batch.get(FUTURE_VISUAL_TOKENS_KEY).shape == (6, M * 4, 16)
         ref = cache.tokens.clone()
         assert torch.equal(batch.get(VISUAL_TOKENS_KEY), ref[batch["frame"]])
+
+
+class TestDatasetCoupling:
+    """The cache reads edar_rl's dataset format (issue 5) and feeds its ChunkDataset."""
+
+    def test_edar_dataset_directory(self, tmp_path):
+        from edar_rl.data.format import DatasetWriter, EdarDataset
+
+        from edar_rl.keys import ACTION_KEY, STATE_KEY
+
+        writer = DatasetWriter(tmp_path / "ds")
+        gen = torch.Generator().manual_seed(0)
+        for length in (6, 9):
+            writer.add_episode(
+                TensorDict(
+                    {
+                        IMAGE_KEY: torch.randint(0, 256, (length, M, 3, S, S), dtype=torch.uint8, generator=gen),
+                        ACTION_KEY: torch.randn(length, 4, generator=gen),
+                        STATE_KEY: torch.randn(length, 4, generator=gen),
+                    },
+                    batch_size=[length],
+                ),
+                task_id=0,
+                success=True,
+            )
+        writer.close(tasks=["reach"], instructions=["reach the goal"], views=["corner", "top"], fps=80)
+        dataset = EdarDataset(tmp_path / "ds")
+        from_dir = build_feature_cache(tmp_path / "ds", _encoder(), tmp_path / "c1", progress=False)
+        from_obj = build_feature_cache(dataset, _encoder(), tmp_path / "c2", progress=False)
+        ref = _encoder()(dataset.frames.get(IMAGE_KEY).contiguous())
+        assert torch.allclose(from_dir.tokens.clone(), ref, atol=1e-6)
+        assert torch.equal(from_dir.tokens.clone(), from_obj.tokens.clone())
+        # frame 4 of episode 0 (6 frames) looks 3 ahead: clamped to that episode's last frame 5
+        assert from_dir.future_index(torch.tensor([4, 6]), 3).tolist() == [5, 9]
