@@ -119,3 +119,7 @@ STEP_KEY: NestedKey = "step_count"
 INDEX_KEY: NestedKey = "index"
 #: Env-side episode index (int64 ``[*B, 1]``): which fixed goal / initial state the env runs.
 EPISODE_INDEX_KEY: NestedKey = "episode_index"
+#: Proprio state normalised with the dataset statistics: what the policy conditions on.
+STATE_NORM_KEY: NestedKey = (EDAR_KEY, "state_normalized")
+#: Privileged simulator state normalised with the dataset statistics (the "sim_state" context).
+SIM_STATE_NORM_KEY: NestedKey = (EDAR_KEY, "sim_state_normalized")
