@@ -78,6 +78,8 @@ __all__ = [
     "STEP_KEY",
     "INDEX_KEY",
     "EPISODE_INDEX_KEY",
+    "STATE_NORM_KEY",
+    "SIM_STATE_NORM_KEY",
 ]
 
 #: Full simulator observation (object poses, goal, ...), the privileged-state context.
