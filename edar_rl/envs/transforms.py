@@ -92,8 +92,8 @@ NormalizationLike = NormalizationStats | Mapping[str, Any] | Callable[[torch.Ten
 METADATA_NORMALIZATION_KEYS = ("normalization", "action_normalization")
 
 
-def _keys_present(tensordict: TensorDictBase) -> list[str]:
-    return sorted(str(k) for k in tensordict.keys(True, True))
+def _keys_present(tensordict: TensorDictBase) -> list[NestedKey]:
+    return sorted(tensordict.keys(True, True), key=str)
 
 
 def resolve_action_unnormalizer(normalization: NormalizationLike | None, metadata: Mapping[str, Any] | None = None) -> Unnormalizer:

@@ -111,7 +111,7 @@ class FlowMatchingLoss(LossModule):
         if value is None:
             raise KeyError(
                 f"FlowMatchingLoss needs {key!r} but the batch has "
-                f"{sorted(map(str, tensordict.keys(True, True)))}; re-key the loss with set_keys(...)."
+                f"{sorted(tensordict.keys(True, True), key=str)}; re-key the loss with set_keys(...)."
             )
         return value
 

@@ -265,7 +265,7 @@ class InstructionEmbedding(Transform):
                 return tensordict
             raise KeyError(
                 f"InstructionEmbedding: {in_key!r} not found; keys present: "
-                f"{sorted(map(str, tensordict.keys(True, True)))}."
+                f"{sorted(tensordict.keys(True, True), key=str)}."
             )
         strings = _flatten_strings(value)
         shape = tensordict.batch_size

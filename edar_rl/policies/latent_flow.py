@@ -349,7 +349,7 @@ class FlowPolicyActor(TensorDictModule):
             if not missing:
                 raise
             raise KeyError(
-                f"FlowPolicyActor needs {missing} but the tensordict has {sorted(map(str, present))}. "
+                f"FlowPolicyActor needs {missing} but the tensordict has {sorted(present, key=str)}. "
                 "Append VisualTokens / InstructionEmbedding to the env (or re-key the actor with "
                 "context_key=/state_key=/instruction_key=)."
             ) from err

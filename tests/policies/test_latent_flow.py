@@ -1,0 +1,249 @@
+"""LatentFlowPolicy, its backbone, its actor and FlowMatchingLoss."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from edar_rl.checkpoint import CheckpointError
+from edar_rl.keys import (
+    ACTION_CHUNK_KEY,
+    ACTION_IS_PAD_KEY,
+    INSTRUCTION_EMBEDDING_KEY,
+    LATENT_KEY,
+    STATE_KEY,
+    VISUAL_TOKENS_KEY,
+)
+from edar_rl.objectives.flow_matching import FlowMatchingLoss
+from edar_rl.policies import FlowBackboneConfig, FlowPolicyActor, FlowTransformer, LatentFlowPolicy
+
+K, D_LAT, N, D, S, E = 4, 4, 3, 8, 4, 16
+
+
+def _cfg(**kw) -> FlowBackboneConfig:
+    fields = dict(num_tokens=K, token_dim=D_LAT, context_dim=D, num_context_tokens=N, state_dim=S, instruction_dim=E)
+    fields.update(kw)
+    return FlowBackboneConfig.from_preset("cpu_tiny", **fields)
+
+
+def _batch(b: int = 6) -> TensorDict:
+    return TensorDict(
+        {
+            LATENT_KEY: torch.randn(b, K, D_LAT),
+            VISUAL_TOKENS_KEY: torch.randn(b, N, D),
+            STATE_KEY: torch.randn(b, S),
+            INSTRUCTION_EMBEDDING_KEY: torch.randn(b, E),
+        },
+        batch_size=[b],
+    )
+
+
+class TestFlowTransformer:
+    def test_shapes_and_zero_init(self):
+        net = FlowTransformer(_cfg())
+        v = net(torch.randn(2, K, D_LAT), torch.rand(2), torch.randn(2, N, D), torch.randn(2, S), torch.randn(2, E))
+        assert v.shape == (2, K, D_LAT)
+        assert torch.equal(v, torch.zeros_like(v))  # zero-initialised head: untrained field is 0
+
+    def test_field_depends_on_every_condition_and_time(self):
+        torch.manual_seed(0)
+        net = FlowTransformer(_cfg())
+        torch.nn.init.normal_(net.head.weight)
+        args = [torch.randn(2, K, D_LAT), torch.rand(2), torch.randn(2, N, D), torch.randn(2, S), torch.randn(2, E)]
+        base = net(*args)
+        for i in range(1, 5):
+            changed = list(args)
+            changed[i] = args[i] + 1.0
+            assert not torch.allclose(net(*changed), base), f"argument {i} has no effect"
+
+    def test_condition_mismatch_errors(self):
+        net = FlowTransformer(_cfg(instruction_dim=0))
+        with pytest.raises(ValueError, match="state_dim=4 but got state=None"):
+            net(torch.randn(1, K, D_LAT), torch.rand(1), torch.randn(1, N, D), None)
+        with pytest.raises(ValueError, match="without a instruction condition"):
+            net(torch.randn(1, K, D_LAT), torch.rand(1), torch.randn(1, N, D), torch.randn(1, S), torch.randn(1, E))
+
+    def test_presets(self):
+        assert FlowBackboneConfig.from_preset("paper", num_tokens=4, token_dim=4).hidden_dim == 512
+        assert FlowBackboneConfig.from_preset("cpu_small", num_tokens=4, token_dim=4).depth == 4
+        with pytest.raises(ValueError, match="Unknown preset"):
+            FlowBackboneConfig.from_preset("huge", num_tokens=4, token_dim=4)
+        with pytest.raises(ValueError, match="both be > 0"):
+            FlowBackboneConfig(num_tokens=4, token_dim=4, context_dim=8)
+
+
+class TestLatentFlowPolicy:
+    def test_sample_shapes_for_any_batch(self):
+        policy = LatentFlowPolicy(_cfg())
+        ctx, s, e = torch.randn(2, 3, N, D), torch.randn(2, 3, S), torch.randn(2, 3, E)
+        assert policy(ctx, s, e).shape == (2, 3, K, D_LAT)
+        assert policy(ctx[0, 0], s[0, 0], e[0, 0]).shape == (K, D_LAT)
+
+    def test_exploration_type_controls_noise(self):
+        torch.manual_seed(0)
+        policy = LatentFlowPolicy(_cfg())
+        policy.set_target_statistics(torch.full((K, D_LAT), 2.0), torch.full((K, D_LAT), 3.0))
+        td = _batch(3)
+        args = (td[VISUAL_TOKENS_KEY], td[STATE_KEY], td[INSTRUCTION_EMBEDDING_KEY])
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            a, b = policy(*args), policy(*args)
+        assert torch.equal(a, b)
+        # untrained field is 0: deterministic sampling returns the mode Z0 = 0, de-normalised
+        torch.testing.assert_close(a, torch.full_like(a, 2.0))
+        with set_exploration_type(ExplorationType.RANDOM):
+            c, d = policy(*args), policy(*args)
+        assert not torch.equal(c, d)
+        # the stored scale is applied to the noise as well: std ~ 3 around 2
+        assert 1.5 < (c - 2.0).std().item() < 4.5
+
+    def test_target_statistics(self):
+        policy = LatentFlowPolicy(_cfg())
+        targets = torch.randn(500, K, D_LAT) * torch.tensor([1.0, 2.0, 3.0, 4.0]) + 5.0
+        policy.fit_target_statistics(targets)
+        z = policy.normalize_target(targets)
+        torch.testing.assert_close(z.mean((0, 1)), torch.zeros(D_LAT), atol=1e-4, rtol=0)
+        torch.testing.assert_close(z.std((0, 1), correction=0), torch.ones(D_LAT), atol=1e-4, rtol=0)
+        torch.testing.assert_close(policy.denormalize_target(z), targets, atol=1e-4, rtol=1e-5)
+        policy.fit_target_statistics(targets, per_token=True)
+        assert policy.target_loc.shape == (K, D_LAT)
+        with pytest.raises(ValueError, match="scale > 0"):
+            policy.set_target_statistics(torch.zeros(D_LAT), torch.zeros(D_LAT))
+        with pytest.raises(ValueError, match="must end with"):
+            policy.fit_target_statistics(torch.randn(10, K, D_LAT + 1))
+
+    def test_checkpoint_round_trip(self, tmp_path):
+        torch.manual_seed(0)
+        policy = LatentFlowPolicy(_cfg(), interface="action_only_latent", num_inference_steps=4)
+        torch.nn.init.normal_(policy.net.head.weight)
+        policy.fit_target_statistics(torch.randn(100, K, D_LAT) * 3)
+        policy.save_pretrained(tmp_path / "ckpt", metadata={"edar": "some/path"})
+        loaded = LatentFlowPolicy.from_pretrained(tmp_path / "ckpt")
+        assert loaded.interface == "action_only_latent" and loaded.num_inference_steps == 4
+        assert loaded.metadata == {"edar": "some/path"}
+        td = _batch(2)
+        args = (td[VISUAL_TOKENS_KEY], td[STATE_KEY], td[INSTRUCTION_EMBEDDING_KEY])
+        torch.testing.assert_close(loaded.sample(*args, deterministic=True), policy.sample(*args, deterministic=True))
+        with pytest.raises(CheckpointError, match="no config.json"):
+            LatentFlowPolicy.from_pretrained(tmp_path)
+
+    def test_rejects_bad_arguments(self):
+        with pytest.raises(ValueError, match="interface must be one of"):
+            LatentFlowPolicy(_cfg(), interface="tokens")
+        with pytest.raises(ValueError, match="num_inference_steps"):
+            LatentFlowPolicy(_cfg(), num_inference_steps=0)
+
+    def test_learns_a_conditional_target(self):
+        # Tiny but real: the latent is a fixed function of the state; after training, the
+        # deterministic sample tracks it far better than the untrained policy's (mode) guess.
+        torch.manual_seed(0)
+        cfg = FlowBackboneConfig.from_preset("cpu_tiny", num_tokens=2, token_dim=2, state_dim=2, hidden_dim=64)
+        policy = LatentFlowPolicy(cfg, num_inference_steps=10)
+        loss_fn = FlowMatchingLoss(policy)
+        opt = torch.optim.Adam(policy.parameters(), lr=3e-3)
+
+        def make(n):
+            s = torch.rand(n, 2) * 2 - 1
+            z = torch.stack([s * 2.0 + 1.0, s.flip(-1) - 0.5], dim=1)  # (n, 2, 2)
+            return TensorDict({STATE_KEY: s, LATENT_KEY: z}, [n])
+
+        policy.fit_target_statistics(make(2000)[LATENT_KEY])
+        test = make(64)
+        with torch.no_grad():
+            before = (policy.sample(state=test[STATE_KEY], deterministic=True) - test[LATENT_KEY]).pow(2).mean()
+        for _ in range(300):
+            out = loss_fn(make(128))
+            opt.zero_grad()
+            out["loss_flow"].backward()
+            opt.step()
+        with torch.no_grad():
+            after = (policy.sample(state=test[STATE_KEY], deterministic=True) - test[LATENT_KEY]).pow(2).mean()
+        assert after < 0.1 * before, (before, after)
+
+
+class TestFlowPolicyActor:
+    @pytest.mark.parametrize(
+        "interface, key", [("latent", LATENT_KEY), ("action_only_latent", LATENT_KEY), ("raw_chunk", ACTION_CHUNK_KEY)]
+    )
+    def test_one_code_path_for_every_interface(self, interface, key):
+        tokens, dim = (16, 4) if interface == "raw_chunk" else (K, D_LAT)
+        actor = FlowPolicyActor(LatentFlowPolicy(_cfg(num_tokens=tokens, token_dim=dim), interface=interface))
+        td = actor(_batch(3).exclude(LATENT_KEY))
+        assert td[key].shape == (3, tokens, dim)
+
+    def test_nested_and_custom_keys(self):
+        actor = FlowPolicyActor(
+            LatentFlowPolicy(_cfg(context_dim=0, num_context_tokens=0, instruction_dim=0)),
+            state_key=("agent", "proprio", "state"),
+            out_key=("agent", "z"),
+        )
+        assert actor.in_keys == [("agent", "proprio", "state")]
+        td = actor(TensorDict({("agent", "proprio", "state"): torch.randn(S)}, []))
+        assert td["agent", "z"].shape == (K, D_LAT)
+
+    def test_missing_key_names_it_and_lists_present(self):
+        actor = FlowPolicyActor(LatentFlowPolicy(_cfg()))
+        with pytest.raises(KeyError, match=r"needs .*visual_tokens.*observation"):
+            actor(_batch(2).exclude(VISUAL_TOKENS_KEY))
+
+    def test_deterministic_under_exploration_type(self):
+        actor = FlowPolicyActor(LatentFlowPolicy(_cfg()))
+        torch.nn.init.normal_(actor.module.net.head.weight)
+        td = _batch(2).exclude(LATENT_KEY)
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            assert torch.equal(actor(td.clone())[LATENT_KEY], actor(td.clone())[LATENT_KEY])
+
+
+class TestFlowMatchingLoss:
+    def test_matches_naive_reference(self):
+        torch.manual_seed(0)
+        policy = LatentFlowPolicy(_cfg())
+        torch.nn.init.normal_(policy.net.head.weight, std=0.1)
+        policy.set_target_statistics(torch.full((D_LAT,), 1.0), torch.full((D_LAT,), 2.0))
+        loss = FlowMatchingLoss(policy)
+        td = _batch(5)
+        torch.manual_seed(1)
+        out = loss(td)
+        # naive: same RNG order as the loss (noise then time)
+        torch.manual_seed(1)
+        z1 = (td[LATENT_KEY] - 1.0) / 2.0
+        z0 = torch.randn_like(z1)
+        tau = torch.rand(5)
+        zt = (1 - tau[:, None, None]) * z0 + tau[:, None, None] * z1
+        v = policy.velocity(zt, tau, td[VISUAL_TOKENS_KEY], td[STATE_KEY], td[INSTRUCTION_EMBEDDING_KEY])
+        ref = ((v - (z1 - z0)) ** 2).mean()
+        torch.testing.assert_close(out["loss_flow"], ref)
+        assert not out["target_norm"].requires_grad and not out["velocity_rms"].requires_grad
+        out["loss_flow"].backward()
+        assert policy.net.head.weight.grad is not None
+
+    def test_pad_mask_excludes_padded_chunk_steps(self):
+        torch.manual_seed(0)
+        cfg = _cfg(num_tokens=6, token_dim=2, context_dim=0, num_context_tokens=0, instruction_dim=0)
+        policy = LatentFlowPolicy(cfg, interface="raw_chunk")
+        loss = FlowMatchingLoss(policy)
+        loss.set_keys(target=ACTION_CHUNK_KEY)
+        chunk = torch.randn(4, 6, 2)
+        pad = torch.zeros(4, 6, dtype=torch.bool)
+        pad[:, 3:] = True
+        td = TensorDict({ACTION_CHUNK_KEY: chunk, STATE_KEY: torch.randn(4, S), ACTION_IS_PAD_KEY: pad}, [4])
+        torch.manual_seed(2)
+        masked = loss(td)["loss_flow"]
+        # changing the padded steps changes nothing
+        td2 = td.clone()
+        td2[ACTION_CHUNK_KEY][:, 3:] += 100.0
+        torch.manual_seed(2)
+        torch.testing.assert_close(loss(td2)["loss_flow"], masked)
+
+    def test_set_keys_with_nested_key_and_missing_key_error(self):
+        policy = LatentFlowPolicy(_cfg(context_dim=0, num_context_tokens=0, instruction_dim=0))
+        loss = FlowMatchingLoss(policy)
+        loss.set_keys(target=("stage2", "target"), state=("obs", "proprio"))
+        assert loss.in_keys == [("stage2", "target"), ("obs", "proprio")]
+        td = TensorDict({("stage2", "target"): torch.randn(3, K, D_LAT), ("obs", "proprio"): torch.randn(3, S)}, [3])
+        assert torch.isfinite(loss(td)["loss_flow"])
+        with pytest.raises(KeyError, match=r"needs \('obs', 'proprio'\).*stage2"):
+            loss(td.exclude(("obs", "proprio")))
+        with pytest.raises(ValueError, match="predicts"):
+            loss(TensorDict({("stage2", "target"): torch.randn(3, K + 1, D_LAT), ("obs", "proprio"): torch.randn(3, S)}, [3]))
