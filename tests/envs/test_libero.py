@@ -1,0 +1,86 @@
+"""Tests of the LIBERO env: protocol constants and state conversion always; the simulator where it installs."""
+
+from __future__ import annotations
+
+import importlib.util
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import numpy as np
+import pytest
+import torch
+
+from edar_rl.envs.libs.libero import (
+    LIBERO_INSTALL,
+    LIBERO_MAX_STEPS,
+    LIBERO_NUM_INIT_STATES,
+    LIBERO_SETTLE_STEPS,
+    LIBERO_SUITES,
+    LiberoEnv,
+    quat_to_axis_angle,
+)
+from edar_rl.keys import EPISODE_INDEX_KEY, IMAGE_KEY, INSTRUCTION_KEY, SIM_STATE_KEY, STATE_KEY, SUCCESS_KEY
+
+_has_libero = importlib.util.find_spec("libero") is not None
+
+
+class TestProtocol:
+    def test_constants(self):
+        assert LIBERO_SUITES == ("libero_spatial", "libero_object", "libero_goal", "libero_10")
+        # OpenVLA run_libero_eval.py step limits
+        assert [LIBERO_MAX_STEPS[s] for s in LIBERO_SUITES] == [220, 280, 300, 520]
+        assert LIBERO_MAX_STEPS["libero_90"] == 400
+        assert LIBERO_NUM_INIT_STATES == 50 and LIBERO_SETTLE_STEPS == 10
+
+    def test_quat_to_axis_angle(self):
+        # a rotation of 90 degrees about z: (x, y, z, w) = (0, 0, sin 45, cos 45)
+        q = np.array([0.0, 0.0, np.sin(np.pi / 4), np.cos(np.pi / 4)])
+        np.testing.assert_allclose(quat_to_axis_angle(q), [0.0, 0.0, np.pi / 2], atol=1e-12)
+        np.testing.assert_allclose(quat_to_axis_angle(np.array([0.0, 0.0, 0.0, 1.0])), np.zeros(3))
+        # against scipy's rotation vector on random unit quaternions
+        from scipy.spatial.transform import Rotation
+
+        rng = np.random.default_rng(0)
+        for _ in range(5):
+            quat = rng.normal(size=4)
+            quat /= np.linalg.norm(quat)
+            quat *= np.sign(quat[3])  # w >= 0: angle in [0, pi], like scipy
+            np.testing.assert_allclose(quat_to_axis_angle(quat), Rotation.from_quat(quat).as_rotvec(), atol=1e-9)
+
+
+@pytest.mark.skipif(_has_libero, reason="LIBERO is installed")
+def test_missing_libero_gives_install_line():
+    with pytest.raises(ImportError, match=r"edar-rl\[libero\].*numpy<2"):
+        LiberoEnv("libero_spatial", 0)
+    assert "mujoco==3.3.7" in LIBERO_INSTALL
+
+
+@pytest.mark.libero
+@pytest.mark.slow
+@pytest.mark.skipif(not _has_libero, reason=f"needs LIBERO: {LIBERO_INSTALL}")
+class TestRealLibero:
+    def test_layout_protocol_and_specs(self):
+        from torchrl.envs.utils import check_env_specs
+
+        env = LiberoEnv("libero_spatial", 0, image_size=64, episode_index=3)
+        try:
+            check_env_specs(env)
+            assert env.max_episode_steps == 220 and env.settle_steps == 10
+            env.set_episode_index(3)
+            td = env.reset()
+            assert td[IMAGE_KEY].shape == (2, 3, 64, 64) and td[IMAGE_KEY].dtype == torch.uint8
+            assert td[STATE_KEY].shape == (8,)
+            assert td[SIM_STATE_KEY].ndim == 1 and td[SIM_STATE_KEY].shape[0] > 8
+            assert td[EPISODE_INDEX_KEY].item() == 3 and env._current_init_state_index == 3
+            assert isinstance(td[INSTRUCTION_KEY], str) and td[INSTRUCTION_KEY]
+            assert env.action_spec.shape == (7,)
+            # episode 53 uses initial state 3 again, reached directly
+            env.set_episode_index(53)
+            again = env.reset()
+            assert env._current_init_state_index == 3
+            torch.testing.assert_close(again[SIM_STATE_KEY], td[SIM_STATE_KEY])
+            nxt = env.rand_step(td)["next"]
+            assert nxt[SUCCESS_KEY].dtype == torch.bool
+        finally:
+            env.close()
