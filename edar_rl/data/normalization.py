@@ -188,6 +188,16 @@ class NormalizationStats:
             )
         return center.to(device=x.device, dtype=x.dtype), scale.to(device=x.device, dtype=x.dtype)
 
+    def affine(self, name: str) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(center, scale)`` of feature ``name``: ``x_n = (x - center) / scale``.
+
+        For transforms that apply the same map inside an env (TorchRL's ``ObservationNorm``).
+        """
+        if name not in self._affine:
+            raise KeyError(f"No normalisation statistics for {name!r}; available: {sorted(self._affine)}.")
+        center, scale = self._affine[name]
+        return center.clone(), scale.clone()
+
     def normalize(self, name: str, x: torch.Tensor) -> torch.Tensor:
         """Normalise ``x`` (``[..., D]``) with the statistics of feature ``name``."""
         center, scale = self._get(name, x)
