@@ -1,1 +1,53 @@
-"""data."""
+"""Demonstration datasets and action-chunk sampling on TorchRL replay buffers.
+
+- :mod:`~edar_rl.data.format`: the dataset directory every source writes (memory-mapped frames +
+  ``meta.json``) and :class:`EdarDataset` to open it;
+- :mod:`~edar_rl.data.chunks`: :class:`ChunkDataset`, the seedable ``(X_t, A_t, X_{t+H})`` sampler;
+- :mod:`~edar_rl.data.normalization`: :class:`NormalizationStats`, the one place actions and
+  states are normalised;
+- sources: :func:`collect_metaworld_demos` (scripted experts), :func:`convert_lerobot` (LeRobot
+  v2.1 / v3.0 directories), :func:`convert_calvin` (CALVIN splits),
+  :func:`write_synthetic_dataset` (tests, toy configs);
+- ``python -m edar_rl.data.summary DIR``: a readable summary.
+"""
+
+from __future__ import annotations
+
+from edar_rl.data.calvin import CalvinReader, convert_calvin, load_calvin_language_annotations
+from edar_rl.data.chunks import ChunkDataset, ContextSource
+from edar_rl.data.collect import CollectConfig, collect_metaworld_demos
+from edar_rl.data.format import (
+    DatasetMeta,
+    DatasetWriter,
+    EdarDataset,
+    EpisodeInfo,
+    load_dataset,
+    merge_datasets,
+)
+from edar_rl.data.lerobot import LeRobotLocalReader, convert_lerobot
+from edar_rl.data.normalization import FeatureStats, NormalizationMode, NormalizationStats
+from edar_rl.data.summary import summarize
+from edar_rl.data.synthetic import write_synthetic_dataset
+
+__all__ = [
+    "CalvinReader",
+    "ChunkDataset",
+    "CollectConfig",
+    "ContextSource",
+    "DatasetMeta",
+    "DatasetWriter",
+    "EdarDataset",
+    "EpisodeInfo",
+    "FeatureStats",
+    "LeRobotLocalReader",
+    "NormalizationMode",
+    "NormalizationStats",
+    "collect_metaworld_demos",
+    "convert_calvin",
+    "convert_lerobot",
+    "load_calvin_language_annotations",
+    "load_dataset",
+    "merge_datasets",
+    "summarize",
+    "write_synthetic_dataset",
+]

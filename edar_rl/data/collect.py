@@ -1,0 +1,357 @@
+"""Collect Meta-World scripted-expert demonstrations into an edar_rl dataset.
+
+Command (the recipe entry point)::
+
+    python -m edar_rl.data.collect --tasks MT10 --episodes-per-task 50 --out data/mt10_demos \\
+        --image-size 64 --cameras corner corner2 --workers 2 --seed 0
+
+What it does, per task (in parallel over processes, one task per job):
+
+- runs Meta-World's scripted expert (:func:`edar_rl.envs.libs.metaworld.run_expert_episode`) in
+  :class:`~edar_rl.envs.libs.metaworld.MetaWorldEnv` until ``episodes_per_task`` episodes are
+  kept, trying at most ``max_attempts_per_task`` episodes; attempt ``a`` runs Meta-World's fixed
+  goal ``a % 50`` and is seeded from ``(seed, task, a)`` only, so the data does not depend on the
+  number of workers or on the order tasks run in (same seed -> identical dataset);
+- keeps only successful episodes unless ``keep_failed``; dropped episodes are counted per task,
+  logged and stored in ``meta.json``;
+- an episode ends at its first success plus ``steps_after_success`` more expert steps, so the
+  last frames show the solved scene -- the effect target ``X_{t+H}`` of the final chunks;
+- writes the task's frames as a shard (an edar_rl dataset, atomically) under
+  ``<out>.shards/<task>``. A rerun skips the shards already written with the same
+  configuration: an interrupted collection resumes at the first unfinished task;
+- merges the shards, in task order, into ``<out>`` and removes them (``keep_shards=False``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import multiprocessing as mp
+import queue as queue_lib
+import shutil
+import zlib
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+from tensordict import TensorDict
+from torchrl.envs.utils import step_mdp
+
+from edar_rl.data.format import EdarDataset, merge_datasets
+from edar_rl.keys import ACTION_KEY, IMAGE_KEY, SIM_STATE_KEY, STATE_KEY, SUCCESS_KEY, TRUNCATED_KEY
+
+__all__ = ["CollectConfig", "collect_metaworld_demos", "main"]
+
+logger = logging.getLogger(__name__)
+
+#: Meta-World's control frequency: frame_skip 5 x 2.5 ms.
+METAWORLD_FPS = 80.0
+
+
+@dataclass
+class CollectConfig:
+    """Everything that determines a collection's data (stored in ``meta.json``)."""
+
+    tasks: list[str]
+    episodes_per_task: int
+    image_size: int = 64
+    camera_names: list[str] = field(default_factory=lambda: ["corner", "corner2"])
+    render: bool = True
+    seed: int = 0
+    keep_failed: bool = False
+    max_attempts_per_task: int | None = None
+    steps_after_success: int = 8
+    max_episode_steps: int = 500
+    noise_std: float = 0.0
+
+    @property
+    def attempts(self) -> int:
+        if self.max_attempts_per_task is not None:
+            return int(self.max_attempts_per_task)
+        return 2 * self.episodes_per_task
+
+    def shard_config(self, task: str) -> dict[str, Any]:
+        d = asdict(self)
+        d.pop("tasks")
+        d["task"] = task
+        return d
+
+
+def _episode_seed(seed: int, task: str, attempt: int) -> int:
+    return zlib.crc32(f"{seed}/{task}/{attempt}".encode())
+
+
+def _run_episode(env, task: str, attempt: int, cfg: CollectConfig) -> tuple[TensorDict, bool]:
+    """One expert episode -> (frames [L], success)."""
+    from edar_rl.envs.libs.metaworld import MetaWorldExpertPolicy, run_expert_episode
+
+    ep_seed = _episode_seed(cfg.seed, task, attempt)
+    env.set_seed(ep_seed)
+    g = torch.Generator().manual_seed(ep_seed)
+    traj = run_expert_episode(
+        env, episode_index=attempt, stop_on_success=True, noise_std=cfg.noise_std, generator=g
+    )
+    success = bool(traj["next", SUCCESS_KEY].any())
+    keys = [STATE_KEY, SIM_STATE_KEY, ACTION_KEY, SUCCESS_KEY] + ([IMAGE_KEY] if cfg.render else [])
+    parts = [traj.select(*keys)]
+    if success and cfg.steps_after_success > 0 and not bool(traj["next", TRUNCATED_KEY][-1]):
+        # the rollout stopped at the success step with terminated=True; carry on from its next state
+        policy = MetaWorldExpertPolicy(task, noise_std=cfg.noise_std, generator=g)
+        start = step_mdp(traj[-1].exclude(("next", "language_instruction")))
+        start.update(env.full_done_spec.zero())
+        extra = env.rollout(
+            cfg.steps_after_success, policy, auto_reset=False, tensordict=start, break_when_any_done=True
+        )
+        parts.append(extra.select(*keys))
+    frames = torch.cat(parts)
+    return frames, success
+
+
+def _collect_task(task: str, cfg: CollectConfig, shard_dir: Path, progress) -> dict[str, Any]:
+    from edar_rl.data.format import DatasetWriter
+    from edar_rl.envs.libs.metaworld import MetaWorldEnv
+    from edar_rl.envs.libs.metaworld_tasks import task_instruction
+
+    env = MetaWorldEnv(
+        task,
+        camera_names=cfg.camera_names if cfg.render else None,
+        image_size=cfg.image_size,
+        render=cfg.render,
+        max_episode_steps=cfg.max_episode_steps,
+    )
+    writer = DatasetWriter(shard_dir, overwrite=True)
+    kept = dropped = steps = attempt = 0
+    try:
+        while kept < cfg.episodes_per_task and attempt < cfg.attempts:
+            frames, success = _run_episode(env, task, attempt, cfg)
+            attempt += 1
+            steps += frames.shape[0]
+            if success or cfg.keep_failed:
+                writer.add_episode(frames, task_id=0, success=success)
+                kept += 1
+            else:
+                dropped += 1
+            if progress is not None:
+                progress.put((task, int(success or cfg.keep_failed), frames.shape[0]))
+        if kept == 0:
+            raise RuntimeError(
+                f"{task}: the scripted expert failed all {attempt} attempts, no episode to keep; pass "
+                "keep_failed=True, or raise max_attempts_per_task / max_episode_steps."
+            )
+        if kept < cfg.episodes_per_task:
+            logger.warning(
+                "%s: only %d of %d episodes kept after %d attempts (%d failed); raise max_attempts_per_task "
+                "or pass keep_failed=True.",
+                task,
+                kept,
+                cfg.episodes_per_task,
+                attempt,
+                dropped,
+            )
+        collection = cfg.shard_config(task) | {"attempts": attempt}
+        writer.close(
+            tasks=[task],
+            instructions=[task_instruction(task)],
+            views=list(cfg.camera_names) if cfg.render else [],
+            fps=METAWORLD_FPS,
+            source="metaworld",
+            collection=collection,
+            dropped_episodes=dropped,
+            dropped_per_task={task: dropped},
+        )
+    except BaseException:
+        writer.abort()
+        raise
+    finally:
+        env.close()
+    return {"task": task, "kept": kept, "dropped": dropped, "attempts": attempt, "steps": steps}
+
+
+def _shard_done(shard_dir: Path, cfg: CollectConfig, task: str) -> bool:
+    if not (shard_dir / "meta.json").exists():
+        return False
+    with open(shard_dir / "meta.json") as f:
+        stored = json.load(f)["collection"]
+    stored = {k: v for k, v in stored.items() if k != "attempts"}
+    if stored != cfg.shard_config(task):
+        diff = sorted(k for k in set(stored) | set(cfg.shard_config(task)) if stored.get(k) != cfg.shard_config(task).get(k))
+        raise ValueError(
+            f"{shard_dir} was collected with another configuration (differs in {diff}): delete it, or use "
+            "the same settings to resume, or another output directory."
+        )
+    return True
+
+
+def collect_metaworld_demos(
+    tasks: str | Sequence[str],
+    episodes_per_task: int,
+    out_dir: str | Path,
+    *,
+    image_size: int = 64,
+    camera_names: Sequence[str] = ("corner", "corner2"),
+    render: bool = True,
+    num_workers: int = 2,
+    seed: int = 0,
+    keep_failed: bool = False,
+    max_attempts_per_task: int | None = None,
+    steps_after_success: int = 8,
+    max_episode_steps: int = 500,
+    noise_std: float = 0.0,
+    keep_shards: bool = False,
+    overwrite: bool = False,
+    progress: bool = True,
+) -> Path:
+    """Collect scripted-expert demonstrations for a Meta-World task set (see the module docstring).
+
+    Args:
+        tasks: task names or a set name (``"MT10"``, ``"MT50"``, ``"easy"`` ...).
+        episodes_per_task: episodes to keep per task.
+        out_dir: the dataset directory to write.
+        image_size: square render size.
+        camera_names: the views, stacked in this order under ``IMAGE_KEY``.
+        render: store images (``False``: state-only dataset, much faster).
+        num_workers: processes, one task per job; ``0`` or ``1`` collects in this process.
+        seed: the collection seed.
+        keep_failed: keep episodes in which the expert failed (flagged ``success=False``).
+        max_attempts_per_task: episodes tried per task at most (default ``2 * episodes_per_task``).
+        steps_after_success: expert steps recorded after the first success.
+        max_episode_steps: Meta-World's horizon.
+        noise_std: Gaussian noise on the expert actions (diverse demonstrations).
+        keep_shards: keep ``<out_dir>.shards`` after the merge.
+        overwrite: replace an existing ``out_dir``.
+        progress: show a tqdm progress bar over kept episodes.
+
+    Returns:
+        ``out_dir``.
+
+    Examples:
+        >>> collect_metaworld_demos("MT10", 50, "data/mt10_demos", num_workers=2)  # doctest: +SKIP
+    """
+    from edar_rl.envs.libs.metaworld_tasks import resolve_tasks
+
+    names = list(resolve_tasks(tasks))
+    if episodes_per_task < 1:
+        raise ValueError(f"episodes_per_task must be >= 1, got {episodes_per_task}.")
+    out_dir = Path(out_dir)
+    if out_dir.exists() and not overwrite:
+        raise FileExistsError(f"{out_dir} already exists: pass overwrite=True or choose another directory.")
+    cfg = CollectConfig(
+        tasks=names,
+        episodes_per_task=int(episodes_per_task),
+        image_size=int(image_size),
+        camera_names=list(camera_names),
+        render=bool(render),
+        seed=int(seed),
+        keep_failed=bool(keep_failed),
+        max_attempts_per_task=max_attempts_per_task,
+        steps_after_success=int(steps_after_success),
+        max_episode_steps=int(max_episode_steps),
+        noise_std=float(noise_std),
+    )
+    shards_root = out_dir.with_name(out_dir.name + ".shards")
+    shards_root.mkdir(parents=True, exist_ok=True)
+    shard = {t: shards_root / t for t in names}
+    todo = [t for t in names if not _shard_done(shard[t], cfg, t)]
+    if len(todo) < len(names):
+        logger.info("Resuming: %d of %d task shards already collected in %s.", len(names) - len(todo), len(names), shards_root)
+
+    from tqdm.auto import tqdm
+
+    bar = tqdm(
+        total=len(todo) * cfg.episodes_per_task, desc="demos", unit="ep", disable=not progress, dynamic_ncols=True
+    )
+    results: list[dict[str, Any]] = []
+    try:
+        if num_workers <= 1 or len(todo) <= 1:
+
+            class _Bar:
+                def put(self, item):
+                    bar.update(item[1])
+                    bar.set_postfix_str(item[0])
+
+            for t in todo:
+                results.append(_collect_task(t, cfg, shard[t], _Bar()))
+        else:
+            ctx = mp.get_context("spawn")  # MuJoCo's GL contexts do not survive fork
+            with ctx.Manager() as manager:
+                q = manager.Queue()
+                with ctx.Pool(min(num_workers, len(todo))) as pool:
+                    pending = [pool.apply_async(_collect_task, (t, cfg, shard[t], q)) for t in todo]
+                    while pending:
+                        try:
+                            task, kept, _ = q.get(timeout=0.5)
+                            bar.update(kept)
+                            bar.set_postfix_str(task)
+                        except queue_lib.Empty:
+                            pass
+                        for r in [r for r in pending if r.ready()]:
+                            results.append(r.get())  # re-raises a worker's exception
+                            pending.remove(r)
+    finally:
+        bar.close()
+    for r in results:
+        logger.info("%s: kept %d, dropped %d of %d attempts (%d steps).", r["task"], r["kept"], r["dropped"], r["attempts"], r["steps"])
+    merged = merge_datasets(
+        [shard[t] for t in names],
+        out_dir,
+        overwrite=overwrite,
+        source="metaworld",
+        collection=asdict(cfg) | {"fps": METAWORLD_FPS},
+    )
+    meta = EdarDataset(merged).meta
+    logger.info(
+        "Collected %d episodes (%d frames) over %d tasks into %s; dropped %d failed episodes%s.",
+        len(meta.episodes),
+        meta.num_frames,
+        len(names),
+        merged,
+        meta.dropped_episodes,
+        f" ({meta.dropped_per_task})" if meta.dropped_episodes else "",
+    )
+    if not keep_shards:
+        shutil.rmtree(shards_root, ignore_errors=True)
+    return merged
+
+
+def main(argv: Sequence[str] | None = None) -> Path:
+    """CLI: ``python -m edar_rl.data.collect --tasks MT10 --episodes-per-task 50 --out DIR``."""
+    p = argparse.ArgumentParser(prog="python -m edar_rl.data.collect", description=__doc__.split("\n")[0])
+    p.add_argument("--tasks", nargs="+", required=True, help="task names or a set name (MT10, MT50, easy, ...)")
+    p.add_argument("--episodes-per-task", type=int, required=True)
+    p.add_argument("--out", required=True, help="dataset directory to write")
+    p.add_argument("--image-size", type=int, default=64)
+    p.add_argument("--cameras", nargs="+", default=["corner", "corner2"])
+    p.add_argument("--no-render", action="store_true", help="state-only dataset")
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--keep-failed", action="store_true")
+    p.add_argument("--max-attempts-per-task", type=int, default=None)
+    p.add_argument("--steps-after-success", type=int, default=8)
+    p.add_argument("--noise-std", type=float, default=0.0)
+    p.add_argument("--keep-shards", action="store_true")
+    p.add_argument("--overwrite", action="store_true")
+    args = p.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    return collect_metaworld_demos(
+        args.tasks,
+        args.episodes_per_task,
+        args.out,
+        image_size=args.image_size,
+        camera_names=args.cameras,
+        render=not args.no_render,
+        num_workers=args.workers,
+        seed=args.seed,
+        keep_failed=args.keep_failed,
+        max_attempts_per_task=args.max_attempts_per_task,
+        steps_after_success=args.steps_after_success,
+        noise_std=args.noise_std,
+        keep_shards=args.keep_shards,
+        overwrite=args.overwrite,
+    )
+
+
+if __name__ == "__main__":
+    main()
