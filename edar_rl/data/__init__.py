@@ -15,7 +15,6 @@ from __future__ import annotations
 
 from edar_rl.data.calvin import CalvinReader, convert_calvin, load_calvin_language_annotations
 from edar_rl.data.chunks import ChunkDataset, ContextSource
-from edar_rl.data.collect import CollectConfig, collect_metaworld_demos
 from edar_rl.data.format import (
     DatasetMeta,
     DatasetWriter,
@@ -26,7 +25,6 @@ from edar_rl.data.format import (
 )
 from edar_rl.data.lerobot import LeRobotLocalReader, convert_lerobot
 from edar_rl.data.normalization import FeatureStats, NormalizationMode, NormalizationStats
-from edar_rl.data.summary import summarize
 from edar_rl.data.synthetic import write_synthetic_dataset
 
 __all__ = [
@@ -51,3 +49,17 @@ __all__ = [
     "summarize",
     "write_synthetic_dataset",
 ]
+
+
+def __getattr__(name: str):
+    # collect and summary are also `python -m` entry points: importing them here eagerly would
+    # make runpy warn that the module was imported before being run.
+    if name in ("CollectConfig", "collect_metaworld_demos"):
+        from edar_rl.data import collect
+
+        return getattr(collect, name)
+    if name == "summarize":
+        from edar_rl.data import summary
+
+        return summary.summarize
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
