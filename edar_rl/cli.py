@@ -1,0 +1,79 @@
+"""``edar-rl``: one command whose subcommands run the recipes.
+
+Usage::
+
+    edar-rl demo                                   # the whole pipeline on an embedded default
+    edar-rl collect tasks=MT10 episodes_per_task=20 out_dir=data/mt10
+    edar-rl train-edar data.dir=data/mt10 out_dir=runs/edar
+    edar-rl train-policy data.dir=data/mt10 edar_dir=runs/edar/edar out_dir=runs/policy
+    edar-rl evaluate agent_dir=runs/policy/agent tasks=MT10
+    edar-rl summary data/mt10                      # what a dataset holds
+    edar-rl <command> --config <name>_toy ...      # the toy config of any recipe
+    edar-rl <command> --cfg                        # print the composed config and exit
+
+Arguments after the command are Hydra overrides of the recipe's config
+(``recipes/config/<command>.yaml``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import sys
+from pathlib import Path
+
+__all__ = ["main", "compose_config", "COMMANDS"]
+
+#: command -> (recipe module, default config name)
+COMMANDS: dict[str, tuple[str, str]] = {
+    "collect": ("recipes.collect", "collect"),
+    "train-edar": ("recipes.train_edar", "train_edar"),
+    "train-policy": ("recipes.train_policy", "train_policy"),
+    "evaluate": ("recipes.evaluate", "evaluate"),
+    "demo": ("recipes.demo", "demo"),
+}
+
+
+def config_dir() -> Path:
+    import recipes
+
+    return Path(recipes.__file__).resolve().parent / "config"
+
+
+def compose_config(config_name: str, overrides: list[str] | None = None):
+    """Compose ``recipes/config/<config_name>.yaml`` with Hydra overrides (no working-dir change)."""
+    from hydra import compose, initialize_config_dir
+
+    with initialize_config_dir(config_dir=str(config_dir()), version_base=None):
+        return compose(config_name=config_name, overrides=list(overrides or []))
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = argparse.ArgumentParser(prog="edar-rl", description=__doc__.split("\n\n")[0])
+    parser.add_argument("command", choices=sorted([*COMMANDS, "summary"]))
+    parser.add_argument("--config", default=None, help="config name in recipes/config (default: the command's)")
+    parser.add_argument("--cfg", action="store_true", help="print the composed config and exit")
+    parser.add_argument("overrides", nargs="*", help="Hydra overrides, e.g. optim.steps=100")
+    args = parser.parse_intermixed_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+
+    if args.command == "summary":
+        from edar_rl.data.summary import main as summary_main
+
+        return int(summary_main(args.overrides) or 0)
+
+    module_name, default_config = COMMANDS[args.command]
+    cfg = compose_config(args.config or default_config, args.overrides)
+    if args.cfg:
+        from omegaconf import OmegaConf
+
+        sys.stdout.write(OmegaConf.to_yaml(cfg))
+        return 0
+    importlib.import_module(module_name).main(cfg)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,36 @@
+# The main job (`edar-rl demo`): collect -> EDAR -> latent policy + raw baseline -> evaluate.
+# Privileged-state context by default (context=images for the paper's two-view setting).
+defaults:
+  - model: cpu_small
+  - optim: edar
+  - optim@policy_optim: policy
+  - policy: cpu_small
+  - logger: default
+  - context: sim_state
+  - _self_
+seed: 0
+out_dir: runs/demo
+collect:
+  tasks: [button-press-topdown-v3, drawer-close-v3, reach-v3, window-open-v3]
+  episodes_per_task: 20
+  image_size: 64
+  camera_names: [corner, corner2]
+  render: false
+  num_workers: 2
+  keep_failed: false
+  max_episode_steps: 500
+  progress: true
+data:
+  chunk_size: 16
+optim:
+  steps: 1500
+policy_optim:
+  steps: 2500
+eval:
+  episodes_per_task: 10
+  seed: 1000
+  max_episode_steps: 500
+  num_workers: 2
+  progress: true
+logger:
+  tensorboard: false

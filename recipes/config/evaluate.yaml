@@ -1,0 +1,11 @@
+# Meta-World protocol: fixed goal i and seed seed+i per episode, success at any step.
+agent_dir: runs/policy/agent
+tasks: [button-press-topdown-v3, drawer-close-v3, reach-v3, window-open-v3]
+episodes_per_task: 10
+seed: 1000
+max_episode_steps: 500
+num_workers: 2
+out_dir: runs/eval
+overwrite: false
+video_episodes: []
+progress: true

@@ -1,0 +1,7 @@
+# Stage 2 on CPU: AdamW with a cosine schedule (paper: 1.5e-4 -> 5e-6 over 100k steps, batch 64).
+steps: 4000
+batch_size: 64
+lr: 1.0e-3
+final_lr: 1.0e-5
+betas: [0.9, 0.99]
+weight_decay: 0.0

@@ -1,0 +1,28 @@
+# @package _global_
+# The paper's recipe for libero (Appendix A, Table "Training recipes for EDAR representation
+# learning", and the policy-stage paragraphs): use as `edar-rl train-edar +paper=libero` (or
+# train-policy). A GPU configuration: the paper preset is 8+8 layers of width 512.
+model:
+  preset: paper
+  latent_dim: 7
+  effect_weight: 0.2
+  num_latent_tokens: 4
+data:
+  chunk_size: 16
+optim:
+  steps: 100000
+  batch_size: 64
+  lr: 1.0e-4
+  final_lr: 1.0e-5
+  betas: [0.9, 0.99]
+policy_optim:
+  # stage 2: 100k steps, batch 64, cosine 1.5e-4 -> 5e-6, predict 16 and execute 8
+  steps: 100000
+  batch_size: 64
+  lr: 1.5e-4
+  final_lr: 5.0e-6
+  betas: [0.9, 0.99]
+  weight_decay: 0.0
+policy:
+  preset: paper
+  n_exec: 8

@@ -1,0 +1,8 @@
+# Flow-matching policy backbone (edar_rl.policies.FlowBackboneConfig presets).
+preset: cpu_small
+interface: latent          # latent | raw_chunk | action_only_latent
+num_inference_steps: 10    # Euler steps (paper default)
+n_exec: 8                  # actions executed per chunk (paper: 8 of 16)
+instruction:
+  kind: hashed             # hashed (offline, not pretrained) | minilm | transformers
+  dim: 64

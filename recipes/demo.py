@@ -1,0 +1,112 @@
+"""The main job: the whole EDAR pipeline end to end on an embedded Meta-World default.
+
+Command::
+
+    edar-rl demo                      # ./run.sh demo does the set-up first
+    edar-rl demo --config demo_toy    # the same path at toy sizes (tests)
+
+Steps, each a recipe of its own and each resumable (a rerun skips finished steps):
+
+1. collect scripted-expert demonstrations for a few Meta-World tasks;
+2. train EDAR (stage 1) on them;
+3. train the latent flow-matching policy with EDAR frozen (stage 2);
+4. train the raw-action baseline: same backbone, data, conditioning and budget;
+5. evaluate both through the env (``LatentActionTransform`` / ``RawChunkTransform``) on
+   parallel worker processes under the Meta-World protocol, and print a success table.
+
+Everything runs offline on CPU; results go to ``out_dir/results.{json,md}``.
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import Any
+
+from omegaconf import DictConfig, OmegaConf
+
+from recipes import collect, evaluate, train_edar, train_policy
+from recipes.utils import Timer, read_json, to_container, write_json
+
+logger = logging.getLogger(__name__)
+
+
+def _step_cfg(cfg: DictConfig, **sections: Any) -> DictConfig:
+    base = {k: to_container(cfg)[k] for k in ("seed", "logger", "context", "data", "model", "optim", "policy",
+                                               "policy_optim")}
+    return OmegaConf.create({**base, **sections})
+
+
+def _once(marker: Path, fn, *args) -> dict[str, Any]:
+    """Run a step unless its summary exists (the demo resumes step by step)."""
+    if marker.exists():
+        logger.info("skipping finished step %s", marker.parent)
+        return read_json(marker)
+    result = fn(*args)
+    write_json(marker, result)
+    return result
+
+
+def results_table(rows: dict[str, dict[str, Any]], tasks: list[str]) -> str:
+    """Markdown table: one row per policy, one column per task, then the mean."""
+    head = "| policy | " + " | ".join(tasks) + " | mean |"
+    sep = "|---|" + "---:|" * (len(tasks) + 1)
+    lines = [head, sep]
+    for name, summary in rows.items():
+        per_task = summary["per_task"]
+        cells = [f"{100 * per_task[t]['success_rate']:.0f}%" for t in tasks]
+        mean = sum(per_task[t]["success_rate"] for t in tasks) / len(tasks)
+        lines.append(f"| {name} | " + " | ".join(cells) + f" | {100 * mean:.1f}% |")
+    return "\n".join(lines)
+
+
+def main(cfg: DictConfig) -> dict[str, Any]:
+    out = Path(cfg.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    timer = Timer()
+    c = to_container(cfg)
+    tasks = list(c["collect"]["tasks"])
+    timings: dict[str, float] = {}
+
+    data_dir = out / "data"
+    _once(out / "collect.json", collect.main, OmegaConf.create({**c["collect"], "out_dir": str(data_dir),
+                                                                "seed": c["seed"]}))
+    timings["collect_s"] = timer()
+    data = {**c["data"], "dir": str(data_dir)}
+
+    edar_out = out / "edar"
+    edar = _once(out / "train_edar.json", train_edar.main, _step_cfg(cfg, data=data, out_dir=str(edar_out)))
+    timings["train_edar_s"] = timer() - timings["collect_s"]
+
+    agents: dict[str, str] = {}
+    for name, interface in (("EDAR latent policy", "latent"), ("raw-action baseline", "raw_chunk")):
+        run = out / f"policy_{interface}"
+        policy = {**c["policy"], "interface": interface}
+        summary = _once(run / "done.json", train_policy.main,
+                        _step_cfg(cfg, data=data, policy=policy, out_dir=str(run), edar_dir=edar["edar_dir"]))
+        agents[name] = summary["agent_dir"]
+    timings["train_policies_s"] = timer() - timings["collect_s"] - timings["train_edar_s"]
+
+    rows: dict[str, dict[str, Any]] = {}
+    for name, agent_dir in agents.items():
+        ev = {**c["eval"], "agent_dir": agent_dir, "tasks": tasks, "seed": c["eval"].get("seed", 1000),
+              "out_dir": str(Path(agent_dir).parent / "eval")}
+        summary = evaluate.main(OmegaConf.create(ev))
+        rows[name] = {k: v for k, v in summary.items() if k != "episodes"}
+    timings["total_s"] = timer()
+
+    table = results_table(rows, tasks)
+    eval_cfg = c["eval"]
+    text = (
+        f"# edar_rl demo: Meta-World, {len(tasks)} tasks, context={c['context']['kind']}\n\n"
+        f"{c['collect']['episodes_per_task']} scripted demonstrations per task; "
+        f"{eval_cfg['episodes_per_task']} evaluation episodes per task (fixed goals, seeds from "
+        f"{eval_cfg.get('seed', 1000)}), success at any step within {eval_cfg['max_episode_steps']} env steps; "
+        f"chunks of {c['data']['chunk_size']}, {c['policy']['n_exec']} executed.\n\n{table}\n\n"
+        f"Wall time: {timings['total_s'] / 60:.1f} min (collect {timings['collect_s']:.0f} s, EDAR "
+        f"{timings['train_edar_s']:.0f} s, policies {timings['train_policies_s']:.0f} s).\n"
+    )
+    (out / "results.md").write_text(text)
+    write_json(out / "results.json", {"rows": rows, "timings": timings, "config": c})
+    print("\n" + text)  # the demo's readable result (recipes may print; the library logs)
+    return {"rows": rows, "timings": timings, "table": table}

@@ -1,0 +1,156 @@
+"""Stage 2: train the flow-matching policy in EDAR's latent space (EDAR frozen), or a baseline.
+
+Command::
+
+    edar-rl train-policy data.dir=data/demo edar_dir=runs/edar/edar out_dir=runs/policy
+    edar-rl train-policy policy.interface=raw_chunk data.dir=data/demo out_dir=runs/raw   # raw-action baseline
+    edar-rl train-policy policy.interface=action_only_latent edar_dir=runs/vae/edar ...    # action-only latents
+
+The three interfaces share the backbone, the data, the conditioning and the
+budget; only the target differs: EDAR latents ``Z_t = f_θ(A_t, X_t)``, the raw
+normalised chunk, or an action-only EDAR's latents. Targets are normalised with
+statistics fitted on the training data (stored in the policy) so that flow
+matching from ``N(0, I)`` sees unit-scale targets. The result is a
+self-contained agent folder ``out_dir/agent`` (policy + frozen EDAR + context
+spec + normalisation) that :class:`edar_rl.pipeline.Agent` loads.
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import Any
+
+import torch
+from omegaconf import DictConfig
+from tqdm.auto import tqdm
+
+from edar_rl import keys as K
+from edar_rl.modules import EDAR
+from edar_rl.objectives.flow_matching import FlowMatchingLoss
+from edar_rl.pipeline import Agent, ContextSpec, make_instruction_encoder
+from edar_rl.policies import FlowBackboneConfig, LatentFlowPolicy
+from edar_rl.training import TRAINING_STATE_DIR, load_training_state, save_training_state
+from recipes.utils import (
+    MetricLogger,
+    Timer,
+    context_shape,
+    make_chunk_dataset,
+    make_context_spec,
+    make_instruction_config,
+    sample_batch,
+    seed_everything,
+    write_json,
+)
+
+logger = logging.getLogger(__name__)
+
+
+class TargetBuilder:
+    """Adds the regression target and the instruction embedding to a chunk batch."""
+
+    def __init__(self, interface: str, edar: EDAR | None, instruction_table: torch.Tensor) -> None:
+        self.interface, self.edar, self.table = interface, edar, instruction_table
+        self.key = K.ACTION_CHUNK_KEY if interface == "raw_chunk" else K.LATENT_KEY
+
+    @torch.no_grad()
+    def __call__(self, batch):
+        batch.set(K.INSTRUCTION_EMBEDDING_KEY, self.table[batch.get(K.TASK_KEY).long().reshape(-1)])
+        if self.edar is not None:
+            ctx = batch.get(K.VISUAL_TOKENS_KEY) if self.edar.config.encoder_context else None
+            batch.set(K.LATENT_KEY, self.edar.encode(batch.get(K.ACTION_CHUNK_KEY), ctx))
+        return batch
+
+
+def main(cfg: DictConfig) -> dict[str, Any]:
+    seed_everything(int(cfg.seed))
+    out_dir = Path(cfg.out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    interface = str(cfg.policy.interface)
+    edar = None
+    if interface != "raw_chunk":
+        if not cfg.get("edar_dir"):
+            raise ValueError(f"policy.interface={interface} needs edar_dir= (the stage-1 output, e.g. runs/edar/edar).")
+        edar = EDAR.from_pretrained(cfg.edar_dir).eval().requires_grad_(False)
+        spec = ContextSpec.from_dict(edar.metadata["context"])
+        if interface == "latent" and edar.config.variant == "action_only":
+            logger.warning("interface=latent with an action_only EDAR: use interface=action_only_latent to label it.")
+    else:
+        spec = make_context_spec(cfg.context)
+    ds = make_chunk_dataset(cfg.data.dir, spec, chunk_size=int(cfg.data.chunk_size), seed=int(cfg.seed),
+                            progress=bool(cfg.logger.progress))
+    action_dim = ds.normalizer.features["action"].dim
+    if edar is not None and (edar.config.chunk_size != ds.chunk_size or edar.config.action_dim != action_dim):
+        raise ValueError(
+            f"EDAR at {cfg.edar_dir} was trained on chunks of {edar.config.chunk_size}x{edar.config.action_dim}, "
+            f"but the dataset gives {ds.chunk_size}x{action_dim}; set data.chunk_size to match or retrain EDAR."
+        )
+    instruction = make_instruction_config(cfg.policy)
+    encoder = make_instruction_encoder(**instruction)
+    table = encoder.encode(list(ds.instructions)).float()  # (num_tasks, E), instructions repeat per task
+    targets = TargetBuilder(interface, edar, table)
+
+    n_ctx, d_ctx = context_shape(ds, spec)
+    tokens, token_dim = ((ds.chunk_size, action_dim) if interface == "raw_chunk"
+                         else (edar.config.num_latent_tokens, edar.config.latent_dim))
+    backbone = FlowBackboneConfig.from_preset(
+        str(cfg.policy.preset), num_tokens=tokens, token_dim=token_dim, context_dim=d_ctx,
+        num_context_tokens=n_ctx, state_dim=ds.normalizer.features["state"].dim, instruction_dim=table.shape[-1],
+    )
+    policy = LatentFlowPolicy(backbone, interface=interface, num_inference_steps=int(cfg.policy.num_inference_steps))
+    gen = torch.Generator().manual_seed(int(cfg.seed) + 1)
+    fit = targets(sample_batch(ds, spec, int(cfg.policy.get("stats_samples", 4096)), gen))
+    policy.fit_target_statistics(fit.get(targets.key))
+
+    loss_fn = FlowMatchingLoss(policy)
+    loss_fn.set_keys(target=targets.key, state=K.STATE_NORM_KEY)
+    o = cfg.policy_optim
+    optim = torch.optim.AdamW(policy.parameters(), lr=float(o.lr), betas=tuple(o.betas),
+                              weight_decay=float(o.weight_decay))
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(optim, T_max=int(o.steps), eta_min=float(o.final_lr))
+
+    state_dir = out_dir / TRAINING_STATE_DIR
+    start = 0
+    if state_dir.exists():
+        start = load_training_state(state_dir, model=policy, optimizer=optim, scheduler=sched,
+                                    generators={"data": gen})["step"]
+        logger.info("resuming stage 2 from step %d", start)
+    log = MetricLogger(out_dir, tensorboard=bool(cfg.logger.tensorboard), resume=start > 0)
+    timer = Timer()
+
+    def update(batch) -> dict[str, torch.Tensor]:
+        out = loss_fn(batch)
+        total = sum(v for k, v in out.items() if k.startswith("loss_"))
+        optim.zero_grad(set_to_none=True)
+        total.backward()
+        torch.nn.utils.clip_grad_norm_(policy.parameters(), 1.0)
+        optim.step()
+        sched.step()
+        return {**{k: v.detach() for k, v in out.items()}, "loss": total.detach()}
+
+    policy.train()
+    last: dict[str, float] = {}
+    bar = tqdm(range(start, int(o.steps)), initial=start, total=int(o.steps), desc=f"train-policy[{interface}]",
+               disable=not cfg.logger.progress)
+    for step in bar:
+        metrics = update(targets(sample_batch(ds, spec, int(o.batch_size), gen)))
+        done = step + 1
+        if done % int(cfg.logger.log_every) == 0 or done == int(o.steps):
+            last = {f"train/{k}": float(v) for k, v in metrics.items()}
+            last["train/lr"] = sched.get_last_lr()[0]
+            last["time/seconds"] = timer()
+            log.log(done, last)
+            bar.set_postfix(loss=f"{last['train/loss']:.4f}")
+        if done % int(cfg.logger.checkpoint_every) == 0 and done < int(o.steps):
+            save_training_state(state_dir, model=policy, optimizer=optim, scheduler=sched, step=done,
+                                generators={"data": gen})
+    log.close()
+    policy.eval()
+    agent = Agent(policy, edar, context=spec, normalization=ds.normalizer, instruction=instruction,
+                  n_exec=int(cfg.policy.n_exec), chunk_size=ds.chunk_size, action_dim=action_dim)
+    agent.save_pretrained(out_dir / "agent")
+    save_training_state(state_dir, model=policy, optimizer=optim, scheduler=sched, step=int(o.steps),
+                        generators={"data": gen})
+    summary = {"agent_dir": str(out_dir / "agent"), "interface": interface, "steps": int(o.steps), **last}
+    write_json(out_dir / "summary.json", summary)
+    return summary

@@ -1,0 +1,162 @@
+"""``make_*`` factories shared by the recipes: configs in, library objects out.
+
+Library classes take typed keyword arguments; this is the only place that reads
+Hydra configs (STYLE.md §9).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import logging
+import random
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+from edar_rl import keys as K
+from edar_rl.data.chunks import ChunkDataset
+from edar_rl.modules import EDAR, EDARConfig
+from edar_rl.pipeline import ContextSpec, prepare_context
+
+__all__ = [
+    "seed_everything",
+    "MetricLogger",
+    "make_context_spec",
+    "make_chunk_dataset",
+    "make_edar",
+    "make_instruction_config",
+    "to_container",
+]
+
+logger = logging.getLogger(__name__)
+
+
+def to_container(cfg: DictConfig | dict) -> dict[str, Any]:
+    return OmegaConf.to_container(cfg, resolve=True) if isinstance(cfg, DictConfig) else dict(cfg)
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+
+
+class MetricLogger:
+    """Metrics to ``metrics.csv`` (always) and TensorBoard (when enabled), keyed ``train/``, ``eval/``, ``time/``."""
+
+    def __init__(self, out_dir: str | Path, *, tensorboard: bool = True, resume: bool = False) -> None:
+        self.out_dir = Path(out_dir)
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        self.csv_path = self.out_dir / "metrics.csv"
+        if not resume and self.csv_path.exists():
+            self.csv_path.unlink()
+        self._tb = None
+        if tensorboard:
+            from torch.utils.tensorboard import SummaryWriter
+
+            self._tb = SummaryWriter(str(self.out_dir / "tensorboard"))
+
+    def log(self, step: int, metrics: dict[str, float]) -> None:
+        row = {"step": step, **{k: float(v) for k, v in metrics.items()}}
+        new = not self.csv_path.exists()
+        with open(self.csv_path, "a", newline="") as f:
+            writer = csv.writer(f)
+            if new:
+                writer.writerow(["step", "key", "value"])
+            for key, value in row.items():
+                if key != "step":
+                    writer.writerow([step, key, value])
+        if self._tb is not None:
+            for key, value in metrics.items():
+                self._tb.add_scalar(key, float(value), step)
+
+    def close(self) -> None:
+        if self._tb is not None:
+            self._tb.close()
+
+
+def make_context_spec(cfg: DictConfig) -> ContextSpec:
+    c = to_container(cfg)
+    return ContextSpec(
+        kind=c.get("kind", "sim_state"),
+        camera_names=tuple(c.get("camera_names", ("corner", "corner2"))),
+        image_size=int(c.get("image_size", 64)),
+        encoder=c.get("encoder", "offline"),
+        encoder_kwargs=dict(c.get("encoder_kwargs") or {}),
+    )
+
+
+def make_chunk_dataset(
+    data_dir: str | Path, spec: ContextSpec, *, chunk_size: int, seed: int, cache_dir: str | Path | None = None,
+    progress: bool = True,
+) -> ChunkDataset:
+    """A chunk sampler whose context matches ``spec`` (building the feature cache for images once)."""
+    if spec.kind == "sim_state":
+        return ChunkDataset(data_dir, chunk_size=chunk_size, context="sim_state", seed=seed)
+    from edar_rl.data.format import EdarDataset
+    from edar_rl.vision import build_feature_cache
+
+    dataset = EdarDataset(data_dir)
+    encoder = spec.image_encoder
+    cache_dir = Path(cache_dir) if cache_dir else Path(data_dir) / "features" / encoder.name
+    cache = build_feature_cache(dataset.frames, encoder, cache_dir, progress=progress)
+    return ChunkDataset(dataset, chunk_size=chunk_size, context="tokens", token_cache=cache.tokens, seed=seed)
+
+
+def sample_batch(ds: ChunkDataset, spec: ContextSpec, batch_size: int, gen: torch.Generator) -> Any:
+    """One training batch with context tokens and the normalised state under ``STATE_NORM_KEY``."""
+    batch = prepare_context(ds.sample(batch_size, generator=gen), spec)
+    batch.set(K.STATE_NORM_KEY, batch.get(K.STATE_KEY))  # ChunkDataset normalises STATE_KEY
+    return batch
+
+
+def context_shape(ds: ChunkDataset, spec: ContextSpec) -> tuple[int, int]:
+    """``(N, D)`` of the context tokens a batch of ``ds`` carries after :func:`prepare_context`."""
+    probe = sample_batch(ds, spec, 2, torch.Generator().manual_seed(0))
+    n, d = probe.get(K.VISUAL_TOKENS_KEY).shape[-2:]
+    return int(n), int(d)
+
+
+def make_edar(model_cfg: DictConfig, *, action_dim: int, chunk_size: int, context_tokens: tuple[int, int]) -> EDAR:
+    m = to_container(model_cfg)
+    cfg = EDARConfig.from_preset(
+        m.get("preset", "cpu_small"),
+        variant=m.get("variant", "edar"),
+        action_dim=action_dim,
+        chunk_size=chunk_size,
+        context_dim=context_tokens[1],
+        num_context_tokens=context_tokens[0],
+        latent_dim=m.get("latent_dim"),
+        num_latent_tokens=int(m.get("num_latent_tokens", 4)),
+        decoder_mask=m.get("decoder_mask", "appendix_a"),
+    )
+    return EDAR(cfg)
+
+
+def make_instruction_config(policy_cfg: DictConfig) -> dict[str, Any]:
+    return dict(to_container(policy_cfg).get("instruction") or {"kind": "hashed", "dim": 64})
+
+
+def write_json(path: str | Path, obj: Any) -> None:
+    from edar_rl.checkpoint import atomic_write_json
+
+    atomic_write_json(path, obj)
+
+
+class Timer:
+    """Wall-clock seconds since construction, for ``time/`` metrics."""
+
+    def __init__(self) -> None:
+        self.start = time.perf_counter()
+
+    def __call__(self) -> float:
+        return time.perf_counter() - self.start
+
+
+def read_json(path: str | Path) -> Any:
+    return json.loads(Path(path).read_text())
