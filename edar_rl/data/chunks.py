@@ -29,7 +29,7 @@ from __future__ import annotations
 import logging
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import torch
 import torch.nn.functional as F
@@ -62,6 +62,11 @@ ContextSource = Literal["images", "tokens", "sim_state", "none"]
 _MASK_KEY = ("collector", "mask")
 
 
+def _plain(t: torch.Tensor) -> torch.Tensor:
+    # the same (memory-mapped) storage seen as a plain tensor: skips the subclass dispatch per gather
+    return t.as_subclass(torch.Tensor) if type(t) is not torch.Tensor else t
+
+
 class ChunkDataset:
     """Seedable action-chunk sampler over an edar_rl dataset directory.
 
@@ -77,8 +82,9 @@ class ChunkDataset:
             - ``"sim_state"``: the privileged simulator state as one token ``[B, 1, S_sim]``
               (normalised when ``normalize``), under the same token keys;
             - ``"none"``: no context (the action-only baseline).
-        token_cache: for ``context="tokens"``: a tensor ``[T, N, D]`` (memory-mapped or not) or a
-            TensorDict holding ``VISUAL_TOKENS_KEY``, aligned with the dataset's frame rows.
+        token_cache: for ``context="tokens"``: a tensor ``[T, N, D]`` (memory-mapped or not), a
+            TensorDict holding ``VISUAL_TOKENS_KEY``, or a :class:`~edar_rl.vision.cache.FeatureCache`
+            (its ``tokens``), aligned with the dataset's frame rows.
         views: names of the views to keep (default: all, in stored order).
         image_size: resize images to ``image_size x image_size`` on the fly (default: stored size).
         normalize: when ``True`` (default) ``ACTION_CHUNK_KEY``, ``STATE_KEY`` and
@@ -104,7 +110,7 @@ class ChunkDataset:
         *,
         chunk_size: int = 16,
         context: ContextSource = "images",
-        token_cache: torch.Tensor | TensorDictBase | None = None,
+        token_cache: torch.Tensor | TensorDictBase | Any | None = None,
         views: Sequence[str] | None = None,
         image_size: int | None = None,
         normalize: bool = True,
@@ -172,7 +178,7 @@ class ChunkDataset:
                     f"context='images' but {self.dataset.path} has no {IMAGE_KEY} frames; keys present: "
                     f"{sorted(map(str, present))}. Use context='sim_state' or 'tokens'."
                 )
-            self._images = frames.get(IMAGE_KEY)
+            self._images = _plain(frames.get(IMAGE_KEY))
             if views is not None:
                 missing = [v for v in views if v not in self.meta.views]
                 if missing:
@@ -184,6 +190,8 @@ class ChunkDataset:
         elif context == "tokens":
             if token_cache is None:
                 raise ValueError("context='tokens' needs token_cache (a [T, N, D] per-frame token table).")
+            if not isinstance(token_cache, (torch.Tensor, TensorDictBase)) and hasattr(token_cache, "tokens"):
+                token_cache = token_cache.tokens  # an edar_rl.vision.cache.FeatureCache
             if isinstance(token_cache, TensorDictBase):
                 if VISUAL_TOKENS_KEY not in token_cache.keys(include_nested=True):
                     raise KeyError(
@@ -196,7 +204,7 @@ class ChunkDataset:
                     f"token_cache must be [T={self.meta.num_frames}, N, D] aligned with the dataset's frames; "
                     f"got {tuple(token_cache.shape)}. Was it computed on another dataset?"
                 )
-            self._tokens = token_cache
+            self._tokens = _plain(torch.as_tensor(token_cache))
         elif context == "sim_state" and self._sim_state is None:
             raise KeyError(f"context='sim_state' but {self.dataset.path} has no {SIM_STATE_KEY} frames.")
         if views is not None and context != "images":
@@ -254,7 +262,7 @@ class ChunkDataset:
         valid = window.get(_MASK_KEY)  # (B, H+1)
         start, future = local[:, 0], local[:, H]
         chunk = window.get(ACTION_KEY)[:, :H]  # (B, H, A)
-        state = self._state[start]
+        state = self._state.index_select(0, start)
         if self.normalize:
             chunk = self.normalizer.normalize_action(chunk)
             state = self.normalizer.normalize_state(state) if self.normalizer.has("state") else state
@@ -263,15 +271,15 @@ class ChunkDataset:
                 ACTION_CHUNK_KEY: chunk,
                 ACTION_IS_PAD_KEY: ~valid[:, :H],
                 STATE_KEY: state,
-                TASK_KEY: self._task[start],
+                TASK_KEY: self._task.index_select(0, start),
                 EPISODE_KEY: window.get(EPISODE_KEY)[:, 0],
-                STEP_KEY: self._step[start],
-                INDEX_KEY: self._rows[start],
+                STEP_KEY: self._step.index_select(0, start),
+                INDEX_KEY: self._rows.index_select(0, start),
             },
             batch_size=[batch_size],
         )
         if self._sim_state is not None:
-            sim = self._sim_state[torch.cat([start, future])]
+            sim = self._sim_state.index_select(0, torch.cat([start, future]))
             if self.normalize and self.normalizer.has("sim_state"):
                 sim = self.normalizer.normalize("sim_state", sim)
             out.set(SIM_STATE_KEY, sim[:batch_size])
@@ -279,7 +287,8 @@ class ChunkDataset:
                 out.set(VISUAL_TOKENS_KEY, sim[:batch_size].unsqueeze(1))
                 out.set(FUTURE_VISUAL_TOKENS_KEY, sim[batch_size:].unsqueeze(1))
         if self.context == "images":
-            img = self._images[self._rows[torch.cat([start, future])]]  # one memmap gather: (2B, M, 3, S, S)
+            # one memmap gather; index_select is ~10x faster than advanced indexing on uint8 images
+            img = self._images.index_select(0, self._rows.index_select(0, torch.cat([start, future])))  # (2B, M, 3, S, S)
             if self._view_index is not None:
                 img = img.index_select(1, self._view_index)
             if self._resize:
@@ -287,7 +296,7 @@ class ChunkDataset:
             out.set(IMAGE_KEY, img[:batch_size])
             out.set(FUTURE_IMAGE_KEY, img[batch_size:])
         elif self.context == "tokens":
-            tok = torch.as_tensor(self._tokens[self._rows[torch.cat([start, future])]])  # (2B, N, D)
+            tok = self._tokens.index_select(0, self._rows.index_select(0, torch.cat([start, future])))  # (2B, N, D)
             out.set(VISUAL_TOKENS_KEY, tok[:batch_size])
             out.set(FUTURE_VISUAL_TOKENS_KEY, tok[batch_size:])
         if self.device is not None:
