@@ -69,7 +69,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey, unravel_key
 from torchrl.data.tensor_specs import Bounded, Composite, Unbounded
-from torchrl.envs.transforms import Compose, MultiAction, Transform
+from torchrl.envs.transforms import Compose, MultiAction, Transform, TransformedEnv
 
 from edar_rl.data.normalization import NormalizationStats
 from edar_rl.keys import (
@@ -393,6 +393,29 @@ class _ChunkInterfaceTransform(Compose):
     def clone(self) -> _ChunkInterfaceTransform:
         # Compose.clone returns a plain Compose, which would lose this class's forward.
         return type(self)(**self._init_kwargs)
+
+    def _rebuild_up_to(self, final_transform: Transform) -> tuple[Any, Any]:
+        # The parent env of the executor. torchrl 0.15's Compose._rebuild_up_to appends the
+        # inner transforms as a nested Compose, which Compose.append flattens: with no
+        # transform before this one in the outer chain it then indexes an empty list. Append
+        # them to the rebuilt env one by one instead (same parent, no nesting).
+        ref = self.__dict__["_container"]
+        container = ref() if ref is not None else None
+        if isinstance(container, Compose):
+            out, _ = container._rebuild_up_to(self)
+            if out is None:
+                return None, None
+        elif isinstance(container, TransformedEnv):
+            out = TransformedEnv(container.base_env, auto_unwrap=False)
+        else:
+            return None, None
+        for t in self.transforms:
+            if t is final_transform:
+                break
+            clone = t.clone()
+            clone.reset_parent()
+            out.append_transform(clone)
+        return out, out.transform
 
     def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
         return next_tensordict
