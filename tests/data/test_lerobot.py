@@ -209,3 +209,32 @@ class TestLeRobotLocalReader:
         assert not (tmp_path / "ds").exists()
         with pytest.raises(FileNotFoundError, match="not a LeRobot dataset"):
             LeRobotLocalReader(tmp_path)
+
+
+def test_v21_image_features_in_parquet(tmp_path):
+    """LeRobot ``image`` features (PNG bytes inside the parquet) instead of videos."""
+    from PIL import Image
+    import io
+
+    root = tmp_path / "lerobot"
+    rng = np.random.default_rng(0)
+    cols = frame_table(rng, 0, 0, 5)
+    pngs = []
+    for i in range(5):
+        buf = io.BytesIO()
+        Image.fromarray(np.full((20, 20, 3), 30 * i, dtype=np.uint8)).save(buf, format="PNG")
+        pngs.append({"bytes": buf.getvalue(), "path": f"frame_{i:06d}.png"})
+    table = to_arrow(cols).append_column("observation.image", pa.array(pngs))
+    (root / "data/chunk-000").mkdir(parents=True)
+    pq.write_table(table, root / "data/chunk-000/episode_000000.parquet")
+    feats = {k: v for k, v in features().items() if not k.startswith("observation.images")}
+    feats["observation.image"] = {"dtype": "image", "shape": [20, 20, 3], "names": ["height", "width", "channels"]}
+    (root / "meta").mkdir()
+    info = {"codebase_version": "v2.1", "fps": FPS, "chunks_size": 1000, "features": feats,
+            "data_path": "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet", "video_path": None}
+    (root / "meta/info.json").write_text(json.dumps(info))
+    (root / "meta/episodes.jsonl").write_text(json.dumps({"episode_index": 0, "tasks": [TASKS[0]], "length": 5}))
+    (root / "meta/tasks.jsonl").write_text(json.dumps({"task_index": 0, "task": TASKS[0]}))
+    ds = EdarDataset(convert_lerobot(root, tmp_path / "ds", image_size=10))
+    assert ds.meta.views == ["image"] and ds.frames[IMAGE_KEY].shape == (5, 1, 3, 10, 10)
+    assert ds.frames[IMAGE_KEY][:, 0, 0, 5, 5].tolist() == [0, 30, 60, 90, 120]
