@@ -18,7 +18,8 @@ What it does, per task (in parallel over processes, one task per job):
   last frames show the solved scene -- the effect target ``X_{t+H}`` of the final chunks;
 - writes the task's frames as a shard (an edar_rl dataset, atomically) under
   ``<out>.shards/<task>``. A rerun skips the shards already written with the same
-  configuration: an interrupted collection resumes at the first unfinished task;
+  configuration: an interrupted collection resumes at the first unfinished task (one
+  collection per output directory at a time);
 - merges the shards, in task order, into ``<out>`` and removes them (``keep_shards=False``).
 """
 
@@ -253,6 +254,9 @@ def collect_metaworld_demos(
     )
     shards_root = out_dir.with_name(out_dir.name + ".shards")
     shards_root.mkdir(parents=True, exist_ok=True)
+    for stale in shards_root.glob(".*.tmp-*"):
+        # half-written shards of a killed run (writers clean up after exceptions themselves)
+        shutil.rmtree(stale, ignore_errors=True)
     shard = {t: shards_root / t for t in names}
     todo = [t for t in names if not _shard_done(shard[t], cfg, t)]
     if len(todo) < len(names):

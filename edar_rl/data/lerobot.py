@@ -22,7 +22,9 @@ chunk sampler gives the future frame ``X_{t+H}`` that stage 1 needs.
 LeRobot's dotted names are converted here, at the dataset boundary: ``observation.images.<cam>``
 -> a view of ``IMAGE_KEY`` named ``<cam>``, ``observation.state`` -> ``STATE_KEY``,
 ``observation.environment_state`` -> ``SIM_STATE_KEY``, ``action`` -> ``ACTION_KEY``. Tasks are
-LeRobot's task strings (which are the instructions).
+LeRobot's task strings (which are the instructions). Normalisation statistics are recomputed
+from the converted frames (``meta/stats.json`` is not read), so every dataset's statistics come
+from one code path, :class:`~edar_rl.data.normalization.NormalizationStats`.
 
 Install: ``pip install "edar-rl[lerobot]"`` (``pyarrow``, ``av``).
 """
