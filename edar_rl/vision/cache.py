@@ -103,7 +103,7 @@ def cache_key(encoder: ImageEncoder, image_shape: tuple[int, ...] | torch.Size) 
     caches of different encoders or resolutions never share a directory.
     """
     payload = json.dumps(
-        {"encoder": encoder.identity, "image_shape": list(image_shape)}, sort_keys=True
+        {"encoder": _match_identity(encoder.identity), "image_shape": list(image_shape)}, sort_keys=True
     )
     return f"{encoder.name}-{hashlib.sha256(payload.encode()).hexdigest()[:16]}"
 
@@ -202,7 +202,23 @@ class _FrameSource:
         return digest.hexdigest()
 
 
+#: identity fields that describe but do not define an encoder: the same weights loaded from
+#: a hub id or from a local copy (anywhere on disk) give the same tokens, and the weights'
+#: SHA-256 (``weights_sha256``) is what tells them apart.
+_DESCRIPTIVE_FIELDS = frozenset({"weights"})
+
+
+def _match_identity(identity: dict[str, Any]) -> dict[str, Any]:
+    return {k: v for k, v in identity.items() if k not in _DESCRIPTIVE_FIELDS}
+
+
 def _identity_diff(expected: dict[str, Any], given: dict[str, Any]) -> str:
+    if isinstance(expected.get("encoder"), dict) and isinstance(given.get("encoder"), dict):
+        inner = _identity_diff(_match_identity(expected["encoder"]), _match_identity(given["encoder"]))
+        expected = {k: v for k, v in expected.items() if k != "encoder"}
+        given = {k: v for k, v in given.items() if k != "encoder"}
+        outer = _identity_diff(expected, given)
+        return "; ".join(d for d in (inner, outer) if d)
     fields = sorted(set(expected) | set(given))
     diffs = [
         f"{f}: cache={expected.get(f)!r}, given={given.get(f)!r}"
@@ -301,7 +317,7 @@ class FeatureCache:
         hint = "Use another out_dir (see cache_key) or rebuild with overwrite=True."
         if encoder is not None:
             given = _jsonable(encoder.identity)
-            if given != self.manifest["encoder"]:
+            if _match_identity(given) != _match_identity(self.manifest["encoder"]):
                 raise CacheMismatchError(
                     f"feature cache '{self.path}' was built with another encoder "
                     f"({_identity_diff(self.manifest['encoder'], given)}). {hint}"

@@ -254,6 +254,11 @@ class ImageEncoder(nn.Module):
         """Hook applied to ``(N, P, D)`` tokens after pooling."""
         return tokens
 
+    def load_state_dict(self, state_dict: Any, strict: bool = True, assign: bool = False) -> Any:
+        # new weights, new identity: never let a stale hash key a feature cache
+        self._identity_cache = None
+        return super().load_state_dict(state_dict, strict=strict, assign=assign)
+
     # -- frozen ------------------------------------------------------------------------
     def _freeze(self) -> None:
         self.requires_grad_(False)

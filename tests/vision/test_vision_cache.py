@@ -254,3 +254,28 @@ class TestDatasetCoupling:
         assert torch.equal(from_dir.tokens.clone(), from_obj.tokens.clone())
         # frame 4 of episode 0 (6 frames) looks 3 ahead: clamped to that episode's last frame 5
         assert from_dir.future_index(torch.tensor([4, 6]), 3).tolist() == [5, 9]
+
+
+def test_same_weights_from_another_place_match(tmp_path):
+    """The weights' hash keys the cache; where they were loaded from only describes it."""
+    transformers = pytest.importorskip("transformers")
+    config = transformers.DINOv3ViTConfig(
+        hidden_size=32, num_hidden_layers=1, num_attention_heads=2, intermediate_size=64, patch_size=16
+    )
+    torch.manual_seed(0)
+    model = transformers.DINOv3ViTModel(config)
+    for name in ("copy_a", "copy_b"):
+        model.save_pretrained(tmp_path / name)
+    from edar_rl.vision import make_image_encoder
+
+    enc_a = make_image_encoder("dinov3", pretrained_path=str(tmp_path / "copy_a"), image_size=32)
+    enc_b = make_image_encoder("dinov3", pretrained_path=str(tmp_path / "copy_b"), image_size=32)
+    assert enc_a.identity["weights"] != enc_b.identity["weights"]
+    build_feature_cache(_frames(num_frames=6), enc_a, tmp_path / "c", progress=False)
+    FeatureCache.open(tmp_path / "c", encoder=enc_b)  # no error
+    assert cache_key(enc_a, (M, 3, S, S)) == cache_key(enc_b, (M, 3, S, S))
+    torch.manual_seed(1)
+    transformers.DINOv3ViTModel(config).save_pretrained(tmp_path / "other")
+    enc_c = make_image_encoder("dinov3", pretrained_path=str(tmp_path / "other"), image_size=32)
+    with pytest.raises(CacheMismatchError, match="weights_sha256"):
+        FeatureCache.open(tmp_path / "c", encoder=enc_c)

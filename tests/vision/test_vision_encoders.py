@@ -281,3 +281,11 @@ class TestDINOv2Encoder:
         ref = F.adaptive_avg_pool2d(grid, 2).flatten(2).transpose(1, 2).reshape(3, 8, 32)
         assert torch.allclose(tokens, ref, atol=1e-5)
         _assert_frozen_under_training(enc, x)
+
+
+def test_identity_follows_loaded_weights():
+    enc = RandomConvEncoder(image_size=32, patch_size=8, embed_dim=16, hidden_dim=8, seed=0)
+    other = RandomConvEncoder(image_size=32, patch_size=8, embed_dim=16, hidden_dim=8, seed=1)
+    before = enc.identity["weights_sha256"]
+    enc.load_state_dict(other.state_dict())
+    assert enc.identity["weights_sha256"] == other.identity["weights_sha256"] != before
