@@ -270,7 +270,7 @@ class LiberoEnv(_TorchRLLiberoEnv):
         for cam in self.camera_names:
             frame = obs.get(f"{cam}_image") if self.render_images else None
             if frame is None:
-                frames.append(torch.zeros(3, s, s, dtype=torch.uint8))
+                frames.append(torch.from_numpy(np.zeros((3, s, s), np.uint8)))
             else:
                 frames.append(self._read_image(frame))  # flipped upright, CHW
         return torch.stack(frames)

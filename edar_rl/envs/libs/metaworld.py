@@ -397,7 +397,8 @@ class MetaWorldWrapper(_EnvWrapper):
                 out.set(self.image_key, self.render_views())
             else:
                 s = self.image_size
-                out.set(self.image_key, torch.zeros(len(self.camera_names), 3, s, s, dtype=torch.uint8))
+                # numpy's calloc: torch.zeros fills in parallel and stalls on a busy 2-core machine
+                out.set(self.image_key, torch.from_numpy(np.zeros((len(self.camera_names), 3, s, s), np.uint8)))
         if self.device is not None:
             out = out.to(self.device)
         return out
