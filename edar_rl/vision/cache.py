@@ -156,10 +156,10 @@ class _FrameSource:
         if isinstance(source, ReplayBuffer):
             source = source.storage
         if isinstance(source, TensorStorage):
-            length = len(source)
-            source = source._storage  # the TensorDict behind the storage (public: .get would copy)
-            if not isinstance(source, TensorDictBase):
-                raise TypeError("build_feature_cache: the storage holds no TensorDict yet (empty?)")
+            if len(source) == 0:
+                raise ValueError("build_feature_cache: the storage is empty")
+            # a slice of a tensor storage is a view (memory-mapped rows stay on disk)
+            source = source.get(slice(0, len(source)))
         if not isinstance(source, TensorDictBase):
             raise TypeError(
                 "build_feature_cache: source must be a TensorDict, a TorchRL TensorStorage / "

@@ -82,7 +82,7 @@ class VisualTokens(Transform):
         tokens_key: where the tokens go (default :data:`~edar_rl.keys.VISUAL_TOKENS_KEY`).
         keep_images: keep the raw images in the output (default ``True``); ``False``
             deletes them, which saves replay-buffer memory.
-        batch_size: encode at most this many observations at a time (bounds memory
+        encode_batch_size: encode at most this many observations at a time (bounds memory
             on large replay-buffer samples); ``None`` encodes all at once.
 
     Examples:
@@ -100,21 +100,21 @@ class VisualTokens(Transform):
         image_key: NestedKey = IMAGE_KEY,
         tokens_key: NestedKey = VISUAL_TOKENS_KEY,
         keep_images: bool = True,
-        batch_size: int | None = None,
+        encode_batch_size: int | None = None,
     ) -> None:
         if not isinstance(encoder, ImageEncoder):
             raise TypeError(
                 f"VisualTokens expects an ImageEncoder (see edar_rl.vision.make_image_encoder), "
                 f"got {type(encoder).__name__}"
             )
-        if batch_size is not None and batch_size < 1:
-            raise ValueError(f"VisualTokens: batch_size must be >= 1 or None, got {batch_size}")
+        if encode_batch_size is not None and encode_batch_size < 1:
+            raise ValueError(f"VisualTokens: encode_batch_size must be >= 1 or None, got {encode_batch_size}")
         super().__init__(in_keys=[image_key], out_keys=[tokens_key])
         self.encoder = encoder
         self.image_key = unravel_key(image_key)
         self.tokens_key = unravel_key(tokens_key)
         self.keep_images = keep_images
-        self.batch_size = batch_size
+        self.encode_batch_size = encode_batch_size
 
     def _apply_transform(self, images: torch.Tensor) -> torch.Tensor:
         check_images(images, min_dims=4, name=f"VisualTokens[{self.image_key!r}]")
@@ -123,7 +123,7 @@ class VisualTokens(Transform):
         num_tokens = self.encoder.num_tokens(images.shape[-4])
         if flat.shape[0] == 0:
             return torch.zeros(*lead, num_tokens, self.encoder.embed_dim, device=images.device)
-        step = flat.shape[0] if self.batch_size is None else self.batch_size
+        step = flat.shape[0] if self.encode_batch_size is None else self.encode_batch_size
         tokens = torch.cat([self.encoder(flat[i : i + step]) for i in range(0, flat.shape[0], step)])
         return tokens.reshape(*lead, num_tokens, self.encoder.embed_dim).to(images.device)
 

@@ -72,7 +72,7 @@ class TestVisualTokens:
 
     @pytest.mark.parametrize("batch", [(), (4,), (2, 3)])
     def test_no_env(self, batch):
-        t = VisualTokens(_encoder(), batch_size=3)
+        t = VisualTokens(_encoder(), encode_batch_size=3)
         images = torch.randint(0, 256, (*batch, NUM_VIEWS, 3, 40, 40), dtype=torch.uint8)
         td = TensorDict({IMAGE_KEY: images, ("next", *IMAGE_KEY): images.flip(-1)}, batch_size=batch)
         out = t(td)
