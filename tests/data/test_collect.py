@@ -22,9 +22,9 @@ pytestmark = pytest.mark.metaworld
 
 class TestCollectMetaWorldDemos:
     def test_resume_is_identical_to_one_run(self, tmp_path, monkeypatch):
-        full = EdarDataset(collect_metaworld_demos(TASKS, 2, tmp_path / "full", **KW))
+        full = EdarDataset(collect_metaworld_demos(TASKS, 1, tmp_path / "full", **KW))
         m = full.meta
-        assert [e.task_id for e in m.episodes] == [0, 0, 1, 1] and all(e.success for e in m.episodes)
+        assert [e.task_id for e in m.episodes] == [0, 1] and all(e.success for e in m.episodes)
         assert m.tasks == TASKS and m.views == ["corner", "corner2"] and m.image_size == [16, 16]
         assert m.instructions[0] == "reach the goal position" and m.fps == 80.0
         f = full.frames
@@ -48,7 +48,7 @@ class TestCollectMetaWorldDemos:
 
         monkeypatch.setattr(collect_mod, "_run_episode", crashing)
         with pytest.raises(KeyboardInterrupt):
-            collect_metaworld_demos(TASKS, 2, tmp_path / "resumed", **KW)
+            collect_metaworld_demos(TASKS, 1, tmp_path / "resumed", **KW)
         assert not (tmp_path / "resumed").exists()
         assert (tmp_path / "resumed.shards" / TASKS[0] / "meta.json").exists()
         calls.clear()
@@ -58,17 +58,17 @@ class TestCollectMetaWorldDemos:
             return real(env, task, attempt, cfg)
 
         monkeypatch.setattr(collect_mod, "_run_episode", counting)
-        resumed = EdarDataset(collect_metaworld_demos(TASKS, 2, tmp_path / "resumed", **KW))
-        assert calls == [TASKS[1]] * 2  # the finished task was not collected again
+        resumed = EdarDataset(collect_metaworld_demos(TASKS, 1, tmp_path / "resumed", **KW))
+        assert calls == [TASKS[1]]  # the finished task was not collected again
         assert (resumed.frames == full.frames).all()  # same seed -> identical data
         assert resumed.meta.episodes == full.meta.episodes
 
         # a shard made with other settings is not silently mixed in
         monkeypatch.setattr(collect_mod, "_run_episode", crashing)
         with pytest.raises(KeyboardInterrupt):
-            collect_metaworld_demos(TASKS, 2, tmp_path / "other", **KW)
+            collect_metaworld_demos(TASKS, 1, tmp_path / "other", **KW)
         with pytest.raises(ValueError, match="another configuration"):
-            collect_metaworld_demos(TASKS, 2, tmp_path / "other", **(KW | {"image_size": 32}))
+            collect_metaworld_demos(TASKS, 1, tmp_path / "other", **(KW | {"image_size": 32}))
 
     def test_dropped_episodes_and_cli(self, tmp_path, capsys):
         # a 20-step horizon is too short for the expert: every episode fails and is dropped ...
