@@ -341,6 +341,27 @@ class FeatureCache:
                     f"differ; source {frames.description}). {hint}"
                 )
 
+    def verify_source(self, source: Any, *, image_key: NestedKey = IMAGE_KEY) -> None:
+        """Full check that ``source`` holds exactly the frames the cache was built from.
+
+        :meth:`open` compares a cheap fingerprint (a few frames); this re-hashes every
+        frame, block by block, against the hashes recorded while encoding.
+
+        Raises:
+            CacheMismatchError: naming the first block (frame range) that differs.
+        """
+        self.check_compatible(source=source, image_key=image_key)
+        frames = _FrameSource(source, image_key)
+        block = int(self.manifest["block_size"])
+        for i, expected in enumerate(self.manifest["block_sha256"]):
+            start, stop = i * block, min((i + 1) * block, len(self))
+            got = hashlib.sha256(frames.images(start, stop).contiguous().numpy().tobytes()).hexdigest()
+            if got != expected:
+                raise CacheMismatchError(
+                    f"feature cache '{self.path}': frames {start}..{stop - 1} of the source differ "
+                    "from those the cache was built from. Rebuild it with overwrite=True."
+                )
+
     # -- reading ---------------------------------------------------------------------
     @property
     def identity(self) -> dict[str, Any]:

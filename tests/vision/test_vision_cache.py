@@ -162,6 +162,16 @@ class TestBuildFeatureCache:
         with pytest.raises(CacheMismatchError, match="covers 37 frames"):
             FeatureCache.open(tmp_path / "c", source=_frames(num_frames=30))
 
+    def test_verify_source_checks_every_frame(self, tmp_path):
+        frames = _frames()
+        cache = build_feature_cache(frames, _encoder(), tmp_path / "c", block_size=8, progress=False)
+        cache.verify_source(frames)
+        changed = frames.clone()
+        changed.get(IMAGE_KEY)[11, 0, 0, 0, 0] ^= 1  # one pixel of a frame the fingerprint skips
+        FeatureCache.open(tmp_path / "c", source=changed)  # the cheap fingerprint misses it...
+        with pytest.raises(CacheMismatchError, match=r"frames 8\.\.15 of the source differ"):
+            cache.verify_source(changed)  # ...the full check does not
+
     def test_cache_key_separates_encoders(self):
         shape = (M, 3, S, S)
         assert cache_key(_encoder(), shape) == cache_key(_encoder(), shape)
