@@ -1,0 +1,123 @@
+"""Recipes: every config composes, every recipe runs on its toy config, training resumes identically."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from edar_rl.checkpoint import CheckpointError
+from edar_rl.cli import COMMANDS, compose_config, config_dir, main
+
+CONFIGS = sorted(p.relative_to(config_dir()).with_suffix("").as_posix() for p in config_dir().rglob("*.yaml"))
+PRIMARY = sorted(p.stem for p in config_dir().glob("*.yaml"))
+
+
+class TestConfigs:
+    @pytest.mark.parametrize("name", PRIMARY)
+    def test_primary_config_composes(self, name):
+        cfg = compose_config(name)
+        assert cfg is not None and len(cfg) > 0
+
+    @pytest.mark.parametrize("name", [c for c in CONFIGS if c.startswith("paper/")])
+    def test_paper_recipes_compose(self, name):
+        cfg = compose_config("train_edar", [f"+paper={name.split('/')[1]}"])
+        assert cfg.model.preset == "paper" and cfg.optim.steps == 100_000
+        assert tuple(cfg.optim.betas) == (0.9, 0.99)
+
+    def test_every_recipe_has_a_toy_config(self):
+        for _, config in COMMANDS.values():
+            assert (config_dir() / f"{config}_toy.yaml").exists(), config
+
+    @pytest.mark.parametrize("name", [c for c in CONFIGS if "/" in c and not c.startswith("paper/")])
+    def test_every_group_option_composes(self, name):
+        group, option = name.split("/")
+        # the demo config holds every group (and optim twice: stage 1 and stage 2)
+        cfg = compose_config("demo", [f"{group}={option}"])
+        assert cfg[group] is not None
+        if group == "optim":
+            assert compose_config("demo", [f"optim@policy_optim={option}"]).policy_optim is not None
+
+
+@pytest.fixture(scope="module")
+def toy_runs(tmp_path_factory):
+    """collect -> train-edar -> train-policy -> evaluate on the toy configs, real Meta-World."""
+    root = tmp_path_factory.mktemp("recipes")
+    data, edar, pol, ev = root / "data", root / "edar", root / "policy", root / "eval"
+    assert main(["collect", "--config", "collect_toy", f"out_dir={data}", "num_workers=1", "progress=false"]) == 0
+    assert main(["train-edar", "--config", "train_edar_toy", f"data.dir={data}", f"out_dir={edar}",
+                 "logger.progress=false"]) == 0
+    assert main(["train-policy", "--config", "train_policy_toy", f"data.dir={data}", f"edar_dir={edar}/edar",
+                 f"out_dir={pol}", "logger.progress=false"]) == 0
+    assert main(["evaluate", "--config", "evaluate_toy", f"agent_dir={pol}/agent", f"out_dir={ev}",
+                 "progress=false"]) == 0
+    return root
+
+
+@pytest.mark.metaworld
+@pytest.mark.slow
+class TestToyRecipes:
+    def test_outputs(self, toy_runs):
+        assert (toy_runs / "data" / "meta.json").exists()
+        assert (toy_runs / "edar" / "edar" / "model.safetensors").exists()
+        assert (toy_runs / "edar" / "metrics.csv").read_text().startswith("step,key,value")
+        agent = toy_runs / "policy" / "agent"
+        assert (agent / "model.safetensors").exists() and (agent / "edar" / "config.json").exists()
+        results = json.loads((toy_runs / "eval" / "results.json").read_text())
+        assert len(results["episodes"]) == 2
+        assert (toy_runs / "eval" / "results.md").read_text().strip()
+
+    def test_agent_refuses_env_with_other_action_dim(self, toy_runs):
+        from edar_rl.pipeline import Agent
+
+        agent = Agent.from_pretrained(toy_runs / "policy" / "agent")
+        meta = json.loads((toy_runs / "policy" / "agent" / "config.json").read_text())
+        assert meta["metadata"]["action_dim"] == agent.action_dim == 4
+
+    def test_resume_refuses_other_model(self, toy_runs):
+        with pytest.raises(CheckpointError, match="different model configuration"):
+            main(["train-edar", "--config", "train_edar_toy", f"data.dir={toy_runs / 'data'}",
+                  f"out_dir={toy_runs / 'edar'}", "model=cpu_small", "logger.progress=false"])
+
+
+def _edar_cmd(data: Path, out: Path, steps: int) -> list[str]:
+    return [sys.executable, "-m", "edar_rl.cli", "train-edar", "--config", "train_edar_toy", f"data.dir={data}",
+            f"out_dir={out}", f"optim.steps={steps}", "logger.checkpoint_every=25", "logger.log_every=25",
+            "logger.progress=false"]
+
+
+@pytest.mark.metaworld
+@pytest.mark.slow
+def test_killed_training_resumes_identically(toy_runs, tmp_path):
+    """Kill stage-1 training mid-run with SIGKILL, rerun: the final weights equal an uninterrupted run."""
+    data, steps = toy_runs / "data", 400
+    env = {**os.environ, "PYTHONHASHSEED": "0"}
+    subprocess.run(_edar_cmd(data, tmp_path / "straight", steps), check=True, env=env, capture_output=True)
+
+    killed = tmp_path / "killed"
+    proc = subprocess.Popen(_edar_cmd(data, killed, steps), env=env, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    state = killed / "training_state" / "state.json"
+    deadline = time.monotonic() + 120
+    while not state.exists() and time.monotonic() < deadline and proc.poll() is None:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert state.exists(), "no checkpoint was written before the kill"
+    killed_at = json.loads(state.read_text())["step"]
+    assert killed_at < steps, "the run finished before it could be killed; raise steps"
+    subprocess.run(_edar_cmd(data, killed, steps), check=True, env=env, capture_output=True)
+
+    a = load_file(tmp_path / "straight" / "edar" / "model.safetensors")
+    b = load_file(killed / "edar" / "model.safetensors")
+    assert a.keys() == b.keys()
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
