@@ -1,0 +1,231 @@
+"""Collection throughput through :class:`~edar_rl.envs.transforms.LatentActionTransform`.
+
+Compares, on Meta-World ``reach-v3`` with a TorchRL :class:`~torchrl.collectors.Collector`:
+
+* **baseline** — plain :class:`~torchrl.envs.transforms.MultiAction` (``reward_aggregation="sum"``)
+  executing pre-decoded raw chunks of ``n_exec = 8`` actions: no decoder in the loop;
+* **latent** — ``LatentActionTransform(edar)``: the policy emits the latents those chunks were
+  decoded from, and the transform decodes (frozen EDAR decoder), un-normalises, clips and executes
+  them through ``MultiAction``.
+
+Both execute exactly the same actions (the chunks are the transform's own decode of a fixed,
+seeded list of latents), so the ratio ``latent / baseline`` is the cost of decoding in the loop.
+Settings:
+
+1. ``no_render``: the env without cameras;
+2. ``render``: one corner camera at 64 px (fast settings), ``VisualTokens`` appended after the
+   executor (so it runs once per chunk). The baseline renders every inner step (what a
+   ``MultiAction`` user gets); the latent path is measured both with the same rendering work
+   (``render_inner_steps=True``, isolating the decoder) and with its default of rendering only
+   the observation the policy sees (``render_inner_steps=False``).
+
+Each configuration runs ``--repeats`` times, interleaved with its baseline (the 2 CPU cores
+are shared); the median is reported. Frames are collector frames (one per chunk); env steps/s
+count the executed base-env steps.
+
+Run::
+
+    MUJOCO_GL=egl .venv/bin/python benchmarks/bench_transform.py           # ~3 min on 2 cores
+    MUJOCO_GL=egl .venv/bin/python benchmarks/bench_transform.py --quick   # smoke run
+
+Writes ``bench_transform.json`` and ``bench_transform.md`` under ``--out``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import platform
+import statistics
+import time
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torchrl.collectors import Collector
+from torchrl.envs import TransformedEnv
+from torchrl.envs.transforms import MultiAction
+
+from edar_rl.data.normalization import NormalizationStats
+from edar_rl.envs.libs.metaworld import MetaWorldEnv
+from edar_rl.envs.transforms import LatentActionTransform
+from edar_rl.keys import ACTION_CHUNK_KEY, EXECUTED_STEPS_KEY, LATENT_KEY
+from edar_rl.modules import EDAR, EDARConfig
+from edar_rl.vision import VisualTokens, make_image_encoder
+
+logger = logging.getLogger("bench_transform")
+
+TASK = "reach-v3"
+A, H, N_EXEC = 4, 16, 8
+
+
+class ReplayPolicy(TensorDictModuleBase):
+    """Emits a fixed sequence of precomputed entries (latents or chunks), one per call."""
+
+    def __init__(self, values: torch.Tensor, out_key):
+        super().__init__()
+        self.values = values
+        self.out_key = out_key
+        self.in_keys = []
+        self.out_keys = [out_key]
+        self.i = 0
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        tensordict.set(self.out_key, self.values[self.i % len(self.values)].expand(*tensordict.shape, *self.values.shape[1:]))
+        self.i += 1
+        return tensordict
+
+
+def _edar(preset: str, context_dim: int, num_tokens: int) -> EDAR:
+    torch.manual_seed(0)
+    cfg = EDARConfig.from_preset(preset, action_dim=A, chunk_size=H, context_dim=context_dim, num_context_tokens=num_tokens)
+    stats = NormalizationStats.from_data(action=torch.randn(1000, A, generator=torch.Generator().manual_seed(0)) * 0.5)
+    return EDAR(cfg, metadata={"normalization": stats.to_dict()})
+
+
+def _base(render: bool) -> MetaWorldEnv:
+    if render:
+        return MetaWorldEnv(TASK, camera_names=("corner",), image_size=64, seed=0)
+    return MetaWorldEnv(TASK, render=False, seed=0)
+
+
+def _collect(env: TransformedEnv, policy: ReplayPolicy, frames: int) -> dict[str, float]:
+    env.rollout(2, policy)  # warm-up outside the timing: renderer/GL context, first-call allocations
+    policy.i = 0
+    collector = Collector(env, policy, frames_per_batch=frames, total_frames=frames, auto_register_policy_transforms=False)
+    try:
+        t0 = time.perf_counter()
+        batch = next(iter(collector))
+        dt = time.perf_counter() - t0
+    finally:
+        collector.shutdown()
+    key = ("next", *EXECUTED_STEPS_KEY)
+    steps = int(batch[key].sum()) if key in batch.keys(True, True) else None
+    return {"seconds": dt, "frames": frames, "frames_per_s": frames / dt, "env_steps": steps}
+
+
+def run(args: argparse.Namespace) -> dict:
+    torch.set_num_threads(1)  # the collector loop is sequential; avoid oversubscribing the shared cores
+    results: dict = {
+        "task": TASK,
+        "n_exec": N_EXEC,
+        "chunk_size": H,
+        "frames_per_measurement": {"no_render": args.frames, "render": args.frames_render},
+        "repeats": args.repeats,
+        "torch": torch.__version__,
+        "platform": platform.platform(),
+        "cpu_count": os.cpu_count(),
+        # the machine is shared with other jobs: the load says how contended the timings were
+        "load_average_at_start": os.getloadavg(),
+        "configs": [],
+    }
+    settings = [("no_render", False, args.frames), ("render", True, args.frames_render)]
+    for preset in args.presets:
+        for setting, render, frames in settings:
+            enc = make_image_encoder("offline", image_size=64, patch_size=8, embed_dim=64, token_grid=(4, 4))
+            edar = _edar(preset, context_dim=enc.embed_dim, num_tokens=enc.num_tokens(1))
+            gen = torch.Generator().manual_seed(1)
+            latents = torch.randn(64, edar.config.num_latent_tokens, edar.config.latent_dim, generator=gen)
+            decoder = LatentActionTransform(edar, n_exec=N_EXEC)
+            # the baseline's chunks: the transform's own decode, clipped to Meta-World's [-1, 1]
+            chunks = decoder.inv(TensorDict({LATENT_KEY: latents}, [64]))[("edar", "executed_chunk")].clamp(-1, 1)
+
+            def make(kind: str) -> tuple[TransformedEnv, ReplayPolicy]:
+                env = TransformedEnv(_base(render))
+                if kind == "baseline":
+                    env.append_transform(MultiAction(action_key="action", chunk_key=ACTION_CHUNK_KEY, reward_aggregation="sum"))
+                    policy = ReplayPolicy(chunks, ACTION_CHUNK_KEY)
+                else:
+                    env.append_transform(LatentActionTransform(edar, n_exec=N_EXEC, render_inner_steps=kind == "latent_same_render"))
+                    policy = ReplayPolicy(latents, LATENT_KEY)
+                if render:
+                    env.append_transform(VisualTokens(enc))
+                return env, policy
+
+            kinds = ["baseline", "latent_same_render", "latent"] if render else ["baseline", "latent"]
+            runs: dict[str, list[dict]] = {k: [] for k in kinds}
+            for r in range(args.repeats):
+                for kind in kinds:
+                    env, policy = make(kind)
+                    runs[kind].append(_collect(env, policy, frames))
+                    try:
+                        env.close()
+                    except RuntimeError:  # already closed by the collector
+                        pass
+                    logger.info("%s %s %s repeat %d: %.1f frames/s", preset, setting, kind, r, runs[kind][-1]["frames_per_s"])
+            med = {k: statistics.median(x["frames_per_s"] for x in v) for k, v in runs.items()}
+            steps = next((x["env_steps"] for x in runs["latent"] if x["env_steps"] is not None), None)
+            cfg = {
+                "edar_preset": preset,
+                "setting": setting,
+                "median_frames_per_s": med,
+                "env_steps_per_frame": steps / frames if steps else None,
+                "ratio_latent_vs_baseline": med["latent"] / med["baseline"],
+                "runs": runs,
+            }
+            if render:
+                cfg["ratio_latent_same_render_vs_baseline"] = med["latent_same_render"] / med["baseline"]
+            results["configs"].append(cfg)
+    results["load_average_at_end"] = os.getloadavg()
+    return results
+
+
+def to_markdown(res: dict) -> str:
+    lines = [
+        "# LatentActionTransform collection throughput",
+        "",
+        f"Meta-World `{res['task']}`, chunks of H={res['chunk_size']}, first n_exec={res['n_exec']} executed, "
+        f"TorchRL Collector, median of {res['repeats']} interleaved runs; {res['cpu_count']} CPU cores (shared), "
+        f"torch {res['torch']}, load average {res['load_average_at_start'][0]:.1f} at start and "
+        f"{res['load_average_at_end'][0]:.1f} at end. A frame is one chunk (one policy call).",
+        "",
+        "| EDAR preset | setting | baseline MultiAction (frames/s) | LatentActionTransform, same rendering | "
+        "LatentActionTransform, default | ratio (same work) | ratio (default) |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for c in res["configs"]:
+        m = c["median_frames_per_s"]
+        same = m.get("latent_same_render", m["latent"])
+        ratio_same = c.get("ratio_latent_same_render_vs_baseline", c["ratio_latent_vs_baseline"])
+        lines.append(
+            f"| {c['edar_preset']} | {c['setting']} | {m['baseline']:.1f} | {same:.1f} | {m['latent']:.1f} | "
+            f"{ratio_same:.3f} | {c['ratio_latent_vs_baseline']:.3f} |"
+        )
+    lines += [
+        "",
+        "*Same work*: both paths render the same observations (no rendering, or every inner step), so the "
+        "ratio is the cost of decoding the latent in the loop (goal: within 10%, ratio >= 0.90). *Default*: "
+        "the transform renders only the last step of each chunk (`render_inner_steps=False`), which plain "
+        "MultiAction cannot do.",
+        "",
+    ]
+    return "\n".join(lines)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "transform")
+    parser.add_argument("--frames", type=int, default=150, help="chunks per measurement without rendering")
+    parser.add_argument("--frames-render", type=int, default=40, help="chunks per measurement with rendering")
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--presets", nargs="+", default=["cpu_small", "paper"])
+    parser.add_argument("--quick", action="store_true", help="smoke run: few frames, one repeat")
+    args = parser.parse_args()
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    if args.quick:
+        args.frames, args.frames_render, args.repeats, args.presets = 20, 5, 1, ["cpu_small"]
+    res = run(args)
+    args.out.mkdir(parents=True, exist_ok=True)
+    stem = "bench_transform_quick" if args.quick else "bench_transform"
+    (args.out / f"{stem}.json").write_text(json.dumps(res, indent=2))
+    (args.out / f"{stem}.md").write_text(to_markdown(res))
+    print(to_markdown(res))
+
+
+if __name__ == "__main__":
+    main()
