@@ -21,17 +21,13 @@ from typing import Any
 
 import torch
 from omegaconf import DictConfig
-from tqdm.auto import tqdm
-
 from edar_rl.objectives import EDARLoss, make_edar_optimizer
-from edar_rl.training import TRAINING_STATE_DIR, load_training_state, save_training_state
 from recipes.utils import (
-    MetricLogger,
-    Timer,
     context_shape,
     make_chunk_dataset,
     make_context_spec,
     make_edar,
+    run_training,
     sample_batch,
     seed_everything,
     to_container,
@@ -58,42 +54,11 @@ def main(cfg: DictConfig) -> dict[str, Any]:
                                        betas=tuple(o.betas))
     gen = torch.Generator().manual_seed(int(cfg.seed))
 
-    state_dir = out_dir / TRAINING_STATE_DIR
-    start = 0
-    if state_dir.exists():
-        start = load_training_state(state_dir, model=edar, optimizer=optim, scheduler=sched,
-                                    generators={"data": gen})["step"]
-        logger.info("resuming stage 1 from step %d (%s)", start, state_dir)
-    log = MetricLogger(out_dir, tensorboard=bool(cfg.logger.tensorboard), resume=start > 0)
-    timer = Timer()
-
-    def update(batch) -> dict[str, torch.Tensor]:
-        out = loss_fn(batch)
-        total = sum(v for k, v in out.items() if k.startswith("loss_"))
-        optim.zero_grad(set_to_none=True)
-        total.backward()
-        optim.step()
-        sched.step()
-        return {**{k: v.detach() for k, v in out.items()}, "loss": total.detach()}
-
-    edar.train()
-    last: dict[str, float] = {}
-    bar = tqdm(range(start, int(o.steps)), initial=start, total=int(o.steps), desc="train-edar",
-               disable=not cfg.logger.progress)
-    for step in bar:
-        metrics = update(sample_batch(ds, spec, int(o.batch_size), gen))
-        done = step + 1
-        if done % int(cfg.logger.log_every) == 0 or done == int(o.steps):
-            last = {f"train/{k}": float(v) for k, v in metrics.items()}
-            last["train/lr"] = sched.get_last_lr()[0]
-            last["time/seconds"] = timer()
-            log.log(done, last)
-            bar.set_postfix(loss=f"{last['train/loss']:.4f}")
-        if done % int(cfg.logger.checkpoint_every) == 0 and done < int(o.steps):
-            save_training_state(state_dir, model=edar, optimizer=optim, scheduler=sched, step=done,
-                                generators={"data": gen})
-    log.close()
-    edar.eval()
+    last = run_training(
+        model=edar, loss_fn=loss_fn, optimizer=optim, scheduler=sched,
+        next_batch=lambda: sample_batch(ds, spec, int(o.batch_size), gen),
+        steps=int(o.steps), out_dir=out_dir, generators={"data": gen}, logger_cfg=cfg.logger, desc="train-edar",
+    )
     edar.save_pretrained(
         out_dir / "edar",
         metadata={
@@ -104,8 +69,6 @@ def main(cfg: DictConfig) -> dict[str, Any]:
             "steps": int(o.steps),
         },
     )
-    save_training_state(state_dir, model=edar, optimizer=optim, scheduler=sched, step=int(o.steps),
-                        generators={"data": gen})
     summary = {"edar_dir": str(out_dir / "edar"), "steps": int(o.steps), **last}
     write_json(out_dir / "summary.json", summary)
     return summary

@@ -23,21 +23,17 @@ from typing import Any
 
 import torch
 from omegaconf import DictConfig
-from tqdm.auto import tqdm
-
 from edar_rl import keys as K
 from edar_rl.modules import EDAR
 from edar_rl.objectives.flow_matching import FlowMatchingLoss
 from edar_rl.pipeline import Agent, ContextSpec, make_instruction_encoder
 from edar_rl.policies import FlowBackboneConfig, LatentFlowPolicy
-from edar_rl.training import TRAINING_STATE_DIR, load_training_state, save_training_state
 from recipes.utils import (
-    MetricLogger,
-    Timer,
     context_shape,
     make_chunk_dataset,
     make_context_spec,
     make_instruction_config,
+    run_training,
     sample_batch,
     seed_everything,
     write_json,
@@ -109,48 +105,15 @@ def main(cfg: DictConfig) -> dict[str, Any]:
                               weight_decay=float(o.weight_decay))
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(optim, T_max=int(o.steps), eta_min=float(o.final_lr))
 
-    state_dir = out_dir / TRAINING_STATE_DIR
-    start = 0
-    if state_dir.exists():
-        start = load_training_state(state_dir, model=policy, optimizer=optim, scheduler=sched,
-                                    generators={"data": gen})["step"]
-        logger.info("resuming stage 2 from step %d", start)
-    log = MetricLogger(out_dir, tensorboard=bool(cfg.logger.tensorboard), resume=start > 0)
-    timer = Timer()
-
-    def update(batch) -> dict[str, torch.Tensor]:
-        out = loss_fn(batch)
-        total = sum(v for k, v in out.items() if k.startswith("loss_"))
-        optim.zero_grad(set_to_none=True)
-        total.backward()
-        torch.nn.utils.clip_grad_norm_(policy.parameters(), 1.0)
-        optim.step()
-        sched.step()
-        return {**{k: v.detach() for k, v in out.items()}, "loss": total.detach()}
-
-    policy.train()
-    last: dict[str, float] = {}
-    bar = tqdm(range(start, int(o.steps)), initial=start, total=int(o.steps), desc=f"train-policy[{interface}]",
-               disable=not cfg.logger.progress)
-    for step in bar:
-        metrics = update(targets(sample_batch(ds, spec, int(o.batch_size), gen)))
-        done = step + 1
-        if done % int(cfg.logger.log_every) == 0 or done == int(o.steps):
-            last = {f"train/{k}": float(v) for k, v in metrics.items()}
-            last["train/lr"] = sched.get_last_lr()[0]
-            last["time/seconds"] = timer()
-            log.log(done, last)
-            bar.set_postfix(loss=f"{last['train/loss']:.4f}")
-        if done % int(cfg.logger.checkpoint_every) == 0 and done < int(o.steps):
-            save_training_state(state_dir, model=policy, optimizer=optim, scheduler=sched, step=done,
-                                generators={"data": gen})
-    log.close()
-    policy.eval()
+    last = run_training(
+        model=policy, loss_fn=loss_fn, optimizer=optim, scheduler=sched,
+        next_batch=lambda: targets(sample_batch(ds, spec, int(o.batch_size), gen)),
+        steps=int(o.steps), out_dir=out_dir, generators={"data": gen}, logger_cfg=cfg.logger,
+        desc=f"train-policy[{interface}]", grad_clip=1.0,
+    )
     agent = Agent(policy, edar, context=spec, normalization=ds.normalizer, instruction=instruction,
                   n_exec=int(cfg.policy.n_exec), chunk_size=ds.chunk_size, action_dim=action_dim)
     agent.save_pretrained(out_dir / "agent")
-    save_training_state(state_dir, model=policy, optimizer=optim, scheduler=sched, step=int(o.steps),
-                        generators={"data": gen})
     summary = {"agent_dir": str(out_dir / "agent"), "interface": interface, "steps": int(o.steps), **last}
     write_json(out_dir / "summary.json", summary)
     return summary

@@ -160,3 +160,72 @@ class Timer:
 
 def read_json(path: str | Path) -> Any:
     return json.loads(Path(path).read_text())
+
+
+def run_training(
+    *,
+    model: torch.nn.Module,
+    loss_fn: torch.nn.Module,
+    optimizer: torch.optim.Optimizer,
+    scheduler: torch.optim.lr_scheduler.LRScheduler,
+    next_batch,
+    steps: int,
+    out_dir: Path,
+    generators: dict[str, torch.Generator],
+    logger_cfg: DictConfig,
+    desc: str,
+    grad_clip: float | None = None,
+) -> dict[str, float]:
+    """The training loop both stages share: resume, ``update`` closure, metrics, periodic state.
+
+    Resumes from ``out_dir/training_state`` when it exists (model, optimiser,
+    scheduler, step and RNG, so the run continues identically), logs ``train/*``
+    and ``time/*`` every ``log_every`` steps, and writes the resumable state every
+    ``checkpoint_every`` steps and at the end. Returns the last logged metrics.
+    """
+    from tqdm.auto import tqdm
+
+    from edar_rl.training import TRAINING_STATE_DIR, load_training_state, save_training_state
+
+    state_dir = Path(out_dir) / TRAINING_STATE_DIR
+    start = 0
+    if state_dir.exists():
+        start = load_training_state(state_dir, model=model, optimizer=optimizer, scheduler=scheduler,
+                                    generators=generators)["step"]
+        logger.info("%s: resuming from step %d (%s)", desc, start, state_dir)
+    log = MetricLogger(out_dir, tensorboard=bool(logger_cfg.tensorboard), resume=start > 0)
+    timer = Timer()
+
+    def update(batch) -> dict[str, torch.Tensor]:
+        out = loss_fn(batch)
+        total = sum(v for k, v in out.items() if k.startswith("loss_"))
+        optimizer.zero_grad(set_to_none=True)
+        total.backward()
+        if grad_clip is not None:
+            torch.nn.utils.clip_grad_norm_(model.parameters(), grad_clip)
+        optimizer.step()
+        scheduler.step()
+        return {**{k: v.detach() for k, v in out.items()}, "loss": total.detach()}
+
+    def save(step: int) -> None:
+        save_training_state(state_dir, model=model, optimizer=optimizer, scheduler=scheduler, step=step,
+                            generators=generators)
+
+    model.train()
+    last: dict[str, float] = {}
+    bar = tqdm(range(start, steps), initial=start, total=steps, desc=desc, disable=not logger_cfg.progress)
+    for step in bar:
+        metrics = update(next_batch())
+        done = step + 1
+        if done % int(logger_cfg.log_every) == 0 or done == steps:
+            last = {f"train/{k}": float(v) for k, v in metrics.items()}
+            last["train/lr"] = scheduler.get_last_lr()[0]
+            last["time/seconds"] = timer()
+            log.log(done, last)
+            bar.set_postfix(loss=f"{last['train/loss']:.4f}")
+        if done % int(logger_cfg.checkpoint_every) == 0 and done < steps:
+            save(done)
+    save(steps)
+    log.close()
+    model.eval()
+    return last
