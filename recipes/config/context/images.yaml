@@ -4,4 +4,4 @@ kind: images
 camera_names: [corner, corner2]
 image_size: 64
 encoder: offline
-encoder_kwargs: {}
+encoder_kwargs: {token_grid: 2}   # 2x2 pooled tokens per view: 8 context tokens
