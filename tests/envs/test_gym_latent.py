@@ -1,0 +1,131 @@
+"""LatentGymEnv: gymnasium/stable-baselines3 view of EDAR's latent action space (decoding inside TorchRL)."""
+
+from __future__ import annotations
+
+import importlib.util
+
+import numpy as np
+import pytest
+import torch
+
+from edar_rl import keys as K
+from edar_rl.data.normalization import NormalizationStats
+from edar_rl.modules import EDAR, EDARConfig
+
+_has_metaworld = importlib.util.find_spec("metaworld") is not None
+_has_sb3 = importlib.util.find_spec("stable_baselines3") is not None
+pytestmark = [
+    pytest.mark.metaworld,
+    pytest.mark.skipif(not _has_metaworld, reason="pip install edar-rl[metaworld]"),
+]
+
+CHUNK, N_EXEC, MAX_STEPS = 16, 8, 40  # 5 gym steps (chunks) per episode
+
+
+def _edar() -> EDAR:
+    torch.manual_seed(0)
+    cfg = EDARConfig.from_preset("cpu_tiny", action_dim=4, chunk_size=CHUNK, context_dim=8, num_context_tokens=3)
+    stats = NormalizationStats.from_data(action=torch.rand(200, 4) * 1.6 - 0.8)
+    return EDAR(cfg, metadata={"normalization": stats.to_dict()})
+
+
+def _base():
+    from edar_rl.envs.libs.metaworld import MetaWorldEnv
+
+    return MetaWorldEnv("reach-v3", render=False, camera_names=None, max_episode_steps=MAX_STEPS, seed=0)
+
+
+@pytest.fixture
+def edar() -> EDAR:
+    return _edar()
+
+
+@pytest.fixture
+def gym_env(edar):
+    from edar_rl.envs.gym_latent import LatentGymEnv, latent_statistics
+
+    loc, scale = latent_statistics(edar, torch.randn(64, CHUNK, 4).clamp(-1, 1), torch.randn(64, 3, 8))
+    env = LatentGymEnv.from_edar(edar, _base(), n_exec=N_EXEC, latent_loc=loc, latent_scale=scale)
+    yield env
+    env.close()
+
+
+class TestLatentGymEnv:
+    def test_spaces(self, gym_env, edar):
+        cfg = edar.config
+        assert gym_env.action_space.shape == (cfg.num_latent_tokens * cfg.latent_dim,)
+        assert float(gym_env.action_space.low.min()) == -1.0 and float(gym_env.action_space.high.max()) == 1.0
+        assert gym_env.observation_space.shape == (4 + 39,)
+        assert gym_env.observation_space.dtype == np.float32
+
+    def test_check_env(self, gym_env):
+        from stable_baselines3.common.env_checker import check_env
+
+        check_env(gym_env, warn=True, skip_render_check=True)
+
+    def test_step_decodes_through_the_transform(self, gym_env, edar):
+        # What ran in the simulator equals decode(loc + bound * scale * a), un-normalised, clipped, first n_exec.
+        obs, info = gym_env.reset(seed=3)
+        assert gym_env.observation_space.contains(obs)
+        a = np.random.default_rng(0).uniform(-1, 1, gym_env.action_space.shape).astype(np.float32)
+        obs, reward, terminated, truncated, info = gym_env.step(a)
+        z = gym_env.latent_loc + gym_env.latent_bound * gym_env.latent_scale * torch.from_numpy(a).reshape(
+            gym_env.latent_shape
+        )
+        with torch.no_grad():
+            expected = edar.decode_actions(z[None])[0]
+        stats = NormalizationStats.from_dict(edar.metadata["normalization"])
+        expected = stats.unnormalize_action(expected)[:N_EXEC].clamp(-1, 1)
+        np.testing.assert_allclose(info["executed_chunk"], expected.numpy(), atol=1e-5)
+        assert info["executed_steps"] == N_EXEC
+        assert isinstance(reward, float) and np.isfinite(reward)
+        assert isinstance(info["success"], bool)
+        assert not terminated and not truncated
+
+    def test_episode_truncates_after_max_steps(self, gym_env):
+        gym_env.reset(seed=0)
+        a = np.zeros(gym_env.action_space.shape, np.float32)
+        flags = [gym_env.step(a)[2:4] for _ in range(MAX_STEPS // N_EXEC)]
+        assert flags[-1] == (False, True) and all(f == (False, False) for f in flags[:-1])
+        with pytest.raises(RuntimeError, match="call reset"):
+            gym_env.step(a)
+
+    def test_action_latent_roundtrip(self, gym_env):
+        a = np.linspace(-1, 1, gym_env.action_space.shape[0]).astype(np.float32)
+        np.testing.assert_allclose(gym_env.latent_to_action(gym_env.action_to_latent(a)), a, atol=1e-6)
+
+    def test_errors(self, edar):
+        from torchrl.envs import TransformedEnv
+
+        from edar_rl.envs.gym_latent import LatentGymEnv
+
+        base = _base()
+        with pytest.raises(ValueError, match="LatentActionTransform"):
+            LatentGymEnv(base)
+        with pytest.raises(KeyError, match="edar_rl|observations present"):
+            LatentGymEnv.from_edar(edar, base, obs_keys=(K.VISUAL_TOKENS_KEY,))
+        with pytest.raises(ValueError, match="latent_bound"):
+            LatentGymEnv.from_edar(edar, base, latent_bound=0.0)
+        assert isinstance(base, TransformedEnv) is False
+        base.close()
+
+    @pytest.mark.slow
+    @pytest.mark.skipif(not _has_sb3, reason="pip install stable-baselines3")
+    def test_ppo_learns_a_few_hundred_steps(self, gym_env):
+        # 64 gym steps = 64 decoded chunks = 512 simulator steps; PPO updates twice.
+        from stable_baselines3 import PPO
+
+        model = PPO(
+            "MlpPolicy", gym_env, n_steps=32, batch_size=16, n_epochs=2, policy_kwargs={"net_arch": [32, 32]},
+            seed=0, device="cpu",
+        )
+        before = [p.detach().clone() for p in model.policy.parameters()]
+        model.learn(total_timesteps=64)
+        assert model.num_timesteps == 64
+        assert any(not torch.equal(b, p) for b, p in zip(before, model.policy.parameters()))
+        obs, _ = gym_env.reset(seed=1)
+        action, _ = model.predict(obs, deterministic=False)
+        assert gym_env.action_space.contains(np.clip(action, -1, 1))
+        _, reward, *_, info = gym_env.step(action)
+        assert np.isfinite(info["executed_chunk"]).all() and np.abs(info["executed_chunk"]).max() <= 1.0
+        assert np.isfinite(reward)
