@@ -63,7 +63,7 @@ DecoderMask = Literal["appendix_a", "main_text"]
 #: The CPU presets keep the same structure at sizes that train in minutes on 2 cores.
 PRESETS: dict[str, dict[str, int]] = {
     "paper": dict(hidden_dim=512, num_heads=8, encoder_layers=8, decoder_layers=8, ffn_ratio=4, num_latent_tokens=4),
-    "cpu_small": dict(hidden_dim=128, num_heads=4, encoder_layers=2, decoder_layers=2, ffn_ratio=4, num_latent_tokens=4),
+    "cpu_small": dict(hidden_dim=96, num_heads=4, encoder_layers=2, decoder_layers=2, ffn_ratio=2, num_latent_tokens=4),
     "cpu_tiny": dict(hidden_dim=64, num_heads=4, encoder_layers=1, decoder_layers=1, ffn_ratio=2, num_latent_tokens=4),
 }
 

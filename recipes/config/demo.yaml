@@ -34,3 +34,6 @@ eval:
   progress: true
 logger:
   tensorboard: false
+policy:
+  # 2-core budget: a 3-block, 64-wide backbone (~165k parameters) trains 2500 steps in about a minute
+  backbone: {hidden_dim: 64, depth: 3}
