@@ -71,19 +71,24 @@ def make_encoder(name: str, image_size: int, token_grid: int | None = None) -> I
 def time_calls(fn, min_seconds: float, min_calls: int = 3) -> dict[str, float]:
     """Per-call seconds of ``fn``: one warm-up call, then at least ``min_calls`` / ``min_seconds``.
 
-    Returns the best and the median call time. Other jobs share these machines, so the
-    best call (as ``timeit`` reports) is the closer estimate of the machine's own speed;
-    the median shows what a run under the current load gets.
+    Returns the best and the median wall time of a call, and the median process CPU time
+    (all threads summed). Other jobs share these machines: the best call (as ``timeit``
+    reports) is the closer estimate of the machine's own speed, the median what a run
+    under the current load gets, and CPU time the work done, which other jobs barely
+    change.
     """
     fn()
-    times: list[float] = []
+    wall: list[float] = []
+    cpu: list[float] = []
     start = time.perf_counter()
-    while len(times) < min_calls or time.perf_counter() - start < min_seconds:
-        t0 = time.perf_counter()
+    while len(wall) < min_calls or time.perf_counter() - start < min_seconds:
+        t0, c0 = time.perf_counter(), time.process_time()
         fn()
-        times.append(time.perf_counter() - t0)
-    times.sort()
-    return {"best": times[0], "median": times[len(times) // 2], "calls": len(times)}
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+    wall.sort()
+    cpu.sort()
+    return {"best": wall[0], "median": wall[len(wall) // 2], "cpu": cpu[len(cpu) // 2], "calls": len(wall)}
 
 
 def bench_throughput(names: list[str], sizes: list[int], min_seconds: float) -> list[dict]:
@@ -103,6 +108,7 @@ def bench_throughput(names: list[str], sizes: list[int], min_seconds: float) -> 
                 "batch": batch,
                 "images_per_s": round(batch / timing["best"], 1),
                 "images_per_s_median": round(batch / timing["median"], 1),
+                "images_per_cpu_s": round(batch / timing["cpu"], 1),
             }
             logger.info("%s", row)
             rows.append(row)
@@ -193,9 +199,11 @@ def bench_training(
             "cached_steps_per_s": round(1 / cached_s, 2),
             "speedup": round(fly_s / cached_s, 1),
             "speedup_median": round(fly["median"] / cached["median"], 1),
+            "speedup_cpu": round(fly["cpu"] / cached["cpu"], 1),
             "cache_build_s": round(build_s, 1),
             "cache_frames_per_s": round(num_frames / build_s, 1),
-            "breakeven_steps": round(build_s / max(fly_s - cached_s, 1e-9), 1),
+            # None when the cache saved no time per step (then it never pays for itself)
+            "breakeven_steps": round(build_s / (fly_s - cached_s), 1) if fly_s > cached_s else None,
         }
         logger.info("%s", row)
         rows.append(row)
@@ -220,19 +228,21 @@ def to_markdown(result: dict) -> str:
         "# Vision benchmark",
         "",
         f"{m['date_utc']} UTC, {m['processor']}, {m['cpu_count']} CPUs, torch {m['torch']} "
-        f"({m['torch_threads']} threads), 1-min load average at start {m['load_average_1min_at_start']} "
+        f"({m['torch_threads']} threads; images per CPU-second sum both threads), 1-min load average at start {m['load_average_1min_at_start']} "
         f"(at end {m.get('load_average_1min_at_end')}; other jobs share this machine, so 'best' is the "
         f"fastest call and 'median' the typical one under that load). Command: `{result['command']}`.",
         "",
         "## Encoder throughput (one view per image, random-init weights: speed only)",
         "",
-        "| encoder | px | params (M) | tokens/view | D | batch | images/s (best) | images/s (median) |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|",
+        "| encoder | px | params (M) | tokens/view | D | batch | images/s (best) | images/s (median) | "
+        "images per CPU-second |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in result["throughput"]:
         lines.append(
             f"| {r['encoder']} | {r['image_size']} | {r['params_M']} | {r['tokens_per_view']} | "
-            f"{r['embed_dim']} | {r['batch']} | {r['images_per_s']} | {r['images_per_s_median']} |"
+            f"{r['embed_dim']} | {r['batch']} | {r['images_per_s']} | {r['images_per_s_median']} | "
+            f"{r['images_per_cpu_s']} |"
         )
     t = result["training_setup"]
     lines += [
@@ -245,13 +255,14 @@ def to_markdown(result: dict) -> str:
         "Steps/s from the best step; break-even = cache build time / time saved per step.",
         "",
         "| encoder | px | tokens | on the fly (steps/s) | cached (steps/s) | speed-up (best) | "
-        "speed-up (median) | cache build (s) | build (frames/s) | break-even (steps) |",
-        "|---|---:|---|---:|---:|---:|---:|---:|---:|---:|",
+        "speed-up (median) | speed-up (CPU time) | cache build (s) | build (frames/s) | break-even (steps) |",
+        "|---|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in result["training"]:
         lines.append(
             f"| {r['encoder']} | {r['image_size']} | {r['tokens']} | {r['on_the_fly_steps_per_s']} | "
-            f"{r['cached_steps_per_s']} | {r['speedup']}x | {r['speedup_median']}x | {r['cache_build_s']} | "
+            f"{r['cached_steps_per_s']} | {r['speedup']}x | {r['speedup_median']}x | {r['speedup_cpu']}x | "
+            f"{r['cache_build_s']} | "
             f"{r['cache_frames_per_s']} | {r['breakeven_steps']} |"
         )
     return "\n".join(lines) + "\n"
@@ -271,7 +282,7 @@ def main() -> None:
     else:
         names, sizes, min_s = ["offline", "ViT-Ti/16", "ViT-S/16", "ViT-B/16"], [64, 128, 224], 2.0
         setups = [("offline", 128, 4), ("ViT-S/16", 224, 4)]
-        train_kw = dict(num_frames=192, views=2, frame_size=128, batch=16, horizon=8)
+        train_kw = dict(num_frames=96, views=2, frame_size=128, batch=16, horizon=8)
 
     result = {
         "command": "python benchmarks/bench_vision.py" + (" --quick" if args.quick else ""),

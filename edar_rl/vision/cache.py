@@ -253,6 +253,7 @@ class FeatureCache:
             tuple(manifest["tokens_key"]) if isinstance(manifest["tokens_key"], list) else manifest["tokens_key"]
         )
         self._episode_last: torch.Tensor | None = None
+        self._tokens: torch.Tensor | None = None
 
     # -- opening ---------------------------------------------------------------------
     @classmethod
@@ -370,8 +371,11 @@ class FeatureCache:
 
     @property
     def tokens(self) -> torch.Tensor:
-        """All tokens, memory-mapped, ``[T, N, D]`` float32."""
-        return self.data.get(self.tokens_key)
+        """All tokens, memory-mapped, ``[T, N, D]`` float32 (a plain tensor view of the file)."""
+        if self._tokens is None:
+            # same storage, without MemoryMappedTensor's per-op subclass dispatch (3x on lookups)
+            self._tokens = self.data.get(self.tokens_key).as_subclass(torch.Tensor)
+        return self._tokens
 
     @property
     def episodes(self) -> torch.Tensor | None:
@@ -394,7 +398,7 @@ class FeatureCache:
         if isinstance(index, torch.Tensor):
             flat = index.reshape(-1).to(torch.long).cpu()
             return self.tokens[flat].reshape(*index.shape, self.num_tokens, self.embed_dim)
-        return torch.as_tensor(self.tokens[index])
+        return self.tokens[index].clone()
 
     __getitem__ = lookup
 
