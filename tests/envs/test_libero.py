@@ -82,5 +82,12 @@ class TestRealLibero:
             torch.testing.assert_close(again[SIM_STATE_KEY], td[SIM_STATE_KEY])
             nxt = env.rand_step(td)["next"]
             assert nxt[SUCCESS_KEY].dtype == torch.bool
+            assert nxt[IMAGE_KEY].float().std() > 0
+            # the run-time switch: zeros while off, on-demand frames still available
+            env.set_render_images(False)
+            nxt = env.rand_step(nxt)["next"]
+            assert not nxt[IMAGE_KEY].any() and env.render_views().any()
+            env.set_render_images(True)
+            assert env.rand_step(nxt)["next"][IMAGE_KEY].any()
         finally:
             env.close()

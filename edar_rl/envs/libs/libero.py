@@ -30,6 +30,13 @@ Layout (keys from :mod:`edar_rl.keys`)::
     episode_index          int64   [1]           EPISODE_INDEX_KEY
     success                bool    [1]           SUCCESS_KEY (the episode terminates on success)
 
+Rendering. The views are rendered by this wrapper, not by robosuite's camera observables
+(those are switched off): nothing is rendered during the settle steps, ``set_render_images``
+switches rendering at run time (the image entry is then zeros) and ``render_views`` renders on
+demand. ``render_quality="fast"`` (default) turns MSAA, shadows and reflections off (about 2x
+faster on CPU); robosuite rebuilds its render context at every (hard) reset, so the settings
+are re-applied then.
+
 .. note::
     Rendering is offscreen: set ``MUJOCO_GL=egl`` (or ``osmesa``) on headless machines. One
     simulator per process: use :func:`make_libero_env` (a ``ParallelEnv``) for several tasks.
@@ -43,6 +50,7 @@ import logging
 import os
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import torch
@@ -150,6 +158,8 @@ class LiberoEnv(_TorchRLLiberoEnv):
         camera_names (sequence of str): views stacked under ``IMAGE_KEY`` (at most two: a
             third-person camera and a wrist camera). Defaults to ``("agentview", "robot0_eye_in_hand")``.
         image_size (int): rendered square size. Defaults to ``128``.
+        render_quality ("fast" | "default"): ``"fast"`` turns MSAA, shadows and reflections off;
+            ``"default"`` keeps robosuite's settings. Defaults to ``"fast"``.
         max_episode_steps (int, optional): defaults to the suite's :data:`LIBERO_MAX_STEPS`.
         settle_steps (int): no-op steps after the initial state. Defaults to ``10``.
         episode_index (int): first episode (initial state ``episode_index % 50``). Defaults to ``0``.
@@ -173,6 +183,7 @@ class LiberoEnv(_TorchRLLiberoEnv):
         *,
         camera_names: Sequence[str] = ("agentview", "robot0_eye_in_hand"),
         image_size: int = 128,
+        render_quality: Literal["fast", "default"] = "fast",
         max_episode_steps: int | None = None,
         settle_steps: int = LIBERO_SETTLE_STEPS,
         episode_index: int = 0,
@@ -198,7 +209,11 @@ class LiberoEnv(_TorchRLLiberoEnv):
             max_episode_steps = LIBERO_MAX_STEPS[task_suite]
         if int(episode_index) < 0 or int(episode_stride) < 1:
             raise ValueError("episode_index must be >= 0 and episode_stride >= 1.")
+        if render_quality not in ("fast", "default"):
+            raise ValueError(f"render_quality must be 'fast' or 'default', got {render_quality!r}.")
         _ensure_libero_config()
+        self.render_quality = render_quality
+        self._tuned_context: int | None = None
         self.camera_names = cams
         self.image_size = int(image_size)
         self.render_images = True
@@ -256,24 +271,51 @@ class LiberoEnv(_TorchRLLiberoEnv):
         return super()._reset(tensordict, **kwargs)
 
     def set_render_images(self, render_images: bool) -> None:
-        """Switch camera rendering on/off at run time through robosuite's observables."""
+        """Switch rendering on or off at run time (images are zeros while off)."""
         self.render_images = bool(render_images)
+
+    def _disable_camera_observables(self) -> None:
+        # we render ourselves (see the module docstring); the setting survives hard resets
         robosuite_env = self._env.env
         for cam in self.camera_names:
             for attribute in ("enabled", "active"):
-                robosuite_env.modify_observable(f"{cam}_image", attribute, self.render_images)
+                robosuite_env.modify_observable(f"{cam}_image", attribute, False)
 
-    # -- layout -----------------------------------------------------------------------------
-    def _views(self, obs: dict) -> torch.Tensor:
-        s = self.image_size
+    def _apply_render_settings(self) -> None:
+        sim = self._env.env.sim
+        ctx = sim._render_context_offscreen
+        if ctx is None or id(ctx) == self._tuned_context or self.render_quality != "fast":
+            return
+        import mujoco
+
+        ctx.scn.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
+        ctx.scn.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
+        # MSAA is fixed when the GL buffers are made: rebuild them without it
+        sim.model._model.vis.quality.offsamples = 0
+        ctx.gl_ctx.make_current()
+        ctx._set_mujoco_context_and_buffers()
+        self._tuned_context = id(ctx)
+
+    def render_views(self) -> torch.Tensor:
+        """Render the chosen cameras now: uint8 ``[M, 3, S, S]``, upright."""
+        import robosuite.macros as macros
+        from robosuite.utils.mjcf_utils import IMAGE_CONVENTION_MAPPING
+
+        self._apply_render_settings()
+        convention = IMAGE_CONVENTION_MAPPING[macros.IMAGE_CONVENTION]
+        sim = self._env.env.sim
         frames = []
         for cam in self.camera_names:
-            frame = obs.get(f"{cam}_image") if self.render_images else None
-            if frame is None:
-                frames.append(torch.from_numpy(np.zeros((3, s, s), np.uint8)))
-            else:
-                frames.append(self._read_image(frame))  # flipped upright, CHW
+            # exactly what robosuite's camera observable returns, then TorchRL's upright flip
+            img = sim.render(camera_name=cam, width=self.image_size, height=self.image_size, depth=False)
+            frames.append(self._read_image(img[::convention]))
         return torch.stack(frames)
+
+    def _views(self) -> torch.Tensor:
+        if self.render_images:
+            return self.render_views()
+        s = self.image_size
+        return torch.from_numpy(np.zeros((len(self.camera_names), 3, s, s), np.uint8))
 
     def _state8(self, obs: dict) -> torch.Tensor:
         state = np.concatenate(
@@ -287,6 +329,7 @@ class LiberoEnv(_TorchRLLiberoEnv):
 
     def _make_specs(self, env) -> None:  # noqa: D401 - TorchRL hook
         obs = env.reset()
+        self._disable_camera_observables()
         self._action_dim = len(env.env.action_spec[0])
         sim_dim = int(np.asarray(env.get_sim_state()).shape[-1])
         s = self.image_size
@@ -325,7 +368,7 @@ class LiberoEnv(_TorchRLLiberoEnv):
     def _read_obs(self, obs: dict, *, success: bool) -> TensorDict:  # type: ignore[override]
         out = TensorDict(
             {
-                self.image_key: self._views(obs),
+                self.image_key: self._views(),
                 self.state_key: self._state8(obs),
                 self.sim_state_key: torch.as_tensor(np.asarray(self._env.get_sim_state()), dtype=torch.float32),
                 self.success_key: torch.tensor([bool(success)]),
