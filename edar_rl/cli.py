@@ -32,6 +32,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train-policy": ("recipes.train_policy", "train_policy"),
     "evaluate": ("recipes.evaluate", "evaluate"),
     "demo": ("recipes.demo", "demo"),
+    "finetune": ("recipes.finetune", "finetune"),
 }
 
 

@@ -1,0 +1,49 @@
+"""Fine-tuning a trained agent from its own rollouts (issue 7).
+
+* :mod:`~edar_rl.finetune.rollouts`: TorchRL ``Collector`` rollouts through the agent's
+  env into an on-disk ``TensorDictReplayBuffer`` (save / reload / resume), and the
+  success filter of self-imitation;
+* :mod:`~edar_rl.finetune.awr`: the RL option, advantage-weighted flow matching in
+  latent space with a TorchRL value estimator (:class:`AdvantageWeightedFlowLoss`);
+* :mod:`~edar_rl.finetune.mixing`: batches that mix rollouts with the demonstrations.
+"""
+
+from __future__ import annotations
+
+from edar_rl.finetune.awr import AdvantageWeightedFlowLoss, ConditionValueNet, make_value_operator
+from edar_rl.finetune.mixing import (
+    DEMO_BATCH_KEY,
+    ROLLOUT_BATCH_KEY,
+    MixedFinetuneLoss,
+    sampling_buffer,
+    split_batch_size,
+)
+from edar_rl.finetune.rollouts import (
+    ROLLOUT_OBSERVATION_KEYS,
+    collect_rollouts,
+    episode_success,
+    load_rollout_buffer,
+    make_rollout_buffer,
+    rollout_summary,
+    save_rollout_buffer,
+    successful_transitions,
+)
+
+__all__ = [
+    "AdvantageWeightedFlowLoss",
+    "ConditionValueNet",
+    "make_value_operator",
+    "DEMO_BATCH_KEY",
+    "ROLLOUT_BATCH_KEY",
+    "MixedFinetuneLoss",
+    "sampling_buffer",
+    "split_batch_size",
+    "ROLLOUT_OBSERVATION_KEYS",
+    "collect_rollouts",
+    "episode_success",
+    "load_rollout_buffer",
+    "make_rollout_buffer",
+    "rollout_summary",
+    "save_rollout_buffer",
+    "successful_transitions",
+]
