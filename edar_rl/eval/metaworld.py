@@ -34,7 +34,14 @@ from typing import Any, Literal
 
 from edar_rl.eval.runner import run_episodes, specs_from
 
-__all__ = ["metaworld_specs", "aggregate_metaworld", "metaworld_markdown", "evaluate_metaworld"]
+__all__ = [
+    "metaworld_specs",
+    "aggregate_metaworld",
+    "metaworld_markdown",
+    "evaluate_metaworld",
+    "MetaWorldEnvFactory",
+    "expert_policy_factory",
+]
 
 logger = logging.getLogger(__name__)
 
@@ -51,6 +58,42 @@ def _resolve(tasks: str | Sequence[str]) -> tuple[str, ...]:
     from edar_rl.envs.libs.metaworld_tasks import resolve_tasks
 
     return resolve_tasks(tasks)
+
+
+class MetaWorldEnvFactory:
+    """Picklable env factory: ``(task, episode_index, seed) -> MetaWorldEnv``.
+
+    Episode ``i`` runs the task's fixed goal ``i`` (``MetaWorldEnv(episode_index=i)``); the
+    env terminates at the first successful step, so the rollout stops there.
+
+    Args:
+        transforms: optional picklable ``env -> env`` applied after construction
+            (append ``VisualTokens`` / ``LatentActionTransform`` there).
+        **env_kwargs: forwarded to :class:`edar_rl.envs.libs.metaworld.MetaWorldEnv`
+            (e.g. ``render=False``, ``camera_names``, ``image_size``).
+
+    Examples:
+        >>> factory = MetaWorldEnvFactory(render=False)
+        >>> env = factory("reach-v3", 3, seed=3)  # doctest: +SKIP
+    """
+
+    def __init__(self, transforms: Callable[[Any], Any] | None = None, **env_kwargs):
+        env_kwargs.setdefault("terminate_on_success", True)
+        self.transforms = transforms
+        self.env_kwargs = env_kwargs
+
+    def __call__(self, task: str, episode_index: int, seed: int):
+        from edar_rl.envs.libs.metaworld import MetaWorldEnv
+
+        env = MetaWorldEnv(task, seed=seed, episode_index=episode_index, **self.env_kwargs)
+        return env if self.transforms is None else self.transforms(env)
+
+
+def expert_policy_factory(task: str):
+    """Picklable ``task -> MetaWorldExpertPolicy(task)``: the scripted expert as the policy."""
+    from edar_rl.envs.libs.metaworld import MetaWorldExpertPolicy
+
+    return MetaWorldExpertPolicy(task)
 
 
 def metaworld_specs(tasks: Sequence[str], episodes_per_task: int, *, seed: int = 0, max_steps: int = 500):
