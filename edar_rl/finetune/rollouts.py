@@ -289,6 +289,7 @@ def collect_rollouts(
             frames_per_batch=horizon,
             total_frames=-1,
             exploration_type=mode,
+            auto_register_policy_transforms=False,  # the flow actor reads no is_init flag
         )
         batches: list[TensorDictBase] = []
         done = 0
