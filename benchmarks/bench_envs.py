@@ -17,6 +17,8 @@ Run::
 
     MUJOCO_GL=egl .venv/bin/python benchmarks/bench_envs.py            # ~2 min on 2 cores
     MUJOCO_GL=egl .venv/bin/python benchmarks/bench_envs.py --quick    # smoke run, ~30 s
+    # LIBERO in its own venv (see edar_rl/envs/libs/libero.py), from the checkout:
+    PYTHONPATH=. MUJOCO_GL=egl .venv-libero/bin/python benchmarks/bench_envs.py --families libero
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ import json
 import logging
 import os
 import platform
+import sys
 import time
 from pathlib import Path
 
@@ -122,8 +125,15 @@ def bench_calvin(n: int) -> list[dict]:
 def bench_libero(n: int) -> list[dict]:
     from edar_rl.envs.libs.libero import LiberoEnv
 
+    rows = []
     env = LiberoEnv("libero_spatial", 0, image_size=128)
-    rows = [dict(family="libero", task="libero_spatial/0", config="2 cams 128 px", steps_per_s=_rate(_torchrl_stepper(env), n // 10))]
+    steps = max(n // 20, 5)
+    rows.append(dict(family="libero", task="libero_spatial/0", config="2 cams 128 px, fast", steps_per_s=_rate(_torchrl_stepper(env), steps, warmup=2)))
+    env.set_render_images(False)
+    rows.append(dict(family="libero", task="libero_spatial/0", config="no cameras (render switch off)", steps_per_s=_rate(_torchrl_stepper(env), steps, warmup=2)))
+    env.close()
+    env = LiberoEnv("libero_spatial", 0, image_size=128, render_quality="default")
+    rows.append(dict(family="libero", task="libero_spatial/0", config="2 cams 128 px, default quality", steps_per_s=_rate(_torchrl_stepper(env), steps, warmup=2)))
     env.close()
     return rows
 
@@ -153,21 +163,35 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="fewer steps and one Meta-World task")
     parser.add_argument("--steps", type=int, default=400, help="steps per state-only measurement")
     parser.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "envs")
+    parser.add_argument(
+        "--families",
+        default="metaworld,calvin,libero",
+        help="comma-separated; LIBERO lives in its own venv, so run it there with --families libero",
+    )
     args = parser.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     n = 100 if args.quick else args.steps
     tasks = ["reach-v3"] if args.quick else ["reach-v3", "pick-place-v3"]
     load_before = os.getloadavg()[0]
+    families = args.families.split(",")
     rows, not_measured = [], {}
-    rows += bench_metaworld(n, tasks)
-    if importlib.util.find_spec("calvin_env") is not None:
-        rows += bench_calvin(n)
-    else:
-        not_measured["calvin"] = "calvin_env is not installed in this environment (see edar_rl/envs/libs/calvin.py)"
-    if importlib.util.find_spec("libero") is not None:
-        rows += bench_libero(n)
-    else:
-        not_measured["libero"] = "LIBERO needs its own environment (mujoco 3.3.7, numpy<2); not installed here"
+    if "metaworld" in families:
+        if importlib.util.find_spec("metaworld") is not None:
+            rows += bench_metaworld(n, tasks)
+        else:
+            not_measured["metaworld"] = "metaworld is not installed in this environment"
+    if "calvin" in families:
+        if importlib.util.find_spec("calvin_env") is not None:
+            rows += bench_calvin(n)
+        else:
+            not_measured["calvin"] = "calvin_env is not installed in this environment (see edar_rl/envs/libs/calvin.py)"
+    if "libero" in families:
+        if importlib.util.find_spec("libero") is not None:
+            rows += bench_libero(n)
+        else:
+            not_measured["libero"] = (
+                "LIBERO needs its own environment (mujoco 3.3.7, numpy<2); run this script there with --families libero"
+            )
     result = dict(
         machine=f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs",
         torch=torch.__version__,
@@ -176,12 +200,15 @@ def main() -> None:
         # the machine is shared: the 1-minute load average says how much else was running
         load_average_before=load_before,
         load_average_after=os.getloadavg()[0],
-        command="MUJOCO_GL=egl .venv/bin/python benchmarks/bench_envs.py" + (" --quick" if args.quick else ""),
+        command=f"MUJOCO_GL=egl {Path(sys.executable).parent.parent.name}/bin/python benchmarks/bench_envs.py"
+        + (" --quick" if args.quick else "")
+        + (f" --families {args.families}" if args.families != "metaworld,calvin,libero" else ""),
         rows=rows,
         not_measured=not_measured,
     )
     args.out.mkdir(parents=True, exist_ok=True)
-    stem = "bench_envs_quick" if args.quick else "bench_envs"
+    stem = "bench_envs" + ("" if args.families == "metaworld,calvin,libero" else "_" + "_".join(families))
+    stem += "_quick" if args.quick else ""
     (args.out / f"{stem}.json").write_text(json.dumps(result, indent=2) + "\n")
     write_markdown(result, args.out / f"{stem}.md")
     print((args.out / f"{stem}.md").read_text())
