@@ -275,4 +275,19 @@ class TestRealCalvin:
         assert td["next", IMAGE_KEY].shape == (5, 2, 3, S, S) and td["next", IMAGE_KEY].any()
         assert td["next", SIM_STATE_KEY].shape == (5, 39)
         assert not td["next", SUCCESS_KEY].all()
+        # the real task oracle, driven through the scene state: the drawer (scene_obs[1]) goes
+        # from closed to 0.2 open between the subtask's start and the next step
+        robot = td[-1]["next", STATE_KEY].numpy().astype(np.float64)
+        scene = td[-1]["next", SIM_STATE_KEY][15:].numpy().astype(np.float64)
+        scene[1] = 0.0
+        start = env.reset(robot_obs=robot, scene_obs=scene)
+        assert abs(env._env.get_info()["scene_info"]["doors"]["base__drawer"]["current_state"]) < 1e-3
+        opened = scene.copy()
+        opened[1] = 0.2
+        env._env.reset(robot_obs=robot, scene_obs=opened)  # behind the wrapper's back: start info kept
+        nxt = env.step(start.set("action", torch.tensor([0, 0, 0, 0, 0, 0, 1.0])))["next"]
+        assert nxt[SUCCESS_KEY].item() and nxt["terminated"].item()
+        env.set_subtask("close_drawer")
+        nxt = env.step(nxt.set("action", torch.tensor([0, 0, 0, 0, 0, 0, 1.0])))["next"]
+        assert not nxt[SUCCESS_KEY].item()
         env.close()

@@ -454,6 +454,13 @@ class CalvinWrapper(_EnvWrapper):
         return out
 
 
+    def close(self, *, raise_if_closed: bool = True) -> None:
+        super().close(raise_if_closed=raise_if_closed)
+        # PlayTableSimEnv.__del__ closes again and raises on the already-closed connection
+        if hasattr(self._env, "ownsPhysicsClient"):
+            self._env.ownsPhysicsClient = False
+
+
 def _compose_calvin_config(conf_dir: Path, overrides: list[str]):
     """Compose calvin_env's Hydra config, also from inside a running Hydra app."""
     from hydra import compose, initialize_config_dir
@@ -524,7 +531,9 @@ class CalvinEnv(CalvinWrapper):
         import hydra
 
         args = self._build_args
-        conf_dir = Path(args["conf_dir"]) if args["conf_dir"] is not None else Path(calvin_env.__file__).parents[1] / "conf"
+        # calvin_env.__path__, not __file__: the latter is None when a namespace package shadows it
+        package_dir = Path(next(iter(calvin_env.__path__)))
+        conf_dir = Path(args["conf_dir"]) if args["conf_dir"] is not None else package_dir.parent / "conf"
         if not (conf_dir / "config_data_collection.yaml").exists():
             raise FileNotFoundError(
                 f"calvin_env's config folder was not found at {conf_dir}: install calvin_env editable from "
