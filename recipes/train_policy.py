@@ -23,6 +23,7 @@ from typing import Any
 
 import torch
 from omegaconf import DictConfig
+from edar_rl import distributed as D
 from edar_rl import keys as K
 from edar_rl.modules import EDAR
 from edar_rl.objectives.flow_matching import FlowMatchingLoss
@@ -59,6 +60,8 @@ class TargetBuilder:
 
 
 def main(cfg: DictConfig) -> dict[str, Any]:
+    """Train the stage-2 policy; ``distributed=ddp|fsdp`` under torchrun as in ``train_edar``."""
+    dctx = D.init_distributed(str(cfg.get("distributed", "none")))
     seed_everything(int(cfg.seed))
     out_dir = Path(cfg.out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -101,20 +104,39 @@ def main(cfg: DictConfig) -> dict[str, Any]:
 
     loss_fn = FlowMatchingLoss(policy)
     loss_fn.set_keys(target=targets.key, state=K.STATE_NORM_KEY)
+    # Wrapped before the optimiser is built (FSDP replaces the parameters). Every rank fitted the
+    # same target statistics from the same sample; from here on each samples its own batches.
+    train_loss = D.wrap_model(loss_fn, dctx.strategy, context=dctx)
+    if dctx.rank > 0:
+        torch.manual_seed(D.rank_seed(int(cfg.seed), dctx.rank))
+        gen.manual_seed(D.rank_seed(int(cfg.seed) + 1, dctx.rank))
+    if dctx.device.type != "cpu":
+        targets.table = table.to(dctx.device)
+        if edar is not None:
+            edar.to(dctx.device)
     o = cfg.policy_optim
     optim = torch.optim.AdamW(policy.parameters(), lr=float(o.lr), betas=tuple(o.betas),
                               weight_decay=float(o.weight_decay))
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(optim, T_max=int(o.steps), eta_min=float(o.final_lr))
 
+    def next_batch():
+        batch = sample_batch(ds, spec, int(o.batch_size), gen)
+        return targets(batch if dctx.device.type == "cpu" else batch.to(dctx.device))
+
     last = run_training(
-        model=policy, loss_fn=loss_fn, optimizer=optim, scheduler=sched,
-        next_batch=lambda: targets(sample_batch(ds, spec, int(o.batch_size), gen)),
+        model=policy, loss_fn=train_loss, optimizer=optim, scheduler=sched, next_batch=next_batch,
         steps=int(o.steps), out_dir=out_dir, generators={"data": gen}, logger_cfg=cfg.logger,
-        desc=f"train-policy[{interface}]", grad_clip=1.0,
+        desc=f"train-policy[{interface}]", grad_clip=1.0, distributed=dctx, seed=int(cfg.seed),
     )
+    policy = D.export_module(policy, dctx, lambda: LatentFlowPolicy(
+        backbone, interface=interface, num_inference_steps=int(cfg.policy.num_inference_steps)))
+    summary = {"agent_dir": str(out_dir / "agent"), "interface": interface, "steps": int(o.steps), **last}
+    if not dctx.is_main:
+        D.barrier()  # rank 0 writes the agent
+        return summary
     agent = Agent(policy, edar, context=spec, normalization=ds.normalizer, instruction=instruction,
                   n_exec=int(cfg.policy.n_exec), chunk_size=ds.chunk_size, action_dim=action_dim)
     agent.save_pretrained(out_dir / "agent")
-    summary = {"agent_dir": str(out_dir / "agent"), "interface": interface, "steps": int(o.steps), **last}
     write_json(out_dir / "summary.json", summary)
+    D.barrier()
     return summary

@@ -138,6 +138,16 @@ def make_edar(model_cfg: DictConfig, *, action_dim: int, chunk_size: int, contex
     return EDAR(cfg)
 
 
+class _Snapshot:
+    """A state dict already gathered, behind the ``state_dict()`` that ``save_training_state`` calls."""
+
+    def __init__(self, state: dict[str, Any]) -> None:
+        self._state = state
+
+    def state_dict(self) -> dict[str, Any]:
+        return self._state
+
+
 def make_instruction_config(policy_cfg: DictConfig) -> dict[str, Any]:
     return dict(to_container(policy_cfg).get("instruction") or {"kind": "hashed", "dim": 64})
 
@@ -175,6 +185,8 @@ def run_training(
     logger_cfg: DictConfig,
     desc: str,
     grad_clip: float | None = None,
+    distributed=None,
+    seed: int = 0,
 ) -> dict[str, float]:
     """The training loop both stages share: resume, ``update`` closure, metrics, periodic state.
 
@@ -182,18 +194,30 @@ def run_training(
     scheduler, step and RNG, so the run continues identically), logs ``train/*``
     and ``time/*`` every ``log_every`` steps, and writes the resumable state every
     ``checkpoint_every`` steps and at the end. Returns the last logged metrics.
+
+    With ``distributed`` (an :class:`edar_rl.distributed.DistributedContext` of a torchrun job)
+    ``loss_fn`` is the DDP/FSDP-wrapped loss, metrics are averaged over ranks, only rank 0 writes
+    the state (the unwrapped model's full state dict), metrics and the progress bar, and every
+    rank's generators are saved so that a resumed job continues identically (``seed`` re-seeds a
+    rank that has none).
     """
     from tqdm.auto import tqdm
 
+    from edar_rl import distributed as D
     from edar_rl.training import TRAINING_STATE_DIR, load_training_state, save_training_state
 
+    ctx = distributed or D.DistributedContext()
+    state_model, state_optim = D.training_state_views(model, optimizer, ctx)
     state_dir = Path(out_dir) / TRAINING_STATE_DIR
     start = 0
-    if state_dir.exists():
-        start = load_training_state(state_dir, model=model, optimizer=optimizer, scheduler=scheduler,
+    resume = state_dir.exists()
+    D.barrier()  # every rank has looked before rank 0 can write a state
+    if resume:
+        start = load_training_state(state_dir, model=state_model, optimizer=state_optim, scheduler=scheduler,
                                     generators=generators)["step"]
+        D.load_rank_generators(state_dir, generators, ctx, seed=seed, step=start)
         logger.info("%s: resuming from step %d (%s)", desc, start, state_dir)
-    log = MetricLogger(out_dir, tensorboard=bool(logger_cfg.tensorboard), resume=start > 0)
+    log = MetricLogger(out_dir, tensorboard=bool(logger_cfg.tensorboard), resume=start > 0) if ctx.is_main else None
     timer = Timer()
 
     def update(batch) -> dict[str, torch.Tensor]:
@@ -208,24 +232,37 @@ def run_training(
         return {**{k: v.detach() for k, v in out.items()}, "loss": total.detach()}
 
     def save(step: int) -> None:
-        save_training_state(state_dir, model=model, optimizer=optimizer, scheduler=scheduler, step=step,
-                            generators=generators)
+        if not ctx.is_distributed:
+            save_training_state(state_dir, model=model, optimizer=optimizer, scheduler=scheduler, step=step,
+                                generators=generators)
+            return
+        # FSDP gathers the full state on every rank (a collective); only rank 0 writes it.
+        snapshot = _Snapshot(state_model.state_dict()), _Snapshot(state_optim.state_dict())
+        if ctx.is_main:
+            save_training_state(state_dir, model=snapshot[0], optimizer=snapshot[1], scheduler=scheduler,
+                                step=step, generators=generators)
+        D.save_rank_generators(state_dir, generators, ctx)
+        D.barrier()
 
     model.train()
     last: dict[str, float] = {}
-    bar = tqdm(range(start, steps), initial=start, total=steps, desc=desc, disable=not logger_cfg.progress)
+    bar = tqdm(range(start, steps), initial=start, total=steps, desc=desc,
+               disable=not logger_cfg.progress or not ctx.is_main)
     for step in bar:
         metrics = update(next_batch())
         done = step + 1
         if done % int(logger_cfg.log_every) == 0 or done == steps:
+            metrics = ctx.all_reduce_mean(metrics)
             last = {f"train/{k}": float(v) for k, v in metrics.items()}
             last["train/lr"] = scheduler.get_last_lr()[0]
             last["time/seconds"] = timer()
-            log.log(done, last)
+            if log is not None:
+                log.log(done, last)
             bar.set_postfix(loss=f"{last['train/loss']:.4f}")
         if done % int(logger_cfg.checkpoint_every) == 0 and done < steps:
             save(done)
     save(steps)
-    log.close()
+    if log is not None:
+        log.close()
     model.eval()
     return last

@@ -6,6 +6,8 @@ defaults:
   - context: sim_state
   - _self_
 seed: 0
+# none | ddp | fsdp: data parallel under torchrun (edar_rl/distributed.py); ignored without torchrun
+distributed: none
 out_dir: runs/edar
 data:
   dir: data/metaworld

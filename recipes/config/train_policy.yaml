@@ -7,6 +7,8 @@ defaults:
   - context: sim_state
   - _self_
 seed: 0
+# none | ddp | fsdp: data parallel under torchrun (edar_rl/distributed.py); ignored without torchrun
+distributed: none
 out_dir: runs/policy
 edar_dir: runs/edar/edar
 data:

@@ -1,0 +1,66 @@
+"""torchrun entry of tests/test_distributed.py: a recipe run that also reports what each rank holds.
+
+``python -m torch.distributed.run --standalone --nproc_per_node=2 tests/_distributed_worker.py <command> <overrides>``
+runs ``edar_rl.cli`` unchanged, except that the shared training loop is wrapped to write, per rank,
+``<out_dir>/rank<r>.json``: a hash of the trained module's full state (gathered for FSDP, a collective)
+and a hash of the first batch the rank sampled (ranks must see different data).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import sys
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+
+def _hash(tensors: dict[str, torch.Tensor]) -> str:
+    h = hashlib.sha256()
+    for k in sorted(tensors):
+        h.update(k.encode())
+        h.update(tensors[k].detach().cpu().contiguous().float().numpy().tobytes())
+    return h.hexdigest()
+
+
+def main() -> int:
+    import recipes.train_edar
+    import recipes.train_policy
+    from edar_rl import keys as K
+    from edar_rl.cli import main as cli_main
+    from edar_rl.distributed import FullStateModule
+
+    rank = int(os.environ.get("RANK", "0"))
+    for recipe in (recipes.train_edar, recipes.train_policy):
+        original = recipe.run_training
+
+        def wrapped(*, model, next_batch, out_dir, distributed=None, _original=original, **kwargs):
+            seen: list[str] = []
+
+            def first_batch():
+                batch = next_batch()
+                if not seen:
+                    seen.append(_hash({"chunk": batch.get(K.ACTION_CHUNK_KEY)}))
+                return batch
+
+            last = _original(model=model, next_batch=first_batch, out_dir=out_dir, distributed=distributed, **kwargs)
+            full = FullStateModule(model).state_dict() if distributed.strategy == "fsdp" else model.state_dict()
+            from torch.distributed.tensor import DTensor
+
+            report = {
+                "params": _hash(full), "first_batch": seen[0] if seen else None, "loss": last.get("train/loss"),
+                "sharded": any(isinstance(p, DTensor) for p in model.parameters()),
+            }
+            (Path(out_dir) / f"rank{rank}.json").write_text(json.dumps(report))
+            return last
+
+        recipe.run_training = wrapped
+    return cli_main(sys.argv[1:])
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
