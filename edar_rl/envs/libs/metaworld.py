@@ -175,7 +175,7 @@ class MetaWorldWrapper(_EnvWrapper):
     Examples:
         >>> from metaworld.env_dict import ALL_V3_ENVIRONMENTS
         >>> env = MetaWorldWrapper(ALL_V3_ENVIRONMENTS["reach-v3"](), task="reach-v3", image_size=32)
-        >>> env.reset()[IMAGE_KEY].shape
+        >>> env.reset()["observation", "image"].shape
         torch.Size([2, 3, 32, 32])
     """
 
