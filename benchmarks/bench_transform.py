@@ -99,14 +99,21 @@ def _collect(env: TransformedEnv, policy: ReplayPolicy, frames: int) -> dict[str
     policy.i = 0
     collector = Collector(env, policy, frames_per_batch=frames, total_frames=frames, auto_register_policy_transforms=False)
     try:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         batch = next(iter(collector))
-        dt = time.perf_counter() - t0
+        dt, cpu = time.perf_counter() - t0, time.process_time() - c0
     finally:
         collector.shutdown()
     key = ("next", *EXECUTED_STEPS_KEY)
     steps = int(batch[key].sum()) if key in batch.keys(True, True) else None
-    return {"seconds": dt, "frames": frames, "frames_per_s": frames / dt, "env_steps": steps}
+    return {
+        "seconds": dt,
+        "cpu_seconds": cpu,
+        "frames": frames,
+        "frames_per_s": frames / dt,
+        "frames_per_cpu_s": frames / cpu,
+        "env_steps": steps,
+    }
 
 
 def run(args: argparse.Namespace) -> dict:
@@ -159,17 +166,21 @@ def run(args: argparse.Namespace) -> dict:
                         pass
                     logger.info("%s %s %s repeat %d: %.1f frames/s", preset, setting, kind, r, runs[kind][-1]["frames_per_s"])
             med = {k: statistics.median(x["frames_per_s"] for x in v) for k, v in runs.items()}
+            med_cpu = {k: statistics.median(x["frames_per_cpu_s"] for x in v) for k, v in runs.items()}
             steps = next((x["env_steps"] for x in runs["latent"] if x["env_steps"] is not None), None)
             cfg = {
                 "edar_preset": preset,
                 "setting": setting,
                 "median_frames_per_s": med,
+                "median_frames_per_cpu_s": med_cpu,
                 "env_steps_per_frame": steps / frames if steps else None,
                 "ratio_latent_vs_baseline": med["latent"] / med["baseline"],
+                "cpu_ratio_latent_vs_baseline": med_cpu["latent"] / med_cpu["baseline"],
                 "runs": runs,
             }
             if render:
                 cfg["ratio_latent_same_render_vs_baseline"] = med["latent_same_render"] / med["baseline"]
+                cfg["cpu_ratio_latent_same_render_vs_baseline"] = med_cpu["latent_same_render"] / med_cpu["baseline"]
             results["configs"].append(cfg)
     results["load_average_at_end"] = os.getloadavg()
     return results
@@ -180,28 +191,34 @@ def to_markdown(res: dict) -> str:
         "# LatentActionTransform collection throughput",
         "",
         f"Meta-World `{res['task']}`, chunks of H={res['chunk_size']}, first n_exec={res['n_exec']} executed, "
-        f"TorchRL Collector, median of {res['repeats']} interleaved runs; {res['cpu_count']} CPU cores (shared), "
-        f"torch {res['torch']}, load average {res['load_average_at_start'][0]:.1f} at start and "
-        f"{res['load_average_at_end'][0]:.1f} at end. A frame is one chunk (one policy call).",
+        f"TorchRL Collector, one torch thread, median of {res['repeats']} interleaved runs; {res['cpu_count']} CPU "
+        f"cores shared with other jobs (load average {res['load_average_at_start'][0]:.1f} at start, "
+        f"{res['load_average_at_end'][0]:.1f} at end), torch {res['torch']}. A frame is one chunk (one policy call).",
         "",
-        "| EDAR preset | setting | baseline MultiAction (frames/s) | LatentActionTransform, same rendering | "
-        "LatentActionTransform, default | ratio (same work) | ratio (default) |",
+        "Throughput per CPU-second of this process (robust to the other jobs on the machine) and, in brackets, "
+        "per wall-clock second:",
+        "",
+        "| EDAR preset | setting | baseline MultiAction | LatentActionTransform, same rendering | "
+        "LatentActionTransform, default | ratio, same work | ratio, default |",
         "|---|---|---|---|---|---|---|",
     ]
     for c in res["configs"]:
-        m = c["median_frames_per_s"]
-        same = m.get("latent_same_render", m["latent"])
-        ratio_same = c.get("ratio_latent_same_render_vs_baseline", c["ratio_latent_vs_baseline"])
+        m, mc = c["median_frames_per_s"], c["median_frames_per_cpu_s"]
+        same = "latent_same_render" if "latent_same_render" in m else "latent"
+        r_same = c.get("cpu_ratio_latent_same_render_vs_baseline", c["cpu_ratio_latent_vs_baseline"])
+        r_same_wall = c.get("ratio_latent_same_render_vs_baseline", c["ratio_latent_vs_baseline"])
         lines.append(
-            f"| {c['edar_preset']} | {c['setting']} | {m['baseline']:.1f} | {same:.1f} | {m['latent']:.1f} | "
-            f"{ratio_same:.3f} | {c['ratio_latent_vs_baseline']:.3f} |"
+            f"| {c['edar_preset']} | {c['setting']} | {mc['baseline']:.1f} ({m['baseline']:.1f}) | "
+            f"{mc[same]:.1f} ({m[same]:.1f}) | {mc['latent']:.1f} ({m['latent']:.1f}) | "
+            f"{r_same:.3f} ({r_same_wall:.3f}) | {c['cpu_ratio_latent_vs_baseline']:.3f} "
+            f"({c['ratio_latent_vs_baseline']:.3f}) |"
         )
     lines += [
         "",
-        "*Same work*: both paths render the same observations (no rendering, or every inner step), so the "
-        "ratio is the cost of decoding the latent in the loop (goal: within 10%, ratio >= 0.90). *Default*: "
-        "the transform renders only the last step of each chunk (`render_inner_steps=False`), which plain "
-        "MultiAction cannot do.",
+        "Frames/s (one frame = one chunk = ~8 env steps). *Same work*: both paths render the same observations "
+        "(no rendering, or every inner step), so the ratio is the cost of decoding the latent in the loop (goal: "
+        "within 10%, ratio >= 0.90). *Default*: the transform renders only the last step of each chunk "
+        "(`render_inner_steps=False`), which plain MultiAction cannot do.",
         "",
     ]
     return "\n".join(lines)

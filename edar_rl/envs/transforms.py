@@ -96,6 +96,11 @@ def _keys_present(tensordict: TensorDictBase) -> list[NestedKey]:
     return sorted(tensordict.keys(True, True), key=str)
 
 
+def _identity(x: torch.Tensor) -> torch.Tensor:
+    # module-level (not a lambda) so the transform pickles into ParallelEnv workers under spawn
+    return x
+
+
 def resolve_action_unnormalizer(normalization: NormalizationLike | None, metadata: Mapping[str, Any] | None = None) -> Unnormalizer:
     """Turns the accepted forms of action statistics into ``normalised chunk -> raw chunk``.
 
@@ -125,7 +130,7 @@ def resolve_action_unnormalizer(normalization: NormalizationLike | None, metadat
     if isinstance(normalization, str):
         if normalization != "identity":
             raise ValueError(f"normalization must be statistics, a callable or 'identity', got {normalization!r}.")
-        return lambda x: x
+        return _identity
     if isinstance(normalization, Mapping):
         normalization = NormalizationStats.from_dict(normalization)
     if isinstance(normalization, NormalizationStats):
@@ -171,6 +176,7 @@ class _ChunkExecutor(MultiAction):
         self.__dict__["_active_log"] = []
         self.__dict__["_render_env"] = None
         self.__dict__["_render_switch"] = None
+        self.__dict__["_parent_keys"] = set()
 
     # -- rendering switch -----------------------------------------------------------
     def _switchable_env(self) -> Any:
@@ -203,6 +209,10 @@ class _ChunkExecutor(MultiAction):
             )
         leaf = actions[self.action_key]
         self.__dict__["_render_switch"] = self._switchable_env()
+        parent = self.parent
+        specs = (parent.full_observation_spec, parent.full_state_spec, actions, parent.full_reward_spec,
+                 parent.full_done_spec)
+        self.__dict__["_parent_keys"] = {k for spec in specs for k in spec.keys(True, True)} | {"_step", self.chunk_key}
         self._action_dim = int(leaf.shape[-1])
         if isinstance(leaf, Bounded):
             self._bounds = (leaf.space.low.unsqueeze(-2).clone(), leaf.space.high.unsqueeze(-2).clone())  # (*B, 1, A)
@@ -238,8 +248,14 @@ class _ChunkExecutor(MultiAction):
             tensordict.set(self.chunk_key, chunk)
         log = self.__dict__["_active_log"] = []
         self.__dict__["_render_env"] = self._render_switch
+        # Entries the base env and the transforms before this one never read (the latent, the
+        # outer observations such as visual tokens, the previous executed chunk) would be cloned
+        # by every inner step: set them aside and put them back once per chunk.
+        parent_keys = self.__dict__["_parent_keys"]
+        extra = [k for k in tensordict.keys(True, True) if k not in parent_keys]
+        aside = tensordict.select(*extra) if extra else None
         try:
-            td_out = super()._inv_call(tensordict)
+            td_out = super()._inv_call(tensordict.exclude(*extra) if extra else tensordict)
         finally:
             if self._render_env is not None:
                 self._render_env.set_render_images(True)
@@ -249,6 +265,8 @@ class _ChunkExecutor(MultiAction):
             base = self._render_env
             td_out.set(base.image_key, base.render_views().to(td_out.device))
         self.__dict__["_render_env"] = None
+        if aside is not None:
+            td_out.update(aside)
         td_out.set(self.chunk_key, chunk)
         td_out.set(self.executed_steps_key, count)
         return td_out
@@ -533,8 +551,8 @@ class LatentActionTransform(_ChunkInterfaceTransform):
             normalization = NormalizationStats.from_dict(normalization)
         if isinstance(normalization, NormalizationStats):
             return normalization.normalize_action
-        if normalization == "identity":
-            return lambda x: x
+        if isinstance(normalization, str) and normalization == "identity":
+            return _identity
         return None
 
     def encode(self, chunk: torch.Tensor, context: torch.Tensor | None = None) -> torch.Tensor:
