@@ -1,0 +1,718 @@
+"""Controlled comparison on Meta-World: the paper's Table "Comparison on Meta-World" at CPU scale.
+
+Every variant sees the same scripted demonstrations (one dataset, collected once, collection
+seed 0), the same context (``--setting``), the same policy backbone, the same training budget
+and the same evaluation episodes (episode ``i`` of a task: goal ``i``, seed ``1000 + i``).
+Training seeds vary the initialisation and the minibatch order only.
+
+Variants (``--variants``, default all):
+
+=================  ===========================================================================
+``raw_chunk``      flow policy predicting the raw normalised ``[H, A]`` chunk (the paper's
+                   "raw action chunks" row); executed through ``RawChunkTransform``
+``action_only``    flow policy in the latent space of an action-only autoencoder (the paper's
+                   environment-independent baseline); ``LatentActionTransform``
+``edar``           full EDAR latent policy
+``no_context``     EDAR ablation: encoder without ``X_t``
+``no_future``      EDAR ablation: no future prediction (lambda = 0)
+``single_decoder`` EDAR ablation: one FFN for both token types
+``two_decoders``   EDAR ablation: separate action and visual decoders
+``mlp``            the peer row: a plain MLP doing chunked behaviour cloning (MSE) on the same
+                   inputs (normalised state, flattened context tokens, instruction embedding),
+                   data, steps and batch; executed through ``RawChunkTransform``
+=================  ===========================================================================
+
+Commands::
+
+    # the default comparison (privileged state, 10 tasks, 3 seeds, all variants)
+    OMP_NUM_THREADS=1 MUJOCO_GL=egl .venv/bin/python benchmarks/compare_metaworld.py \\
+        --setting sim_state --seeds 0 1 2 --out benchmarks/results/compare/sim_state
+    # the paper's observation setting (two 64-px corner views through the offline encoder + proprio)
+    OMP_NUM_THREADS=1 MUJOCO_GL=egl .venv/bin/python benchmarks/compare_metaworld.py \\
+        --setting images --seeds 0 1 2 --out benchmarks/results/compare/images
+    # toy scale (minutes; what tests/benchmarks/test_compare_smoke.py runs)
+    ... compare_metaworld.py --scale toy --tasks reach-v3 --seeds 0 --episodes-per-task 1 --out /tmp/cmp
+    # scale-up on a GPU machine: all of MT50, the paper recipe, DINOv3 features
+    MUJOCO_GL=egl python benchmarks/compare_metaworld.py --setting images --scale paper --tasks MT50 \\
+        --seeds 0 1 2 --episodes-per-task 10 --jobs 1 --eval-workers 16 \\
+        --context-override context.encoder=dinov3 context.encoder_kwargs.pretrained_path=/models/dinov3-vitb16 \\
+        --out runs/compare/mt50_paper
+
+Resumable: every (variant, seed) cell writes ``cells/<variant>/seed<k>/cell.json`` when done and is
+skipped on a rerun; an interrupted training resumes from its ``training_state`` and an
+interrupted evaluation from its ``episodes.jsonl``. Writes ``results.json``, ``results.md``
+(the variant table in the paper's shape plus per-task tables) and ``results.png``.
+
+Sanity floor: the raw-chunk baseline runs first; unless ``--no-floor`` is given, the run stops
+if it solves less than ``--floor`` of the easy group (averaged over seeds), since a broken
+pipeline would make every other row meaningless.
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import json
+import logging
+import math
+import os
+import sys
+import time
+from collections.abc import Sequence
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+
+if __package__ in (None, ""):  # run as a script: make `benchmarks.` and `recipes.` importable
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+__all__ = [
+    "DEFAULT_TASKS",
+    "TASK_SET_RATIONALE",
+    "VARIANTS",
+    "SCALES",
+    "Variant",
+    "MLPChunkPolicy",
+    "MLPAgent",
+    "MLPEnvFactory",
+    "MLPPolicyFactory",
+    "train_mlp",
+    "run_comparison",
+    "aggregate_cells",
+    "comparison_markdown",
+    "main",
+]
+
+logger = logging.getLogger(__name__)
+
+#: The fixed ~10-task set of the default comparison, grouped as the paper groups MT50.
+DEFAULT_TASKS: tuple[str, ...] = (
+    # easy (4 of 28)
+    "reach-v3", "button-press-topdown-v3", "drawer-close-v3", "window-open-v3",
+    # medium (2 of 11)
+    "sweep-into-v3", "coffee-push-v3",
+    # hard (2 of 6)
+    "push-v3", "pick-place-v3",
+    # very hard (2 of 5)
+    "shelf-place-v3", "stick-push-v3",
+)
+
+TASK_SET_RATIONALE = (
+    "Ten MT50 tasks covering all four difficulty groups of Seo et al. (2022), so that the "
+    "unweighted mean over groups is defined. Easy: the four tasks of the demo (reach, "
+    "button-press-topdown, drawer-close, window-open: the sanity floor). Medium: sweep-into and "
+    "coffee-push (object pushing with a goal region). Hard: push and pick-place (MT10 members; "
+    "object position and goal both vary, so the context matters). Very hard: shelf-place and "
+    "stick-push (grasp-then-place and tool use). Four easy tasks instead of proportional 28/50 "
+    "keep the set small while leaving every group more than one task."
+)
+
+
+@dataclass(frozen=True)
+class Variant:
+    """One row of the table.
+
+    Args:
+        label: the row name in the table.
+        edar_variant: the EDAR variant trained in stage 1 (``None``: no EDAR).
+        interface: ``latent``, ``action_only_latent``, ``raw_chunk`` or ``mlp``.
+    """
+
+    label: str
+    edar_variant: str | None
+    interface: str
+
+
+#: The rows, in the order the table prints them.
+VARIANTS: dict[str, Variant] = {
+    "raw_chunk": Variant("Raw action chunks", None, "raw_chunk"),
+    "action_only": Variant("Action-only latent", "action_only", "action_only_latent"),
+    "edar": Variant("EDAR (ours)", "edar", "latent"),
+    "no_context": Variant("EDAR w/o encoder context", "no_context", "latent"),
+    "no_future": Variant("EDAR w/o future prediction", "no_future", "latent"),
+    "single_decoder": Variant("EDAR, single decoder", "single_decoder", "latent"),
+    "two_decoders": Variant("EDAR, two decoders", "two_decoders", "latent"),
+    "mlp": Variant("MLP chunked BC (peer)", None, "mlp"),
+}
+
+#: Sizes: demos per task, stage-1 / stage-2 overrides (Hydra syntax), evaluation horizon.
+#: ``default`` are the 2-core sizes measured for recipes/config/demo.yaml.
+SCALES: dict[str, dict[str, Any]] = {
+    "default": dict(
+        demos_per_task=20, max_episode_steps=500, episodes_per_task=10,
+        edar=["model=cpu_small", "optim.steps=1500", "optim.batch_size=64", "data.chunk_size=16"],
+        policy=["policy=cpu_small", "+policy.backbone={hidden_dim:64,depth:3}", "policy_optim.steps=2500",
+                "policy_optim.batch_size=64", "policy.n_exec=8", "data.chunk_size=16"],
+        mlp_hidden=256, mlp_depth=3,
+    ),
+    "toy": dict(
+        demos_per_task=2, max_episode_steps=24, episodes_per_task=1,
+        edar=["model=cpu_tiny", "optim.steps=10", "optim.batch_size=16", "data.chunk_size=8"],
+        policy=["policy=cpu_tiny", "policy_optim.steps=10", "policy_optim.batch_size=16", "policy.n_exec=4",
+                "+policy.stats_samples=64", "data.chunk_size=8"],
+        mlp_hidden=32, mlp_depth=2,
+    ),
+    "paper": dict(
+        demos_per_task=50, max_episode_steps=500, episodes_per_task=10,
+        edar=["+paper=metaworld"], policy=["+paper=metaworld"], mlp_hidden=1024, mlp_depth=4,
+    ),
+}
+
+
+# ----------------------------------------------------------------------------------------------
+# The MLP peer
+# ----------------------------------------------------------------------------------------------
+class MLPChunkPolicy(nn.Module):
+    """Plain chunked behaviour cloning: ``[state, flat context, instruction] -> [H, A]`` (normalised).
+
+    Args:
+        state_dim: proprio dimension ``S``.
+        context_shape: ``(N, D)`` of the context tokens (flattened to ``N * D``).
+        instruction_dim: instruction embedding width ``E``.
+        chunk_size: ``H``.
+        action_dim: ``A``.
+        hidden_dim: width of the hidden layers.
+        depth: number of hidden layers.
+
+    Examples:
+        >>> p = MLPChunkPolicy(4, (2, 8), 16, 8, 4)
+        >>> p(torch.zeros(3, 2, 8), torch.zeros(3, 4), torch.zeros(3, 16)).shape
+        torch.Size([3, 8, 4])
+    """
+
+    interface = "raw_chunk"  # what Agent.metadata records: it acts through RawChunkTransform
+
+    def __init__(self, state_dim: int, context_shape: Sequence[int], instruction_dim: int, chunk_size: int,
+                 action_dim: int, hidden_dim: int = 256, depth: int = 3) -> None:
+        super().__init__()
+        self.config = dict(state_dim=int(state_dim), context_shape=[int(c) for c in context_shape],
+                           instruction_dim=int(instruction_dim), chunk_size=int(chunk_size),
+                           action_dim=int(action_dim), hidden_dim=int(hidden_dim), depth=int(depth))
+        n_in = state_dim + math.prod(context_shape) + instruction_dim
+        layers: list[nn.Module] = []
+        for i in range(depth):
+            layers += [nn.Linear(n_in if i == 0 else hidden_dim, hidden_dim), nn.GELU()]
+        layers.append(nn.Linear(hidden_dim if depth else n_in, chunk_size * action_dim))
+        self.net = nn.Sequential(*layers)
+        self.metadata: dict[str, Any] = {}
+
+    def forward(self, context: torch.Tensor, state: torch.Tensor, instruction: torch.Tensor) -> torch.Tensor:
+        batch = state.shape[:-1]
+        x = torch.cat([state, context.flatten(-2), instruction], dim=-1)
+        return self.net(x).reshape(*batch, self.config["chunk_size"], self.config["action_dim"])
+
+_MLP_KIND = "mlp_chunk_policy"
+
+
+def _agent_base():
+    from edar_rl.pipeline import Agent
+
+    return Agent
+
+
+class MLPAgent(_agent_base()):
+    """An :class:`edar_rl.pipeline.Agent` whose policy is an :class:`MLPChunkPolicy` (no EDAR).
+
+    Everything past the policy is the Agent's: ``RawChunkTransform`` with the dataset's action
+    statistics, the same observation transforms, ``make_metaworld_env``.
+    """
+
+    def actor(self):
+        from tensordict.nn import TensorDictModule
+
+        from edar_rl import keys as K
+
+        return TensorDictModule(self.policy, in_keys=[K.VISUAL_TOKENS_KEY, K.STATE_NORM_KEY,
+                                                      K.INSTRUCTION_EMBEDDING_KEY], out_keys=[K.ACTION_CHUNK_KEY])
+
+    def save_pretrained(self, path: str | Path) -> Path:
+        from edar_rl.checkpoint import save_checkpoint
+
+        save_checkpoint(path, self.policy.state_dict(), kind=_MLP_KIND, config=self.policy.config,
+                        metadata=self.metadata())
+        return Path(path)
+
+    @classmethod
+    def from_pretrained(cls, path: str | Path) -> MLPAgent:
+        from edar_rl.checkpoint import load_checkpoint
+        from edar_rl.data.normalization import NormalizationStats
+        from edar_rl.pipeline import ContextSpec
+
+        ckpt = load_checkpoint(path, kind=_MLP_KIND)
+        policy = MLPChunkPolicy(**ckpt.config)
+        ckpt.load_into(policy)
+        meta = ckpt.metadata
+        return cls(policy, None, context=ContextSpec.from_dict(meta["context"]),
+                   normalization=NormalizationStats.from_dict(meta["normalization"]),
+                   instruction=meta["instruction"], n_exec=meta["n_exec"], chunk_size=meta["chunk_size"],
+                   action_dim=meta["action_dim"])
+
+
+@functools.lru_cache(maxsize=4)
+def _load_mlp_agent(path: str) -> MLPAgent:
+    return MLPAgent.from_pretrained(path)
+
+
+@dataclass(frozen=True)
+class MLPEnvFactory:
+    """Picklable ``(task, episode_index, seed) -> env`` for an :class:`MLPAgent` folder."""
+
+    agent_dir: str
+    max_episode_steps: int = 500
+
+    def __call__(self, task: str, episode_index: int, seed: int):
+        return _load_mlp_agent(self.agent_dir).make_metaworld_env(
+            task, episode_index=episode_index, seed=seed, max_episode_steps=self.max_episode_steps)
+
+
+@dataclass(frozen=True)
+class MLPPolicyFactory:
+    """Picklable ``task -> actor`` for an :class:`MLPAgent` folder."""
+
+    agent_dir: str
+
+    def __call__(self, task: str):
+        return _load_mlp_agent(self.agent_dir).actor()
+
+
+def train_mlp(cfg, *, hidden_dim: int, depth: int) -> dict[str, Any]:
+    """Train the MLP peer with the stage-2 data, budget and batch of ``cfg`` (a ``train_policy`` config).
+
+    Returns:
+        ``{"agent_dir", "steps", "train/..."}``; the agent folder loads with :class:`MLPAgent`.
+    """
+    from edar_rl import keys as K
+    from edar_rl.pipeline import make_instruction_encoder
+    from recipes.utils import (context_shape, make_chunk_dataset, make_context_spec, make_instruction_config,
+                               run_training, sample_batch, seed_everything, write_json)
+
+    seed_everything(int(cfg.seed))
+    out_dir = Path(cfg.out_dir)
+    spec = make_context_spec(cfg.context)
+    ds = make_chunk_dataset(cfg.data.dir, spec, chunk_size=int(cfg.data.chunk_size), seed=int(cfg.seed),
+                            progress=False)
+    action_dim = ds.normalizer.features["action"].dim
+    instruction = make_instruction_config(cfg.policy)
+    table = make_instruction_encoder(**instruction).encode(list(ds.instructions)).float()
+    policy = MLPChunkPolicy(ds.normalizer.features["state"].dim, context_shape(ds, spec), table.shape[-1],
+                            ds.chunk_size, action_dim, hidden_dim=hidden_dim, depth=depth)
+
+    class Loss(torch.nn.Module):
+        def __init__(self, net):
+            super().__init__()
+            self.net = net
+
+        def forward(self, batch):
+            pred = self.net(batch.get(K.VISUAL_TOKENS_KEY), batch.get(K.STATE_NORM_KEY),
+                            table[batch.get(K.TASK_KEY).long().reshape(-1)])
+            err = (pred - batch.get(K.ACTION_CHUNK_KEY)).pow(2).mean(-1)
+            pad = batch.get(K.ACTION_IS_PAD_KEY, default=None)
+            if pad is None:
+                return {"loss_mse": err.mean()}
+            keep = (~pad).float()
+            return {"loss_mse": (err * keep).sum() / keep.sum().clamp_min(1.0)}
+
+    o = cfg.policy_optim
+    optim = torch.optim.AdamW(policy.parameters(), lr=float(o.lr), betas=tuple(o.betas),
+                              weight_decay=float(o.weight_decay))
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(optim, T_max=int(o.steps), eta_min=float(o.final_lr))
+    gen = torch.Generator().manual_seed(int(cfg.seed) + 1)
+    last = run_training(model=policy, loss_fn=Loss(policy), optimizer=optim, scheduler=sched,
+                        next_batch=lambda: sample_batch(ds, spec, int(o.batch_size), gen), steps=int(o.steps),
+                        out_dir=out_dir, generators={"data": gen}, logger_cfg=cfg.logger, desc="train-mlp",
+                        grad_clip=1.0, seed=int(cfg.seed))
+    agent = MLPAgent(policy, None, context=spec, normalization=ds.normalizer, instruction=instruction,
+                     n_exec=int(cfg.policy.n_exec), chunk_size=ds.chunk_size, action_dim=action_dim)
+    agent.save_pretrained(out_dir / "agent")
+    summary = {"agent_dir": str(out_dir / "agent"), "interface": "mlp", "steps": int(o.steps), **last}
+    write_json(out_dir / "summary.json", summary)
+    return summary
+
+
+# ----------------------------------------------------------------------------------------------
+# Cells
+# ----------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class _Plan:
+    out: str
+    setting: str
+    scale: str
+    data_dir: str
+    tasks: tuple[str, ...]
+    episodes_per_task: int
+    eval_seed: int
+    eval_workers: int
+    context_overrides: tuple[str, ...]
+    edar_overrides: tuple[str, ...]
+    policy_overrides: tuple[str, ...]
+
+    def cell_dir(self, variant: str, seed: int) -> Path:
+        return Path(self.out) / "cells" / variant / f"seed{seed}"
+
+    def common(self, seed: int) -> list[str]:
+        return [f"context={self.setting}", *self.context_overrides, f"data.dir={self.data_dir}", f"seed={seed}",
+                "logger.tensorboard=false", "logger.progress=false"]
+
+
+def _read(path: Path) -> Any:
+    return json.loads(path.read_text())
+
+
+def _write(path: Path, obj: Any) -> None:
+    from edar_rl.checkpoint import atomic_write_json
+
+    atomic_write_json(path, obj)
+
+
+def _train_cell(plan: _Plan, variant: str, seed: int) -> dict[str, Any]:
+    """Stage 1 (if any) and stage 2 of one cell; each step skipped when its summary exists."""
+    torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")))
+    from edar_rl.cli import compose_config
+    from recipes import train_edar, train_policy
+
+    v = VARIANTS[variant]
+    cell = plan.cell_dir(variant, seed)
+    timings: dict[str, float] = {}
+    edar_dir = None
+    if v.edar_variant is not None:
+        run = cell / "edar"
+        if not (run / "summary.json").exists():
+            t0 = time.perf_counter()
+            cfg = compose_config("train_edar", [*SCALES[plan.scale]["edar"], *plan.common(seed),
+                                                f"model.variant={v.edar_variant}", f"out_dir={run}",
+                                                *plan.edar_overrides])
+            train_edar.main(cfg)
+            timings["train_edar_s"] = time.perf_counter() - t0
+        edar_dir = str(run / "edar")
+    run = cell / "policy"
+    if not (run / "summary.json").exists():
+        t0 = time.perf_counter()
+        interface = "raw_chunk" if v.interface == "mlp" else v.interface
+        over = [*SCALES[plan.scale]["policy"], *plan.common(seed), f"policy.interface={interface}",
+                f"out_dir={run}", *plan.policy_overrides]
+        if edar_dir is not None:
+            over.append(f"edar_dir={edar_dir}")
+        cfg = compose_config("train_policy", over)
+        if v.interface == "mlp":
+            train_mlp(cfg, hidden_dim=SCALES[plan.scale]["mlp_hidden"], depth=SCALES[plan.scale]["mlp_depth"])
+        else:
+            train_policy.main(cfg)
+        timings["train_policy_s"] = time.perf_counter() - t0
+    _write(cell / "train_timings.json", {**_read_or(cell / "train_timings.json"), **timings})
+    return timings
+
+
+def _read_or(path: Path) -> dict[str, Any]:
+    return _read(path) if path.exists() else {}
+
+
+def _eval_cell(plan: _Plan, variant: str, seed: int) -> dict[str, Any]:
+    """Evaluate one trained cell under the Meta-World protocol; writes ``cell.json``."""
+    from edar_rl.eval.metaworld import evaluate_metaworld
+    from edar_rl.pipeline import AgentEnvFactory, AgentPolicyFactory, _load_agent
+
+    cell = plan.cell_dir(variant, seed)
+    agent_dir = str((cell / "policy" / "agent").resolve())
+    horizon = int(SCALES[plan.scale]["max_episode_steps"])
+    if VARIANTS[variant].interface == "mlp":
+        n_exec = _load_mlp_agent(agent_dir).n_exec
+        env_f, pol_f = MLPEnvFactory(agent_dir, horizon), MLPPolicyFactory(agent_dir)
+    else:
+        n_exec = _load_agent(agent_dir).n_exec
+        env_f, pol_f = AgentEnvFactory(agent_dir, max_episode_steps=horizon), AgentPolicyFactory(agent_dir)
+    t0 = time.perf_counter()
+    summary = evaluate_metaworld(env_f, policy_factory=pol_f, tasks=list(plan.tasks),
+                                 episodes_per_task=plan.episodes_per_task, seed=plan.eval_seed,
+                                 max_steps=math.ceil(horizon / n_exec) + 1, num_workers=plan.eval_workers,
+                                 out_dir=cell / "eval")
+    record = {
+        "variant": variant, "seed": seed,
+        "per_task": {t: r["success_rate"] for t, r in summary["per_task"].items()},
+        "per_group": summary["per_group"], "groups_mean": summary["groups_mean"],
+        "task_mean": summary["task_mean"], "num_episodes": summary["num_episodes"], "errors": summary["errors"],
+        "timings": {**_read_or(cell / "train_timings.json"), "eval_s": time.perf_counter() - t0},
+    }
+    _write(cell / "cell.json", record)
+    return record
+
+
+def _run_cells(plan: _Plan, cells: list[tuple[str, int]], jobs: int) -> list[dict[str, Any]]:
+    todo = [c for c in cells if not (plan.cell_dir(*c) / "cell.json").exists()]
+    for c in cells:
+        if c not in todo:
+            logger.info("cell %s seed %d: done, skipped", *c)
+    if jobs > 1 and len(todo) > 1:
+        import multiprocessing as mp
+
+        with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as pool:
+            for fut in [pool.submit(_train_cell, plan, v, s) for v, s in todo]:
+                fut.result()
+    for v, s in todo:
+        logger.info("cell %s seed %d: training", v, s)
+        _train_cell(plan, v, s)  # no-op for cells the pool trained
+        logger.info("cell %s seed %d: evaluating", v, s)
+        _eval_cell(plan, v, s)
+    return [_read(plan.cell_dir(*c) / "cell.json") for c in cells]
+
+
+# ----------------------------------------------------------------------------------------------
+# Aggregation and reports
+# ----------------------------------------------------------------------------------------------
+GROUP_NAMES = {"easy": "Easy", "medium": "Medium", "hard": "Hard", "very_hard": "Very Hard"}
+
+
+def _stats(values: Sequence[float | None]) -> dict[str, Any]:
+    vals = [float(v) for v in values if v is not None]
+    if not vals:
+        return {"mean": None, "std": None, "n": 0, "values": []}
+    mean = sum(vals) / len(vals)
+    std = math.sqrt(sum((v - mean) ** 2 for v in vals) / (len(vals) - 1)) if len(vals) > 1 else 0.0
+    return {"mean": mean, "std": std, "n": len(vals), "values": vals}
+
+
+def _task_order(task: str) -> tuple[int, int, str]:
+    from edar_rl.envs.libs.metaworld_tasks import DIFFICULTY_GROUPS
+
+    for i, names in enumerate(DIFFICULTY_GROUPS.values()):
+        if task in names:
+            return (i, DEFAULT_TASKS.index(task) if task in DEFAULT_TASKS else len(DEFAULT_TASKS), task)
+    return (len(DIFFICULTY_GROUPS), 0, task)
+
+
+def aggregate_cells(records: Sequence[dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    """Per variant: mean and sample std over seeds of each group, of the mean of groups, and per task.
+
+    Args:
+        records: ``cell.json`` records (``variant``, ``seed``, ``per_task``, ``per_group``, ``groups_mean``).
+
+    Returns:
+        ``{variant: {"seeds", "per_group": {g: stats}, "groups_mean": stats, "per_task": {t: stats}}}``
+        where ``stats = {"mean", "std", "n", "values"}`` (std over seeds, ``ddof=1``; 0 for one seed).
+    """
+    out: dict[str, dict[str, Any]] = {}
+    for variant in dict.fromkeys(r["variant"] for r in records):
+        rows = [r for r in records if r["variant"] == variant]
+        groups = [g for g in GROUP_NAMES if g in rows[0]["per_group"]]
+        groups += [g for g in rows[0]["per_group"] if g not in groups]
+        tasks = sorted(rows[0]["per_task"], key=_task_order)
+        out[variant] = {
+            "seeds": [r["seed"] for r in rows],
+            "per_group": {g: _stats([r["per_group"][g] for r in rows]) for g in groups},
+            "groups_mean": _stats([r["groups_mean"] for r in rows]),
+            "per_task": {t: _stats([r["per_task"][t] for r in rows]) for t in tasks},
+        }
+    return out
+
+
+def _pm(s: dict[str, Any]) -> str:
+    if s["mean"] is None:
+        return "–"
+    return f"{100 * s['mean']:.1f} ± {100 * s['std']:.1f}" if s["n"] > 1 else f"{100 * s['mean']:.1f}"
+
+
+def comparison_markdown(agg: dict[str, dict[str, Any]], *, title: str, notes: str = "") -> str:
+    """The variant table (rows = variants; Easy / Medium / Hard / Very Hard / Avg.) and per-task tables."""
+    first = next(iter(agg.values()))
+    groups = list(first["per_group"])
+    lines = [f"# {title}", "", notes, "",
+             "| Method | " + " | ".join(GROUP_NAMES.get(g, g) for g in groups) + " | Avg. | seeds |",
+             "|---|" + "---:|" * (len(groups) + 2)]
+    for variant, a in agg.items():
+        label = VARIANTS[variant].label if variant in VARIANTS else variant
+        lines.append(f"| {label} | " + " | ".join(_pm(a["per_group"][g]) for g in groups)
+                     + f" | {_pm(a['groups_mean'])} | {len(a['seeds'])} |")
+    lines += ["", "Success rates (%), mean ± sample std over training seeds; Avg. is the unweighted mean "
+              "of the evaluated group means (computed per seed, then averaged over seeds).", "", "## Per task", ""]
+    tasks = list(first["per_task"])
+    lines += ["| Method | " + " | ".join(tasks) + " |", "|---|" + "---:|" * len(tasks)]
+    for variant, a in agg.items():
+        label = VARIANTS[variant].label if variant in VARIANTS else variant
+        lines.append(f"| {label} | " + " | ".join(_pm(a["per_task"][t]) for t in tasks) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def _plot(agg: dict[str, dict[str, Any]], path: Path, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    groups = list(next(iter(agg.values()))["per_group"])
+    cols = [*groups, "avg"]
+    names = [GROUP_NAMES.get(g, g) for g in groups] + ["Avg."]
+    fig, ax = plt.subplots(figsize=(max(6, 1.4 * len(cols) * max(1, len(agg)) / 3), 3.6))
+    width = 0.8 / max(1, len(agg))
+    x = np.arange(len(cols))
+    for i, (variant, a) in enumerate(agg.items()):
+        stats = [a["per_group"][g] for g in groups] + [a["groups_mean"]]
+        means = [100 * (s["mean"] or 0.0) for s in stats]
+        errs = [100 * (s["std"] or 0.0) for s in stats]
+        ax.bar(x + (i - (len(agg) - 1) / 2) * width, means, width, yerr=errs, capsize=2,
+               label=VARIANTS[variant].label if variant in VARIANTS else variant)
+    ax.set_xticks(x, names)
+    ax.set_ylabel("success (%)")
+    ax.set_ylim(0, 105)
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=6, ncol=2)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+# ----------------------------------------------------------------------------------------------
+# Driver
+# ----------------------------------------------------------------------------------------------
+def run_comparison(
+    *,
+    out: str | Path,
+    setting: str = "sim_state",
+    tasks: Sequence[str] | str = DEFAULT_TASKS,
+    seeds: Sequence[int] = (0, 1, 2),
+    variants: Sequence[str] = tuple(VARIANTS),
+    scale: str = "default",
+    episodes_per_task: int | None = None,
+    demos_per_task: int | None = None,
+    eval_workers: int = 2,
+    jobs: int = 1,
+    floor: float | None = 0.5,
+    context_overrides: Sequence[str] = (),
+    edar_overrides: Sequence[str] = (),
+    policy_overrides: Sequence[str] = (),
+    data_dir: str | Path | None = None,
+) -> dict[str, Any]:
+    """Collect once, train and evaluate every (variant, seed) cell, write the reports.
+
+    Args:
+        out: output folder (``data/``, ``cells/``, ``results.{json,md,png}``).
+        setting: ``"sim_state"`` (privileged object state) or ``"images"`` (two views + proprio).
+        tasks: task names or a set name (``"MT50"``).
+        seeds: training seeds.
+        variants: keys of :data:`VARIANTS`.
+        scale: a key of :data:`SCALES`.
+        episodes_per_task: evaluation episodes per task (default: the scale's).
+        demos_per_task: demonstrations per task (default: the scale's).
+        eval_workers: evaluation worker processes per cell.
+        jobs: cells trained at once (spawned processes, one torch thread each).
+        floor: stop if the raw-chunk baseline's easy-group success is below this (``None``: never).
+        context_overrides / edar_overrides / policy_overrides: extra Hydra overrides.
+        data_dir: an existing dataset to use instead of collecting into ``out/data``.
+
+    Returns:
+        ``{"aggregate", "cells", "config", "timings"}`` (also ``results.json``).
+    """
+    from edar_rl.data.collect import collect_metaworld_demos
+    from edar_rl.envs.libs.metaworld_tasks import resolve_tasks
+
+    unknown = [v for v in variants if v not in VARIANTS]
+    if unknown:
+        raise ValueError(f"Unknown variants {unknown}; choose from {list(VARIANTS)}.")
+    if scale not in SCALES:
+        raise ValueError(f"Unknown scale {scale!r}; choose from {list(SCALES)}.")
+    if setting not in ("sim_state", "images"):
+        raise ValueError(f"setting must be 'sim_state' or 'images', got {setting!r}.")
+    out = Path(out).resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    sc = SCALES[scale]
+    task_list = resolve_tasks(tasks)
+    demos = int(demos_per_task or sc["demos_per_task"])
+    t_start = time.perf_counter()
+    timings: dict[str, float] = {}
+    if data_dir is None:
+        data_dir = out / "data"
+        t0 = time.perf_counter()
+        # images: render the two views at the size the context uses; sim_state: no rendering at all
+        collect_metaworld_demos(list(task_list), demos, data_dir, render=setting == "images", image_size=64,
+                                camera_names=("corner", "corner2"), num_workers=max(1, eval_workers), seed=0,
+                                progress=False)
+        timings["collect_s"] = time.perf_counter() - t0
+    plan = _Plan(out=str(out), setting=setting, scale=scale, data_dir=str(Path(data_dir).resolve()),
+                 tasks=tuple(task_list), episodes_per_task=int(episodes_per_task or sc["episodes_per_task"]),
+                 eval_seed=1000, eval_workers=int(eval_workers), context_overrides=tuple(context_overrides),
+                 edar_overrides=tuple(edar_overrides), policy_overrides=tuple(policy_overrides))
+    config = {"setting": setting, "scale": scale, "tasks": list(task_list), "seeds": list(seeds),
+              "variants": list(variants), "demos_per_task": demos, "episodes_per_task": plan.episodes_per_task,
+              "eval_seed": plan.eval_seed, "collect_seed": 0, "eval_workers": eval_workers, "jobs": jobs,
+              "context_overrides": list(context_overrides), "edar_overrides": list(edar_overrides),
+              "policy_overrides": list(policy_overrides), "data_dir": plan.data_dir, "scale_sizes": sc}
+    ordered = [v for v in VARIANTS if v in variants]
+    records: list[dict[str, Any]] = []
+    floor_result = None
+    if "raw_chunk" in ordered:
+        records += _run_cells(plan, [("raw_chunk", s) for s in seeds], jobs)
+        easy = _stats([r["per_group"].get("easy") for r in records])["mean"]
+        floor_result = {"easy_success": easy, "threshold": floor, "passed": None if floor is None or easy is None
+                        else easy >= floor}
+        if floor_result["passed"] is False:
+            _write(out / "floor_failed.json", floor_result)
+            raise RuntimeError(
+                f"Sanity floor failed: the raw-chunk baseline solves {100 * easy:.0f}% of the easy group "
+                f"(< {100 * floor:.0f}%). Fix the pipeline (data, normalisation, chunk execution) before "
+                f"believing any comparison; rerun with --no-floor to continue anyway. Cells: {out / 'cells'}")
+        ordered.remove("raw_chunk")
+    records += _run_cells(plan, [(v, s) for v in ordered for s in seeds], jobs)
+    timings["total_s"] = time.perf_counter() - t_start
+    agg = aggregate_cells(records)
+    machine = f"{os.uname().machine}, {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f} at the end"
+    notes = (f"Setting `{setting}`, scale `{scale}`: {len(task_list)} tasks, {demos} scripted demonstrations per "
+             f"task (collection seed 0, shared by every variant), {plan.episodes_per_task} evaluation episodes "
+             f"per task and seed (episode i: goal i, seed {plan.eval_seed}+i), training seeds {list(seeds)}. "
+             f"Machine: {machine}. Wall time of this invocation {timings['total_s'] / 60:.1f} min "
+             f"(finished cells are skipped on a rerun)."
+             + ("" if floor_result is None else
+                f" Sanity floor: raw-chunk easy-group success {_pm(_stats([floor_result['easy_success']]))}% "
+                f"(threshold {'none' if floor is None else f'{100 * floor:.0f}%'})."))
+    title = f"Meta-World comparison ({setting}, {scale} scale)"
+    (out / "results.md").write_text(comparison_markdown(agg, title=title, notes=notes))
+    _plot(agg, out / "results.png", title)
+    result = {"aggregate": agg, "cells": records, "config": config, "timings": timings, "floor": floor_result,
+              "task_set_rationale": TASK_SET_RATIONALE if list(task_list) == list(DEFAULT_TASKS) else None}
+    _write(out / "results.json", result)
+    return result
+
+
+def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--setting", choices=("sim_state", "images"), default="sim_state")
+    p.add_argument("--tasks", nargs="+", default=list(DEFAULT_TASKS),
+                   help="task names or one set name (MT10, MT50, easy, ...); default: DEFAULT_TASKS")
+    p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    p.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
+    p.add_argument("--scale", choices=list(SCALES), default="default")
+    p.add_argument("--episodes-per-task", type=int, default=None)
+    p.add_argument("--demos-per-task", type=int, default=None)
+    p.add_argument("--eval-workers", type=int, default=2)
+    p.add_argument("--jobs", type=int, default=1, help="cells trained in parallel processes")
+    p.add_argument("--floor", type=float, default=0.5)
+    p.add_argument("--no-floor", action="store_true", help="do not stop when the raw baseline fails the floor")
+    p.add_argument("--data-dir", default=None, help="reuse an existing dataset instead of collecting")
+    p.add_argument("--context-override", nargs="*", default=[], help="Hydra overrides for both stages")
+    p.add_argument("--edar-override", nargs="*", default=[], help="Hydra overrides for stage 1")
+    p.add_argument("--policy-override", nargs="*", default=[], help="Hydra overrides for stage 2")
+    p.add_argument("--out", default=None, help="default: benchmarks/results/compare/<setting>")
+    return p.parse_args(argv)
+
+
+def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
+    args = _parse(argv)
+    out = args.out or str(Path(__file__).resolve().parent / "results" / "compare" / args.setting)
+    tasks = args.tasks[0] if len(args.tasks) == 1 and "-v3" not in args.tasks[0] else args.tasks
+    return run_comparison(out=out, setting=args.setting, tasks=tasks, seeds=args.seeds, variants=args.variants,
+                          scale=args.scale, episodes_per_task=args.episodes_per_task,
+                          demos_per_task=args.demos_per_task, eval_workers=args.eval_workers, jobs=args.jobs,
+                          floor=None if args.no_floor else args.floor, context_overrides=args.context_override,
+                          edar_overrides=args.edar_override, policy_overrides=args.policy_override,
+                          data_dir=args.data_dir)
+
+
+if __name__ == "__main__":
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+    # Run through the importable module so that spawned workers unpickle `benchmarks.compare_metaworld.*`.
+    from benchmarks import compare_metaworld as _self
+
+    _self.main()

@@ -1,0 +1,76 @@
+"""The Meta-World comparison harness at toy size: cells, reports, resume, aggregation, the MLP peer."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))  # `benchmarks` lives at the repo root
+
+from benchmarks import compare_metaworld as cm  # noqa: E402
+
+
+def test_aggregate_mean_std_over_seeds_and_group_order():
+    records = [
+        {"variant": "edar", "seed": s, "per_task": {"push-v3": p, "reach-v3": r},
+         "per_group": {"very_hard": None, "hard": p, "easy": r, "medium": None}, "groups_mean": (p + r) / 2}
+        for s, (p, r) in enumerate([(0.2, 1.0), (0.4, 0.8), (0.6, 0.6)])
+    ]
+    agg = cm.aggregate_cells(records)["edar"]
+    assert list(agg["per_group"]) == ["easy", "medium", "hard", "very_hard"]
+    assert agg["per_group"]["hard"]["mean"] == pytest.approx(0.4)
+    assert agg["per_group"]["hard"]["std"] == pytest.approx(0.2)  # sample std (ddof=1)
+    assert agg["per_group"]["medium"]["mean"] is None
+    assert agg["groups_mean"]["mean"] == pytest.approx(0.6)
+    assert list(agg["per_task"]) == ["reach-v3", "push-v3"]  # easy before hard
+    md = cm.comparison_markdown({"edar": agg}, title="t")
+    assert "| EDAR (ours) | 80.0 ± 20.0 | – | 40.0 ± 20.0 | – | 60.0 ± 0.0 | 3 |" in md
+
+
+def test_default_task_set_spans_all_groups():
+    from edar_rl.envs.libs.metaworld_tasks import DIFFICULTY_GROUPS
+
+    covered = {g for g, names in DIFFICULTY_GROUPS.items() for t in cm.DEFAULT_TASKS if t in names}
+    assert covered == set(DIFFICULTY_GROUPS)
+    assert len(set(cm.DEFAULT_TASKS)) == len(cm.DEFAULT_TASKS) == 10
+
+
+def test_mlp_policy_shape():
+    policy = cm.MLPChunkPolicy(4, (3, 5), 8, 6, 4, hidden_dim=16, depth=2)
+    x = (torch.randn(2, 3, 5), torch.randn(2, 4), torch.randn(2, 8))
+    assert policy(*x).shape == (2, 6, 4)
+
+
+def test_unknown_variant_is_named(tmp_path):
+    with pytest.raises(ValueError, match="Unknown variants"):
+        cm.run_comparison(out=tmp_path, variants=["edar", "vae"], tasks=["reach-v3"])
+
+
+@pytest.mark.metaworld
+@pytest.mark.slow
+def test_toy_comparison_end_to_end_and_resume(tmp_path):
+    pytest.importorskip("metaworld")
+    out = tmp_path / "cmp"
+    kwargs = dict(out=out, setting="sim_state", tasks=["reach-v3"], seeds=[0], scale="toy",
+                  variants=["raw_chunk", "edar", "mlp"], eval_workers=0, floor=None)
+    res = cm.run_comparison(**kwargs)
+    assert set(res["aggregate"]) == {"raw_chunk", "edar", "mlp"}
+    for name in ("results.json", "results.md", "results.png"):
+        assert (out / name).stat().st_size > 0
+    saved = json.loads((out / "results.json").read_text())
+    assert [c["variant"] for c in saved["cells"]] == ["raw_chunk", "edar", "mlp"]
+    assert all(c["num_episodes"] == 1 for c in saved["cells"])
+    md = (out / "results.md").read_text()
+    assert "| MLP chunked BC (peer) |" in md and "| reach-v3 |" in md
+    # the MLP peer's folder reloads as an Agent and acts through RawChunkTransform
+    agent = cm.MLPAgent.from_pretrained(out / "cells" / "mlp" / "seed0" / "policy" / "agent")
+    assert agent.edar is None and type(agent.action_transform()).__name__ == "RawChunkTransform"
+    # a rerun skips finished cells: their records are not rewritten
+    cell = out / "cells" / "edar" / "seed0" / "cell.json"
+    before = cell.stat().st_mtime_ns
+    cm.run_comparison(**kwargs, data_dir=out / "data")
+    assert cell.stat().st_mtime_ns == before
