@@ -291,3 +291,22 @@ class TestRealCalvin:
         nxt = env.step(nxt.set("action", torch.tensor([0, 0, 0, 0, 0, 0, 1.0])))["next"]
         assert not nxt[SUCCESS_KEY].item()
         env.close()
+
+    def test_parallel_env(self):
+        import functools
+
+        from torchrl.envs import ParallelEnv
+        from torchrl.envs.utils import check_env_specs
+
+        makers = [
+            functools.partial(CalvinEnv, "open_drawer", image_size=S, episode_index=i, episode_stride=2) for i in range(2)
+        ]
+        env = ParallelEnv(2, makers, metadata_from_workers=True)  # one pybullet simulator per process
+        try:
+            check_env_specs(env)
+            td = env.reset()
+            assert td[EPISODE_INDEX_KEY].squeeze(-1).tolist() == [2, 3]
+            env.set_render_images(False)
+            assert not env.rand_step(td)["next", IMAGE_KEY].any()
+        finally:
+            env.close()
