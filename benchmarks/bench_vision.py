@@ -272,8 +272,17 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--quick", action="store_true", help="small smoke run")
     parser.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "vision")
+    parser.add_argument(
+        "--threads",
+        type=int,
+        default=None,
+        help="torch intra-op threads (default: torch's choice). On a machine shared with other "
+        "jobs, 1 thread avoids stalls at thread barriers and gives the cleaner per-core figure.",
+    )
     args = parser.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
 
     if args.quick:
         names, sizes, min_s = ["offline", "ViT-Ti/16"], [64, 128], 0.3
@@ -285,7 +294,9 @@ def main() -> None:
         train_kw = dict(num_frames=96, views=2, frame_size=128, batch=16, horizon=8)
 
     result = {
-        "command": "python benchmarks/bench_vision.py" + (" --quick" if args.quick else ""),
+        "command": "python benchmarks/bench_vision.py"
+        + (" --quick" if args.quick else "")
+        + (f" --threads {args.threads}" if args.threads is not None else ""),
         "machine": machine_info(),
     }
     with torch.inference_mode(False):
@@ -297,6 +308,8 @@ def main() -> None:
 
     args.out.mkdir(parents=True, exist_ok=True)
     stem = "bench_vision_quick" if args.quick else "bench_vision"
+    if args.threads is not None:
+        stem += f"_threads{args.threads}"
     (args.out / f"{stem}.json").write_text(json.dumps(result, indent=2))
     (args.out / f"{stem}.md").write_text(to_markdown(result))
     print(to_markdown(result))
