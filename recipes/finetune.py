@@ -160,8 +160,8 @@ def main(cfg: DictConfig) -> dict[str, Any]:
         run_training(
             model=value, loss_fn=lambda batch: rollout_loss.value_loss(batch[ROLLOUT_BATCH_KEY]),
             optimizer=critic_optim, scheduler=torch.optim.lr_scheduler.ConstantLR(critic_optim, 1.0, steps),
-            next_batch=lambda: next_batch(demos=False), steps=steps, out_dir=out_dir / "critic_warmup", generators=generators,
-            logger_cfg=cfg.logger, desc="finetune[critic warm-up]", grad_clip=1.0,
+            next_batch=lambda: next_batch(demos=False), steps=steps, out_dir=out_dir / "critic_warmup",
+            generators=generators, logger_cfg=cfg.logger, desc="finetune[critic warm-up]", grad_clip=1.0,
         )
     groups = [{"params": list(policy.parameters()), "lr": float(o.lr)}]
     if value is not None:

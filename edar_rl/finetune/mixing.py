@@ -90,7 +90,8 @@ class MixedFinetuneLoss(LossModule):
     Examples:
         >>> from edar_rl.objectives.flow_matching import FlowMatchingLoss
         >>> from edar_rl.policies import FlowBackboneConfig, LatentFlowPolicy
-        >>> policy = LatentFlowPolicy(FlowBackboneConfig.from_preset("cpu_tiny", num_tokens=2, token_dim=3, state_dim=2))
+        >>> cfg = FlowBackboneConfig.from_preset("cpu_tiny", num_tokens=2, token_dim=3, state_dim=2)
+        >>> policy = LatentFlowPolicy(cfg)
         >>> part = lambda n: TensorDict({("edar", "latent"): torch.randn(n, 2, 3),
         ...                              ("observation", "state"): torch.randn(n, 2)}, [n])
         >>> loss = MixedFinetuneLoss(FlowMatchingLoss(policy), FlowMatchingLoss(policy))

@@ -306,20 +306,21 @@ def collect_rollouts(
         if task not in manifest["tasks"]:
             manifest["tasks"].append(task)
         task_id = manifest["tasks"].index(task)
+        count = data.batch_size.numel()
         data.set(K.TASK_KEY, torch.full(data.shape, task_id, dtype=torch.long))
         data.set(K.EPISODE_KEY, data.get(K.EPISODE_KEY) + int(manifest["next_episode"]))
         capacity = int(manifest["max_size"])
-        if len(buffer) + data.batch_size.numel() > capacity:
+        if len(buffer) + count > capacity:
             # the round-robin writer would silently overwrite the oldest rollouts
             raise ValueError(
-                f"{out_dir} holds {len(buffer)} of {capacity} transitions and {task} adds {data.batch_size.numel()}: "
+                f"{out_dir} holds {len(buffer)} of {capacity} transitions and {task} adds {count}: "
                 "collect the extra tasks into a new out_dir (or pass a larger max_size to a fresh one)."
             )
         buffer.extend(data)
         manifest["next_episode"] = int(manifest["next_episode"]) + n
         successes = int(episode_success(data).reshape(-1)[_first_frames(data)].sum())
-        manifest["episodes"][task] = {"episodes": n, "successes": successes, "transitions": int(data.batch_size.numel())}
-        logger.info("%s: %d episodes, %d successful, %d transitions", task, n, successes, data.batch_size.numel())
+        manifest["episodes"][task] = {"episodes": n, "successes": successes, "transitions": count}
+        logger.info("%s: %d episodes, %d successful, %d transitions", task, n, successes, count)
         save_rollout_buffer(buffer, out_dir, manifest)
     return buffer, manifest
 
