@@ -21,12 +21,15 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from edar_rl.keys import ACTION_KEY, DONE_KEY, REWARD_KEY, STATE_KEY, SUCCESS_KEY, TERMINATED_KEY, TRUNCATED_KEY
+from edar_rl.keys import ACTION_KEY, DONE_KEY, IMAGE_KEY, REWARD_KEY, STATE_KEY, SUCCESS_KEY, TERMINATED_KEY, TRUNCATED_KEY
 
 
 class StandInEnv(EnvBase):
-    def __init__(self, task: str, episode_index: int, seed: int, *, max_episode_steps: int = 6, marker_dir=None):
+    def __init__(
+        self, task: str, episode_index: int, seed: int, *, max_episode_steps: int = 6, marker_dir=None, render=False
+    ):
         super().__init__(batch_size=())
+        self.render = render
         self.task, self.episode_index, self.max_episode_steps = task, episode_index, max_episode_steps
         self.marker_dir = marker_dir
         h = zlib.crc32(f"{task}/{episode_index}".encode())
@@ -38,6 +41,8 @@ class StandInEnv(EnvBase):
             {k: Bounded(0, 1, shape=(1,), dtype=torch.bool) for k in (DONE_KEY, TERMINATED_KEY, TRUNCATED_KEY)}
         )
         self.full_observation_spec[SUCCESS_KEY] = Bounded(0, 1, shape=(1,), dtype=torch.bool)
+        if render:  # two 8x8 "views" whose brightness shows the position
+            self.full_observation_spec[IMAGE_KEY] = Bounded(0, 255, shape=(2, 3, 8, 8), dtype=torch.uint8)
         self._seed_value = seed
 
     def _obs(self, success: bool, truncated: bool = False):
@@ -50,6 +55,9 @@ class StandInEnv(EnvBase):
             }
         )
         td.set(DONE_KEY, td.get(TERMINATED_KEY) | td.get(TRUNCATED_KEY))
+        if self.render:
+            level = int((self.pos + 2.5) / 5 * 255) if abs(self.pos) < 2.5 else 255
+            td.set(IMAGE_KEY, torch.full((2, 3, 8, 8), level, dtype=torch.uint8))
         return td
 
     def _reset(self, tensordict=None, **kwargs):
@@ -85,13 +93,15 @@ class StandInEnv(EnvBase):
 class StandInFactory:
     """Picklable ``(task, episode_index, seed) -> StandInEnv``."""
 
-    def __init__(self, marker_dir=None, max_episode_steps: int = 6):
+    def __init__(self, marker_dir=None, max_episode_steps: int = 6, render: bool = False):
         self.marker_dir = None if marker_dir is None else str(marker_dir)
         self.max_episode_steps = max_episode_steps
+        self.render = render
 
     def __call__(self, task, episode_index, seed):
         return StandInEnv(
-            task, episode_index, seed, max_episode_steps=self.max_episode_steps, marker_dir=self.marker_dir
+            task, episode_index, seed, max_episode_steps=self.max_episode_steps, marker_dir=self.marker_dir,
+            render=self.render,
         )
 
 

@@ -106,6 +106,21 @@ class TestRunEpisodes:
         with pytest.raises(EpisodeFailedError, match=r"(?s)task='dies' episode_index=2 seed=5.*died"):
             run_episodes(specs, StandInFactory(), policy=GoalSeeker(), num_workers=1, max_retries=0)
 
+    def test_videos_and_progress(self, tmp_path):
+        import imageio.v2 as imageio
+
+        recs = run_episodes(SPECS[:2], StandInFactory(render=True), policy=GoalSeeker(), num_workers=0,
+                            out_dir=tmp_path, video_episodes=[SPECS[1].key], progress=True)
+        assert "video" not in recs[0]
+        frames = imageio.mimread(recs[1]["video"])
+        assert len(frames) == recs[1]["length"] + 1  # every observation, the final one included
+        assert frames[0].shape[:2] == (8, 16)  # two 8x8 views side by side
+        with pytest.raises(EpisodeFailedError, match="(?s)Video requested.*rendering on"):
+            run_episodes(SPECS[:1], StandInFactory(), policy=GoalSeeker(), num_workers=0, out_dir=tmp_path / "b",
+                         video_episodes=[SPECS[0].key], max_retries=0)
+        with pytest.raises(ValueError, match="needs out_dir"):
+            run_episodes(SPECS[:1], StandInFactory(), policy=GoalSeeker(), video_episodes=[SPECS[0].key])
+
     def test_argument_errors(self):
         with pytest.raises(ValueError, match="exactly one of policy"):
             run_episodes(SPECS, StandInFactory())
