@@ -16,7 +16,8 @@ Ray), and guarantees:
 * **Resumability.** Each finished item is appended to ``episodes.jsonl``
   (one JSON object per line, flushed and fsync'ed). A run started again on the
   same ``out_dir`` skips the items already there; a torn last line left by a
-  kill is dropped. ``run.json`` stores the protocol so that a resumed run with
+  kill is dropped; items recorded with an ``"error"`` are run again (the later
+  line wins). ``run.json`` stores the protocol so that a resumed run with
   different settings fails loudly instead of mixing results.
 * **No silent hang.** A worker that raises, dies (segfault, OOM kill) or exceeds
   ``episode_timeout_s`` is reported with the item's task, episode index and seed;
@@ -508,7 +509,8 @@ def run_episodes(
         done = log.load()
         video_dir = str(out / "videos")
     wanted = set(keys)
-    done = {k: v for k, v in done.items() if k in wanted}
+    # Items recorded as env errors (on_error="record") are run again: the cause may be fixed now.
+    done = {k: v for k, v in done.items() if k in wanted and "error" not in v}
     video_keys = frozenset((t, int(i)) for t, i in video_episodes)
     if video_keys:
         if video_dir is None:

@@ -82,6 +82,16 @@ class TestRunEpisodes:
         kept = EpisodeLog(tmp_path / "episodes.jsonl").load()
         assert set(kept) == {s.key for s in SPECS[:3]}
 
+    def test_recorded_error_is_rerun_on_resume(self, tmp_path):
+        specs = [EpisodeSpec("flaky", 1, seed=3, max_steps=50)]
+        first = run_episodes(specs, StandInFactory(marker_dir=tmp_path), policy=GoalSeeker(), num_workers=0,
+                             out_dir=tmp_path / "run", max_retries=0, on_error="record")
+        assert "stand-in env fails once" in first[0]["error"] and first[0]["success"] is False
+        again = run_episodes(specs, StandInFactory(marker_dir=tmp_path), policy=GoalSeeker(), num_workers=0,
+                             out_dir=tmp_path / "run", max_retries=0, on_error="record")
+        assert "error" not in again[0]
+        assert "error" not in EpisodeLog(tmp_path / "run" / "episodes.jsonl").load()[("flaky", 1)]
+
     def test_retry_once_then_succeed(self, tmp_path):
         specs = [EpisodeSpec("flaky", 0, seed=3, max_steps=50)]
         rec = run_episodes(specs, StandInFactory(marker_dir=tmp_path), policy=GoalSeeker(), num_workers=0)
