@@ -49,6 +49,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import LazyMemmapStorage
 
+from edar_rl.checkpoint import atomic_write_json
 from edar_rl.data.normalization import NormalizationMode, NormalizationStats
 from edar_rl.keys import (
     ACTION_KEY,
@@ -70,7 +71,6 @@ __all__ = [
     "EdarDataset",
     "load_dataset",
     "merge_datasets",
-    "atomic_write_json",
 ]
 
 logger = logging.getLogger(__name__)
@@ -155,17 +155,6 @@ class DatasetMeta:
     def instruction_of_episode(self, episode: int) -> str:
         ep = self.episodes[episode]
         return ep.instruction if ep.instruction is not None else self.instructions[ep.task_id]
-
-
-def atomic_write_json(path: str | Path, obj: Any) -> None:
-    """Write ``obj`` as JSON to ``path`` through a temporary file and :func:`os.replace`."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp-{uuid.uuid4().hex[:8]}")
-    with open(tmp, "w") as f:
-        json.dump(obj, f, indent=1)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
 
 
 def _replace_dir(tmp: Path, final: Path, overwrite: bool) -> None:
