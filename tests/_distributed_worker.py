@@ -4,6 +4,7 @@
 runs ``edar_rl.cli`` unchanged, except that the shared training loop is wrapped to write, per rank,
 ``<out_dir>/rank<r>.json``: a hash of the trained module's full state (gathered for FSDP, a collective)
 and a hash of the first batch the rank sampled (ranks must see different data).
+``EDAR_TEST_STOP_AFTER_BATCHES=n`` makes every rank exit when asked for batch ``n`` (a killed job).
 """
 
 from __future__ import annotations
@@ -40,8 +41,13 @@ def main() -> int:
 
         def wrapped(*, model, next_batch, out_dir, distributed=None, _original=original, **kwargs):
             seen: list[str] = []
+            stop_after = int(os.environ.get("EDAR_TEST_STOP_AFTER_BATCHES", "0"))
+            calls = [0]
 
             def first_batch():
+                calls[0] += 1
+                if stop_after and calls[0] == stop_after:
+                    raise SystemExit(f"rank {rank}: stopped at batch {stop_after} (simulated kill)")
                 batch = next_batch()
                 if not seen:
                     seen.append(_hash({"chunk": batch.get(K.ACTION_CHUNK_KEY)}))
