@@ -46,7 +46,6 @@ class ChunkReplayPolicy:
 
 
 @pytest.mark.metaworld
-@pytest.mark.slow
 @pytest.mark.skipif(not _has_mw, reason="needs metaworld (pip install edar-rl[metaworld])")
 def test_edar_replay_succeeds_where_the_expert_does():
     from edar_rl.data.normalization import NormalizationStats
@@ -55,6 +54,18 @@ def test_edar_replay_succeeds_where_the_expert_does():
     from edar_rl.modules import EDAR, EDARConfig
 
     torch.manual_seed(0)
+    # One intra-op thread: on the shared 2-core machine, two threads made each step ~10x slower.
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        _run_replay_check(EDAR, EDARConfig, LatentActionTransform, NormalizationStats, MetaWorldEnvFactory,
+                          evaluate_metaworld, expert_policy_factory)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _run_replay_check(EDAR, EDARConfig, LatentActionTransform, NormalizationStats, MetaWorldEnvFactory,
+                      evaluate_metaworld, expert_policy_factory):
     expert = evaluate_metaworld(MetaWorldEnvFactory(render=False), policy_factory=expert_policy_factory,
                                 tasks=TASKS, episodes_per_task=1, num_workers=0)
     # The expert's actions, recorded by re-running its (deterministic) episodes.
