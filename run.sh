@@ -40,7 +40,9 @@ cmd=${1:-}
 [ $# -gt 0 ] && shift
 case "$cmd" in
   demo)  setup; exec .venv/bin/edar-rl demo "$@" ;;
-  test)  setup; exec .venv/bin/python -m pytest -q "$@" ;;
+  # Tests start worker processes beside the main one: one OpenMP thread each keeps 2 cores from
+  # being oversubscribed (spinning OpenMP threads made oversubscribed runs 20x slower here).
+  test)  setup; export OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}; exec .venv/bin/python -m pytest -q "$@" ;;
   setup) setup ;;
   *) echo "usage: ./run.sh demo|test|setup [args...]" >&2; exit 2 ;;
 esac
