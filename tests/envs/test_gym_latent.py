@@ -109,6 +109,40 @@ class TestLatentGymEnv:
         assert isinstance(base, TransformedEnv) is False
         base.close()
 
+    def test_from_agent_uses_policy_statistics_and_normalised_obs(self, edar):
+        from edar_rl.envs.gym_latent import LatentGymEnv
+        from edar_rl.pipeline import Agent, ContextSpec
+        from edar_rl.policies import FlowBackboneConfig, LatentFlowPolicy
+
+        cfg = edar.config
+        policy = LatentFlowPolicy(
+            FlowBackboneConfig.from_preset("cpu_tiny", num_tokens=cfg.num_latent_tokens, token_dim=cfg.latent_dim)
+        )
+        policy.fit_target_statistics(torch.randn(256, cfg.num_latent_tokens, cfg.latent_dim) * 0.5 + 0.2)
+        stats = NormalizationStats.from_data(
+            action=torch.rand(200, 4) * 1.6 - 0.8, state=torch.randn(200, 4), sim_state=torch.randn(200, 39)
+        )
+        agent = Agent(policy, edar, context=ContextSpec(), normalization=stats, instruction={"kind": "hashed", "dim": 16},
+                      n_exec=N_EXEC, chunk_size=CHUNK, action_dim=4)
+        env = LatentGymEnv.from_agent(agent, _base())
+        try:
+            torch.testing.assert_close(env.latent_loc, policy.target_loc.expand(env.latent_shape))
+            torch.testing.assert_close(env.latent_scale, policy.target_scale.expand(env.latent_shape))
+            obs, _ = env.reset(seed=0)
+            assert obs.shape == (4 + 39,) and np.isfinite(obs).all()
+            raw = env._td  # the TorchRL observation behind obs: raw entries beside the normalised ones
+            np.testing.assert_allclose(obs[:4], stats.normalize("state", raw.get(K.STATE_KEY)).numpy(), atol=1e-5)
+            np.testing.assert_allclose(obs[4:], stats.normalize("sim_state", raw.get(K.SIM_STATE_KEY)).numpy(),
+                                       atol=1e-5)
+            a = np.full(env.action_space.shape, 0.5, np.float32)
+            *_, info = env.step(a)
+            z = policy.target_loc + 3.0 * policy.target_scale * 0.5
+            with torch.no_grad():
+                expected = stats.unnormalize_action(edar.decode_actions(z.expand(1, *env.latent_shape))[0])
+            np.testing.assert_allclose(info["executed_chunk"], expected[:N_EXEC].clamp(-1, 1).numpy(), atol=1e-5)
+        finally:
+            env.close()
+
     @pytest.mark.slow
     @pytest.mark.skipif(not _has_sb3, reason="pip install stable-baselines3")
     def test_ppo_learns_a_few_hundred_steps(self, gym_env):
