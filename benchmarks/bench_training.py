@@ -152,20 +152,23 @@ def _markdown(res: dict[str, Any]) -> str:
         f"**{pk['gflops_best']:.1f} GFLOP/s** best wall, {pk['gflops_median']:.1f} median wall, "
         f"**{pk['gflops_per_cpu_s']:.1f} GFLOP/s per CPU-second**.", "",
         "| preset | context (N x D) | params (M) | GFLOP/step | step ms (best / median / CPU) | samples/s (best / median / per CPU-s) "
-        "| GFLOP/s (best / per CPU-s) | % of peak (best wall / per CPU-s) |",
-        "|---|---|---:|---:|---|---|---|---|",
+        "| batch | GFLOP/s (best / per CPU-s) | % of peak (best wall / per CPU-s) |",
+        "|---|---|---:|---:|---|---|---:|---|---|",
     ]
     for r in res["rows"]:
         lines.append(
             f"| {r['preset']} | {r['context']} ({r['context_tokens'][0]}x{r['context_tokens'][1]}) | {r['params_m']:.2f} "
             f"| {r['gflop_per_step']:.3f} | {r['step_ms_best']:.1f} / {r['step_ms_median']:.1f} / {r['cpu_ms_median']:.1f} "
-            f"| {r['samples_per_s_best']:.0f} / {r['samples_per_s_median']:.0f} / {r['samples_per_cpu_s']:.0f} "
+            f"| {r['samples_per_s_best']:.3g} / {r['samples_per_s_median']:.3g} / {r['samples_per_cpu_s']:.4g} "
+            f"| {r['batch_size']} "
             f"| {r['gflops_best']:.2f} / {r['gflops_per_cpu_s']:.2f} | {100 * r['gflops_best'] / pk['gflops_best']:.1f}% / "
             f"{100 * r['gflops_per_cpu_s'] / pk['gflops_per_cpu_s']:.1f}% |")
-    lines += ["", f"Batch {res['rows'][0]['batch_size']} chunks of H={res['rows'][0]['chunk_size']}, "
+    lines += ["", f"Chunks of H={res['rows'][0]['chunk_size']}, "
               f"A={res['rows'][0]['action_dim']}; synthetic normalised data (speed only). FLOPs: forward + backward "
               "of EDARLoss counted by FlopCounterMode (matmuls/attention; element-wise ops and the Adam update "
-              "are not counted, so the % of peak is a lower bound on hardware use)."]
+              "are not counted, so the % of peak is a lower bound on hardware use). Under a load average above the core "
+              "count the wall-clock columns mix this process's share of the CPU into the figure (a 'best' step can "
+              "even beat the 'best' matmul, timed at another moment); compare the per-CPU-second columns."]
     return "\n".join(lines) + "\n"
 
 
@@ -173,33 +176,43 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--presets", nargs="+", default=["cpu_tiny", "cpu_small", "paper"])
     p.add_argument("--contexts", nargs="+", default=["sim_state", "images"], choices=["sim_state", "images"])
-    p.add_argument("--steps", type=int, default=10, help="timed steps per preset (paper: a third of it)")
+    p.add_argument("--steps", type=int, default=10, help="timed steps per preset (paper: a fifth of it, at least 2)")
     p.add_argument("--batch-size", type=int, default=64)
+    p.add_argument("--paper-batch-size", type=int, default=8,
+                   help="batch of the paper preset (one step at 64 takes minutes on one shared core)")
     p.add_argument("--out", default=str(Path(__file__).resolve().parent / "results" / "training"))
     args = p.parse_args(argv)
     load_before = os.getloadavg()[0]
     peak = matmul_peak()
     shapes = context_shapes()
-    rows = []
-    for preset in args.presets:
-        for context in args.contexts:
-            steps = max(3, args.steps // 3) if preset == "paper" else args.steps
-            logger.info("timing %s / %s (%d steps)", preset, context, steps)
-            rows.append(bench_preset(preset, context, shapes[context], batch_size=args.batch_size, steps=steps))
-    peak_after = matmul_peak()
-    res = {
-        "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
-        "machine": f"{platform.machine()}, {os.cpu_count()} CPUs", "torch": torch.__version__,
-        "load_before": load_before, "load_after": os.getloadavg()[0],
-        "command": "OMP_NUM_THREADS=" + os.environ.get("OMP_NUM_THREADS", "") + " python benchmarks/bench_training.py "
-                   + " ".join(argv if argv is not None else sys.argv[1:]),
-        "matmul_peak": {k: max(peak[k], peak_after[k]) for k in peak},
-        "matmul_peak_runs": [peak, peak_after], "rows": rows,
-    }
+    rows: list[dict[str, Any]] = []
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "bench_training.json").write_text(json.dumps(res, indent=2))
-    (out / "bench_training.md").write_text(_markdown(res))
+
+    def report(peaks: list[dict[str, float]]) -> dict[str, Any]:
+        res = {
+            "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+            "machine": f"{platform.machine()}, {os.cpu_count()} CPUs", "torch": torch.__version__,
+            "load_before": load_before, "load_after": os.getloadavg()[0],
+            "command": "OMP_NUM_THREADS=" + os.environ.get("OMP_NUM_THREADS", "") + " python benchmarks/bench_training.py "
+                       + " ".join(argv if argv is not None else sys.argv[1:]),
+            "matmul_peak": {k: max(p[k] for p in peaks) for k in peaks[0]},
+            "matmul_peak_runs": peaks, "rows": rows,
+        }
+        (out / "bench_training.json").write_text(json.dumps(res, indent=2))
+        (out / "bench_training.md").write_text(_markdown(res))
+        return res
+
+    for preset in args.presets:
+        for context in args.contexts:
+            paper = preset == "paper"
+            steps = max(2, args.steps // 5) if paper else args.steps
+            batch = args.paper_batch_size if paper else args.batch_size
+            logger.info("timing %s / %s (%d steps, batch %d)", preset, context, steps, batch)
+            rows.append(bench_preset(preset, context, shapes[context], batch_size=batch, steps=steps,
+                                     warmup=1 if paper else 2))
+            report([peak])  # written after every row: a long run killed midway keeps what it measured
+    res = report([peak, matmul_peak()])
     print(_markdown(res))
     return res
 
