@@ -111,6 +111,7 @@ class TestRunEpisodes:
         ok = run_episodes(SPECS[:4], StandInFactory(), policy=GoalSeeker(), num_workers=0)
         assert _det([by[s.key] for s in SPECS[:4]]) == _det(ok)
 
+    @pytest.mark.slow
     def test_worker_death_raises_with_task_and_seed(self):
         specs = [EpisodeSpec("dies", 2, seed=5, max_steps=50)]
         with pytest.raises(EpisodeFailedError, match=r"(?s)task='dies' episode_index=2 seed=5.*died"):
