@@ -52,11 +52,10 @@ on demand (``render_views()``). With a batched base env (``SerialEnv`` /
 put the transform in each worker instead, ``SerialEnv(n, lambda:
 make_env().append_transform(LatentActionTransform(edar)))``.
 
-One limitation inherited from ``MultiAction`` on a single (unbatched) env: when a
-``done`` stops the chunk early, TorchRL skips the final step of the transform chain,
-so transforms appended after this one (e.g. ``VisualTokens``) are not re-run on that
-terminal observation (its tokens are those of the chunk's first observation). The
-episode ends there, so only a value bootstrap from a truncated terminal state sees it.
+When a ``done`` stops the chunk early in every env, TorchRL skips the final step of the
+whole transform chain (``MultiAction`` leaves nothing to execute); the executor then runs
+the transforms appended after it itself, so ``RewardSum``, ``VisualTokens`` and the like
+still see the terminal transition.
 """
 
 from __future__ import annotations
@@ -269,7 +268,37 @@ class _ChunkExecutor(MultiAction):
             td_out.update(aside)
         td_out.set(self.chunk_key, chunk)
         td_out.set(self.executed_steps_key, count)
+        step_mask = td_out.get("_step", None)
+        if step_mask is not None and not step_mask.any():
+            self._run_transforms_after(td_out)
         return td_out
+
+    def _run_transforms_after(self, td_out: TensorDictBase) -> None:
+        # Every env stopped before the chunk's last step: TorchRL then builds "next" from the
+        # root of td_out (``_skip_tensordict``) and skips the ``_step`` of the whole chain, so
+        # the transforms after this one (RewardSum, VisualTokens, ...) would not see the
+        # terminal transition. Run them here on the "next" TorchRL will build, and write their
+        # outputs on the root, from where ``_skip_tensordict`` copies them.
+        node: Transform = self
+        after: list[Transform] = []
+        env = None
+        while True:
+            ref = node.__dict__.get("_container")
+            holder = ref() if ref is not None else None
+            if isinstance(holder, Compose):
+                siblings = list(holder.transforms)
+                index = next(i for i, t in enumerate(siblings) if t is node)
+                after += siblings[index + 1 :]
+                node = holder
+            else:
+                env = holder
+                break
+        if env is None or not after:
+            return
+        nxt = env._skip_tensordict(td_out)
+        for t in after:
+            nxt = t._step(td_out, nxt)
+        td_out.update(nxt)
 
     def _step(self, tensordict: TensorDictBase | None, next_tensordict: TensorDictBase) -> TensorDictBase:
         next_tensordict = super()._step(tensordict, next_tensordict)

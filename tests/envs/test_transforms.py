@@ -21,7 +21,7 @@ from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, ReplayBuffer, TensorDictReplayBuffer
 from torchrl.data.tensor_specs import Bounded, Composite, Unbounded
 from torchrl.envs import Compose, EnvBase, ParallelEnv, SerialEnv, TransformedEnv, check_env_specs
-from torchrl.envs.transforms import StepCounter
+from torchrl.envs.transforms import RewardSum, StepCounter
 
 from edar_rl.data.normalization import NormalizationStats
 from edar_rl.envs.transforms import LatentActionTransform, RawChunkTransform
@@ -165,6 +165,13 @@ class TestLatentActionTransform:
         z = torch.randn(2, 4, A)
         out = Compose(LatentActionTransform(edar)).inv(TensorDict({LATENT_KEY: z}, [2]))
         torch.testing.assert_close(out[EXECUTED_CHUNK_KEY], _expected_chunk(edar, z))
+
+    def test_transforms_after_it_run_once_per_chunk_and_keep_their_state(self, edar):
+        env = TransformedEnv(ChunkStandInEnv(), Compose(LatentActionTransform(edar), RewardSum(), StepCounter()))
+        check_env_specs(env)
+        r = env.rollout(3)
+        assert r["next", "episode_reward"].squeeze(-1).tolist() == [36.0, 136.0, 210.0]
+        assert r["next", "step_count"].squeeze(-1).tolist() == [1, 2, 3]  # counts chunks, not env steps
 
     def test_transform_model(self, edar):
         t = LatentActionTransform(edar)
@@ -347,3 +354,8 @@ def test_metaworld_latent_actions_with_visual_tokens(edar):
     # pixels are rendered at reset and at the end of each chunk only, not on inner steps
     assert renders == [0, 8, 12]
     assert r["next", "observation", "image"].float().mean() > 0
+    # the terminal observation (done mid-chunk) was rendered and re-encoded, not left stale
+    with torch.no_grad():
+        fresh = enc(r["next", "observation", "image"][-1:]).reshape(3, D)
+    torch.testing.assert_close(r["next", *VISUAL_TOKENS_KEY][-1], fresh)
+    assert not torch.equal(r["next", *VISUAL_TOKENS_KEY][-1], r[VISUAL_TOKENS_KEY][-1])
