@@ -123,10 +123,33 @@ def main(cfg: DictConfig) -> dict[str, Any]:
         batch = sample_batch(ds, spec, int(o.batch_size), gen)
         return targets(batch if dctx.device.type == "cpu" else batch.to(dctx.device))
 
+    ev = cfg.get("periodic_eval") or {}
+
+    def periodic_eval(step: int) -> dict[str, float]:
+        # Deterministic rollouts of the current weights on a few fixed episodes, in-process.
+        from edar_rl.eval.metaworld import evaluate_metaworld
+        from edar_rl.pipeline import AgentEnvFactory, AgentPolicyFactory
+
+        snapshot = out_dir / "periodic_eval" / f"step_{step:07d}"
+        Agent(policy, edar, context=spec, normalization=ds.normalizer, instruction=instruction,
+              n_exec=int(cfg.policy.n_exec), chunk_size=ds.chunk_size, action_dim=action_dim,
+              ).save_pretrained(snapshot / "agent")
+        horizon = int(ev.get("max_episode_steps", 500))
+        summary = evaluate_metaworld(
+            AgentEnvFactory(str(snapshot / "agent"), max_episode_steps=horizon),
+            policy_factory=AgentPolicyFactory(str(snapshot / "agent")),
+            tasks=list(ev.get("tasks") or ds.meta.tasks), episodes_per_task=int(ev.get("episodes_per_task", 2)),
+            seed=int(ev.get("seed", 1000)), max_steps=horizon // int(cfg.policy.n_exec) + 1, num_workers=0,
+            out_dir=snapshot / "eval",
+        )
+        policy.train()
+        return {"success_rate": summary["task_mean"]}
+
     last = run_training(
         model=policy, loss_fn=train_loss, optimizer=optim, scheduler=sched, next_batch=next_batch,
         steps=int(o.steps), out_dir=out_dir, generators={"data": gen}, logger_cfg=cfg.logger,
         desc=f"train-policy[{interface}]", grad_clip=1.0, distributed=dctx, seed=int(cfg.seed),
+        periodic_eval=periodic_eval if int(ev.get("every", 0)) > 0 else None, eval_every=int(ev.get("every", 0)),
     )
     policy = D.export_module(policy, dctx, lambda: LatentFlowPolicy(
         backbone, interface=interface, num_inference_steps=int(cfg.policy.num_inference_steps)))

@@ -187,6 +187,8 @@ def run_training(
     grad_clip: float | None = None,
     distributed=None,
     seed: int = 0,
+    periodic_eval=None,
+    eval_every: int = 0,
 ) -> dict[str, float]:
     """The training loop both stages share: resume, ``update`` closure, metrics, periodic state.
 
@@ -200,6 +202,9 @@ def run_training(
     the state (the unwrapped model's full state dict), metrics and the progress bar, and every
     rank's generators are saved so that a resumed job continues identically (``seed`` re-seeds a
     rank that has none).
+
+    ``periodic_eval(step) -> {name: value}``, when given, runs every ``eval_every`` steps on
+    rank 0 (the model in eval mode, restored to train mode after) and is logged under ``eval/``.
     """
     from tqdm.auto import tqdm
 
@@ -259,6 +264,13 @@ def run_training(
             if log is not None:
                 log.log(done, last)
             bar.set_postfix(loss=f"{last['train/loss']:.4f}")
+        if periodic_eval is not None and eval_every > 0 and done % eval_every == 0 and ctx.is_main:
+            model.eval()
+            scores = {f"eval/{k}": float(v) for k, v in periodic_eval(done).items()}
+            model.train()
+            if log is not None:
+                log.log(done, scores)
+            last.update(scores)
         if done % int(logger_cfg.checkpoint_every) == 0 and done < steps:
             save(done)
     save(steps)

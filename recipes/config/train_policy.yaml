@@ -14,3 +14,9 @@ edar_dir: runs/edar/edar
 data:
   dir: data/metaworld
   chunk_size: 16
+periodic_eval:
+  every: 0             # policy steps between evaluations (0: off); logged as eval/success_rate
+  episodes_per_task: 2
+  max_episode_steps: 500
+  seed: 1000
+  tasks: null          # null: the dataset's tasks

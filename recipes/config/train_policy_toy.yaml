@@ -17,3 +17,7 @@ logger:
   log_every: 5
   checkpoint_every: 10
   tensorboard: false
+periodic_eval:
+  every: 10
+  episodes_per_task: 1
+  max_episode_steps: 16

@@ -71,6 +71,7 @@ class TestToyRecipes:
         assert (toy_runs / "edar" / "metrics.csv").read_text().startswith("step,key,value")
         agent = toy_runs / "policy" / "agent"
         assert (agent / "model.safetensors").exists() and (agent / "edar" / "config.json").exists()
+        assert "eval/success_rate" in (toy_runs / "policy" / "metrics.csv").read_text()  # periodic evaluation
         results = json.loads((toy_runs / "eval" / "results.json").read_text())
         assert len(results["episodes"]) == 2
         assert (toy_runs / "eval" / "results.md").read_text().strip()
