@@ -9,5 +9,6 @@ from edar_rl.objectives.edar_loss import (
     make_edar_optimizer,
     masked_action_mse,
 )
+from edar_rl.objectives.flow_matching import FlowMatchingLoss
 
-__all__ = ["EDARLoss", "PAPER_LAMBDA", "effect_cosine_loss", "make_edar_optimizer", "masked_action_mse"]
+__all__ = ["EDARLoss", "FlowMatchingLoss", "PAPER_LAMBDA", "effect_cosine_loss", "make_edar_optimizer", "masked_action_mse"]
