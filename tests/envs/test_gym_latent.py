@@ -58,6 +58,7 @@ class TestLatentGymEnv:
         assert gym_env.observation_space.shape == (4 + 39,)
         assert gym_env.observation_space.dtype == np.float32
 
+    @pytest.mark.skipif(not _has_sb3, reason='pip install "edar-rl[sb3]"')
     def test_check_env(self, gym_env):
         from stable_baselines3.common.env_checker import check_env
 
@@ -144,7 +145,7 @@ class TestLatentGymEnv:
             env.close()
 
     @pytest.mark.slow
-    @pytest.mark.skipif(not _has_sb3, reason="pip install stable-baselines3")
+    @pytest.mark.skipif(not _has_sb3, reason='pip install "edar-rl[sb3]"')
     def test_ppo_learns_a_few_hundred_steps(self, gym_env):
         # 64 gym steps = 64 decoded chunks = 512 simulator steps; PPO updates twice.
         from stable_baselines3 import PPO
