@@ -129,11 +129,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--episode-offset", type=int, default=100)
     p.add_argument("--finetune-steps", type=int, default=300)
     p.add_argument("--batch-size", type=int, default=64)
+    p.add_argument("--lr", type=float, default=1e-4, help="fine-tuning learning rate (cosine to 1e-5)")
     p.add_argument("--demo-ratio", type=float, default=0.5)
     p.add_argument("--eval-episodes", type=int, default=10)
     p.add_argument("--max-steps", type=int, default=500)
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--methods", nargs="+", default=["self_imitation", "awr"])
+    p.add_argument("--name", default="bench_finetune", help="stem of the result files")
     p.add_argument("--quick", action="store_true", help="toy sizes (a smoke run: the numbers mean nothing)")
     a = p.parse_args(argv)
     if a.quick:
@@ -166,7 +168,8 @@ def main(argv: list[str] | None = None) -> int:
         _run(["finetune", f"agent_dir={agent_dir}", f"data.dir={data_dir}", f"out_dir={run}", f"method={method}",
               f"rollouts.dir={rollouts}", f"rollouts.tasks={tasks}", f"rollouts.episodes_per_task={a.rollout_episodes}",
               f"rollouts.max_episode_steps={a.max_steps}", f"rollouts.episode_offset={a.episode_offset}",
-              f"optim.steps={a.finetune_steps}", f"optim.batch_size={a.batch_size}", f"demo_ratio={a.demo_ratio}",
+              f"optim.steps={a.finetune_steps}", f"optim.batch_size={a.batch_size}", f"optim.lr={a.lr}",
+              f"demo_ratio={a.demo_ratio}",
               "eval.enabled=false", "logger.progress=false", f"logger.log_every={max(a.finetune_steps // 10, 1)}",
               f"logger.checkpoint_every={max(a.finetune_steps // 2, 1)}"])
         summaries[method] = json.loads((run / "summary.json").read_text())
@@ -191,6 +194,7 @@ def main(argv: list[str] | None = None) -> int:
         "rollout_successes": {t: f"{v['successes']}/{v['episodes']}" for t, v in first["rollouts"].items()},
         "finetune_steps": a.finetune_steps,
         "batch_size": a.batch_size,
+        "lr": a.lr,
         "demo_ratio": a.demo_ratio,
         "eval_episodes": a.eval_episodes,
         "max_steps": a.max_steps,
@@ -201,7 +205,7 @@ def main(argv: list[str] | None = None) -> int:
         "load_after": _load(),
         "notes": notes,
     }
-    name = "bench_finetune_quick" if a.quick else "bench_finetune"
+    name = f"{a.name}_quick" if a.quick else a.name
     (out / f"{name}.json").write_text(json.dumps(result, indent=2))
     (out / f"{name}.md").write_text(markdown(result))
     print(markdown(result))
