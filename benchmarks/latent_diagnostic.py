@@ -222,8 +222,9 @@ def _markdown(res: dict[str, Any]) -> str:
     lines = [
         "# Environment-dependence diagnostic", "",
         f"{res['date']}; context `{res['context']}`; {res['num_chunks']} unpadded chunks sampled from "
-        f"`{res['data_dir']}`; {res['num_pairs']} matched pairs ({res['same_task_pairs']} within one task, scene "
-        f"distance above the {res['scene_quantile']:.2f} quantile; the rest across tasks). EDAR: `{res['edar_dir']}`; "
+        f"`{res['data_dir']}`; {res['num_pairs']} matched pairs: {res['num_pairs'] - res['same_task_pairs']} across "
+        f"tasks, {res['same_task_pairs']} within one task with scene distance above the {res['scene_quantile']:.2f} "
+        f"quantile. EDAR (`{res['edar_variant']}`): `{res['edar_dir']}`; "
         f"action-only: `{res['action_only_dir']}`. Command: `{res['command']}`.", "",
         "Pair distance / the space's median pairwise distance (1.0 = a typical random pair):", "",
         "| space | median | mean | min | max |", "|---|---:|---:|---:|---:|",
