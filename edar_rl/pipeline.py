@@ -16,7 +16,8 @@ through (``None`` for the raw-chunk baseline), the context spec and the
 normalisation statistics; :meth:`Agent.wrap_env` appends, in order::
 
     LatentActionTransform(edar) / RawChunkTransform   # policy output -> n_exec env actions (MultiAction)
-    ObservationNorm(state), context transforms,       # run once per executed chunk,
+    FiniteObservationCheck, ObservationNorm(state),   # run once per executed chunk,
+    context transforms,
     InstructionEmbedding                              # after the chunk executor
 
 The observation transforms sit *after* the chunk executor so they run once per
@@ -236,7 +237,12 @@ class Agent:
     def observation_transforms(self) -> list[Transform]:
         from edar_rl.policies.instruction import InstructionEmbedding
 
-        out: list[Transform] = [normalization_transform(self.normalization, "state", K.STATE_KEY, K.STATE_NORM_KEY)]
+        from edar_rl.envs.checks import FiniteObservationCheck
+
+        out: list[Transform] = [
+            FiniteObservationCheck(),  # NaN/inf from the simulator is reported, never fed to the policy
+            normalization_transform(self.normalization, "state", K.STATE_KEY, K.STATE_NORM_KEY),
+        ]
         if self.context.kind == "sim_state":
             out.append(normalization_transform(self.normalization, "sim_state", K.SIM_STATE_KEY, K.SIM_STATE_NORM_KEY))
             out.append(self.context.state_tokens())
