@@ -95,7 +95,8 @@ def markdown(result: dict) -> str:
         f"Starting agent: {result['starting_agent']}. Rollouts: {result['rollout_episodes']} episodes per task "
         f"(ExplorationType.RANDOM, goals from {result['episode_offset']}), "
         f"{result['rollout_successes']} successful. Fine-tuning: {result['finetune_steps']} steps, batch "
-        f"{result['batch_size']}, demo_ratio {result['demo_ratio']}. Evaluation: {result['eval_episodes']} episodes "
+        f"{result['batch_size']}, lr {result.get('lr', 1e-4):g}, demo_ratio {result['demo_ratio']}. "
+        f"Evaluation: {result['eval_episodes']} episodes "
         f"per task (goals 0..{result['eval_episodes'] - 1}, seeds 1000+i, deterministic sampling), success at any "
         f"step within {result['max_steps']} env steps, the same episodes for every row.",
         "",
@@ -137,7 +138,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--methods", nargs="+", default=["self_imitation", "awr"])
     p.add_argument("--name", default="bench_finetune", help="stem of the result files")
     p.add_argument("--quick", action="store_true", help="toy sizes (a smoke run: the numbers mean nothing)")
+    p.add_argument("--render", default=None, help="only rewrite the .md of an existing result .json")
     a = p.parse_args(argv)
+    if a.render:
+        src = Path(a.render)
+        src.with_suffix(".md").write_text(markdown(json.loads(src.read_text())))
+        return 0
     if a.quick:
         a.tasks, a.demos, a.edar_steps, a.policy_steps = ["reach-v3"], 2, 10, 10
         a.preset, a.chunk_size, a.n_exec = "cpu_tiny", 8, 4
