@@ -340,6 +340,34 @@ class DatasetWriter:
         self._closed = True
 
 
+def _check_memmap_sizes(frames_dir: Path) -> None:
+    """Refuse memory-mapped columns whose file is shorter than its recorded shape (a truncated copy).
+
+    Checked *before* loading: opening a short memmap file read-write silently grows it with
+    zeros, and reading past its end kills the process with SIGBUS.
+    """
+    for meta_path in sorted(frames_dir.rglob("meta.json")):
+        try:
+            entries = json.loads(meta_path.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError) as err:
+            raise ValueError(f"{meta_path} is corrupted ({err}); re-collect or re-convert the dataset.") from err
+        for name, info in entries.items():
+            if not isinstance(info, dict) or "shape" not in info or "dtype" not in info:
+                continue
+            file = meta_path.parent / f"{name}.memmap"
+            dtype = getattr(torch, str(info["dtype"]).removeprefix("torch."), None)
+            if dtype is None or not file.exists():
+                continue
+            expected = int(torch.Size(info["shape"]).numel()) * torch.empty((), dtype=dtype).element_size()
+            actual = file.stat().st_size
+            if actual < expected:
+                raise ValueError(
+                    f"The frames of {frames_dir.parent} are truncated or corrupted: {file} holds {actual} bytes, "
+                    f"its shape {info['shape']} needs {expected}; re-collect or re-convert the dataset (an "
+                    "interrupted copy leaves such files)."
+                )
+
+
 class EdarDataset:
     """A dataset directory opened for reading: memory-mapped frames + :class:`DatasetMeta`.
 
@@ -367,9 +395,23 @@ class EdarDataset:
                 f"{meta_path} not found{hint}: is {self.path} an edar_rl dataset? Create one with "
                 "`python -m edar_rl.data.collect` or a reader in edar_rl.data."
             )
-        with open(meta_path) as f:
-            self.meta = DatasetMeta.from_dict(json.load(f))
-        self.frames: TensorDictBase = TensorDict.load_memmap(self.path / "frames")
+        try:
+            with open(meta_path) as f:
+                self.meta = DatasetMeta.from_dict(json.load(f))
+        except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError) as err:
+            raise ValueError(
+                f"{meta_path} is corrupted or not an edar_rl dataset description ({type(err).__name__}: {err}); "
+                "re-collect or re-convert the dataset."
+            ) from err
+        _check_memmap_sizes(self.path / "frames")
+        try:
+            self.frames: TensorDictBase = TensorDict.load_memmap(self.path / "frames")
+        except (OSError, ValueError, RuntimeError) as err:
+            # numpy refuses a memmap file shorter than its recorded shape: a truncated copy.
+            raise ValueError(
+                f"The frames of {self.path} are truncated or corrupted ({type(err).__name__}: {err}); "
+                "re-collect or re-convert the dataset (a copy interrupted mid-way leaves such files)."
+            ) from err
         if self.frames.shape[0] != self.meta.num_frames:
             raise ValueError(
                 f"{self.path}: frames hold {self.frames.shape[0]} rows but meta.json says {self.meta.num_frames}."

@@ -107,3 +107,21 @@ class TestDatasetFormat:
         assert m.meta.tasks == ["task-0", "task-1"]
         assert m.frames[TASK_KEY].tolist() == [0] * 3 + [1] * 4 + [0] * 5
         assert m.frames[EPISODE_KEY].tolist() == [0] * 3 + [1] * 4 + [2] * 5
+
+
+class TestDamagedDatasets:
+    def test_corrupted_meta_and_truncated_frames_are_refused(self, tmp_path):
+        from edar_rl.data.synthetic import write_synthetic_dataset
+
+        path = write_synthetic_dataset(tmp_path / "ds", with_images=False)
+        EdarDataset(path)  # intact
+        meta = path / "meta.json"
+        good = meta.read_text()
+        meta.write_text(good[: len(good) // 2])
+        with pytest.raises(ValueError, match="meta.json is corrupted"):
+            EdarDataset(path)
+        meta.write_text(good)
+        victim = max((p for p in (path / "frames").rglob("*.memmap")), key=lambda p: p.stat().st_size)
+        victim.write_bytes(victim.read_bytes()[: victim.stat().st_size // 2])
+        with pytest.raises(ValueError, match="truncated or corrupted"):
+            EdarDataset(path)
