@@ -663,10 +663,13 @@ def run_comparison(
              f"per task and seed (episode i: goal i, seed {plan.eval_seed}+i), training seeds {list(seeds)}. "
              f"Machine: {machine}. Wall time of this invocation {timings['total_s'] / 60:.1f} min "
              f"(finished cells are skipped on a rerun)."
+             + (f" Overrides of the scale: context {list(context_overrides)}, stage 1 {list(edar_overrides)}, "
+                f"stage 2 {list(policy_overrides)}." if (context_overrides or edar_overrides or policy_overrides) else "")
              + ("" if floor_result is None else
                 f" Sanity floor: raw-chunk easy-group success {_pm(_stats([floor_result['easy_success']]))}% "
                 f"(threshold {'none' if floor is None else f'{100 * floor:.0f}%'})."))
-    title = f"Meta-World comparison ({setting}, {scale} scale)"
+    title = (f"Meta-World comparison ({setting}, {scale} scale"
+             + (", with overrides)" if (context_overrides or edar_overrides or policy_overrides) else ")"))
     (out / "results.md").write_text(comparison_markdown(agg, title=title, notes=notes))
     _plot(agg, out / "results.png", title)
     result = {"aggregate": agg, "cells": records, "config": config, "timings": timings, "floor": floor_result,
