@@ -252,7 +252,18 @@ class Agent:
         return out
 
     def wrap_env(self, base_env: EnvBase) -> TransformedEnv:
-        """``base_env`` + chunk execution + observation transforms, ready for :meth:`actor`."""
+        """``base_env`` + chunk execution + observation transforms, ready for :meth:`actor`.
+
+        Raises:
+            ValueError: the env's action dimension differs from the one the agent was trained on.
+        """
+        env_dim = base_env.full_action_spec[base_env.action_key].shape[-1]
+        if env_dim != self.action_dim:
+            raise ValueError(
+                f"This agent acts with {self.action_dim}-d actions (its training data), but the env takes "
+                f"{env_dim}-d actions: it was trained for another robot or benchmark. Use an agent trained on "
+                f"this env's demonstrations."
+            )
         env = TransformedEnv(base_env)
         env.append_transform(self.action_transform())
         for t in self.observation_transforms():

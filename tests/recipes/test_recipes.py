@@ -80,8 +80,10 @@ class TestToyRecipes:
         from edar_rl.pipeline import Agent
 
         agent = Agent.from_pretrained(toy_runs / "policy" / "agent")
-        meta = json.loads((toy_runs / "policy" / "agent" / "config.json").read_text())
-        assert meta["metadata"]["action_dim"] == agent.action_dim == 4
+        assert agent.action_dim == 4
+        agent.action_dim = 7  # as if trained on LIBERO's 7-d actions
+        with pytest.raises(ValueError, match="acts with 7-d actions.*env takes 4-d"):
+            agent.make_metaworld_env("reach-v3")
 
     def test_resume_refuses_other_model(self, toy_runs):
         with pytest.raises(CheckpointError, match="different model configuration"):
