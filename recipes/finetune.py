@@ -138,7 +138,8 @@ def main(cfg: DictConfig) -> dict[str, Any]:
         a = cfg.awr
         value = make_value_operator(policy, hidden=int(a.value_hidden))
         rollout_loss = AdvantageWeightedFlowLoss(policy, value, beta=float(a.beta), max_weight=float(a.max_weight),
-                                                 gamma=float(a.gamma), reward_scale=float(a.reward_scale))
+                                                 gamma=float(a.gamma), reward_scale=float(a.reward_scale),
+                                                 target_tau=float(a.target_tau))
         rollout_loss.set_keys(target=target_key)
         rollout_loss.make_value_estimator(str(a.value_estimator))
     loss_fn = MixedFinetuneLoss(rollout_loss, demo_loss)
@@ -151,7 +152,10 @@ def main(cfg: DictConfig) -> dict[str, Any]:
             parts[DEMO_BATCH_KEY] = targets(sample_batch(ds, agent.context, n_demo, gen))
         return TensorDict(parts, batch_size=[])
 
-    model = nn.ModuleDict({"policy": policy} if value is None else {"policy": policy, "value": value})
+    model = nn.ModuleDict({"policy": policy})
+    if value is not None:
+        # the target critic is training state too: a resumed run continues from the same one
+        model.update({"value": value, "value_target": rollout_loss.target_value_network})
     generators = {"data": gen}
     if value is not None and n_roll and int(cfg.awr.critic_warmup) > 0:
         # The advantages of an untrained critic are noise: fit V first, the actor untouched.

@@ -22,14 +22,16 @@ each stored latent ``Z_t`` is imitated with weight ``exp(A(s_t, Z_t) / beta)``.
 
 The actor loss is normalised by the sum of the weights (AWR uses the raw weights): its
 scale then matches the demonstrations' flow-matching loss it is mixed with, whatever
-``beta``. The bootstrap uses the current critic (no target network): a small offline
-buffer and few updates, documented rather than hidden. Where the latent is all a
+``beta``. The estimator bootstraps from a Polyak-averaged target copy of the critic
+(``target_tau``): with the online critic the TD targets diverged on a small buffer
+(critic loss 0.2 -> 60 in 200 steps, measured). Where the latent is all a
 rollout stores (the executed chunk is decoded from it), this is RL *in latent space*:
 the critic never sees raw actions.
 """
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass
 
 import torch
@@ -128,6 +130,8 @@ class AdvantageWeightedFlowLoss(LossModule):
         max_weight: clip of the weights (AWR's ``w_max``).
         gamma: discount per policy step (one executed chunk).
         reward_scale: multiplies the stored (chunk-summed) reward before the estimator.
+        target_tau: Polyak rate of the target critic the estimator bootstraps from (updated
+            at every loss evaluation; ``1.0``: the online critic of the previous step).
 
     Returns (from :meth:`forward`): ``loss_actor``, ``loss_critic`` and the detached
     diagnostics ``advantage_mean``, ``advantage_std``, ``weight_mean``, ``weight_max``,
@@ -186,12 +190,19 @@ class AdvantageWeightedFlowLoss(LossModule):
         max_weight: float = 20.0,
         gamma: float = 0.99,
         reward_scale: float = 1.0,
+        target_tau: float = 0.01,
     ) -> None:
         if beta <= 0 or max_weight <= 0:
             raise ValueError(f"beta and max_weight must be > 0, got beta={beta}, max_weight={max_weight}.")
         super().__init__()
         self.policy = policy
         self.value_network = value_network
+        if not 0.0 < target_tau <= 1.0:
+            raise ValueError(f"target_tau must be in (0, 1], got {target_tau}.")
+        self.target_tau = float(target_tau)
+        # Bootstrapping from the network being fitted diverged on small buffers (the deadly triad):
+        # the estimator reads a Polyak-averaged copy instead, as DQN/SAC-style critics do.
+        self.target_value_network = copy.deepcopy(value_network).requires_grad_(False)
         self.beta, self.max_weight = float(beta), float(max_weight)
         self.gamma, self.reward_scale = float(gamma), float(reward_scale)
 
@@ -222,9 +233,17 @@ class AdvantageWeightedFlowLoss(LossModule):
                 "done": self.tensor_keys.done,
                 "terminated": self.tensor_keys.terminated,
             },
+            value_network=self.target_value_network,
             **hp,
         )
         return self
+
+    @torch.no_grad()
+    def update_target(self) -> None:
+        """``target <- (1 - tau) target + tau online`` (called once per loss evaluation)."""
+        online = list(self.value_network.parameters())
+        target = list(self.target_value_network.parameters())
+        torch._foreach_lerp_(target, online, self.target_tau)
 
     @property
     def in_keys(self) -> list[NestedKey]:
@@ -270,6 +289,7 @@ class AdvantageWeightedFlowLoss(LossModule):
     def _estimate(self, tensordict: TensorDictBase) -> tuple[TensorDictBase, torch.Tensor, torch.Tensor]:
         """The flattened batch with the scaled reward, its advantages and value targets (no grad)."""
         self._check(tensordict)
+        self.update_target()
         td = tensordict.select(*self.in_keys).clone(False).reshape(-1)
         reward_key = ("next", *((self.tensor_keys.reward,) if isinstance(self.tensor_keys.reward, str)
                                else self.tensor_keys.reward))

@@ -29,8 +29,9 @@ optim:
 awr:
   beta: 1.0                      # temperature of exp(A / beta), in scaled-reward units
   max_weight: 20.0
-  gamma: 0.99                    # per policy step (one executed chunk)
+  gamma: 0.95                    # per policy step (one executed chunk): ~20 chunks of horizon
   reward_scale: 0.01             # Meta-World rewards are <= 10 per env step, summed over the chunk
+  target_tau: 0.01               # Polyak rate of the target critic the TD targets bootstrap from
   value_hidden: 128
   value_estimator: td0           # td0 works on shuffled transitions (td1 / td_lambda / gae need trajectories)
   critic_warmup: 200             # critic-only steps before the actor is weighted

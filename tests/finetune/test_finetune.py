@@ -175,6 +175,21 @@ class TestAdvantageWeightedFlowLoss:
         torch.testing.assert_close(target, ref_target.detach())
         torch.testing.assert_close(adv, (ref_target - v).detach())
 
+    def test_targets_bootstrap_from_a_lagging_critic(self):
+        policy = _tiny_policy()
+        value = make_value_operator(policy, hidden=8)
+        loss = AdvantageWeightedFlowLoss(policy, value, target_tau=0.25)
+        before = [p.clone() for p in loss.target_value_network.parameters()]
+        with torch.no_grad():
+            for p in value.parameters():
+                p.add_(1.0)
+        loss.value_loss(_rl_batch(4))
+        for b, t, o in zip(before, loss.target_value_network.parameters(), value.parameters()):
+            torch.testing.assert_close(t, 0.75 * b + 0.25 * o)
+        assert not any(p.requires_grad for p in loss.target_value_network.parameters())
+        with pytest.raises(ValueError, match="target_tau"):
+            AdvantageWeightedFlowLoss(policy, value, target_tau=0.0)
+
     def test_weights_clip_and_gradients(self):
         policy = _tiny_policy()
         value = make_value_operator(policy, hidden=8)
