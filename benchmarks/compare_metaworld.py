@@ -662,7 +662,10 @@ def run_comparison(
              f"task (collection seed 0, shared by every variant), {plan.episodes_per_task} evaluation episodes "
              f"per task and seed (episode i: goal i, seed {plan.eval_seed}+i), training seeds {list(seeds)}. "
              f"Machine: {machine}. Wall time of this invocation {timings['total_s'] / 60:.1f} min "
-             f"(finished cells are skipped on a rerun)."
+             f"(finished cells are skipped on a rerun); training + evaluation summed over the cells "
+             f"{sum(sum(r.get('timings', {}).values()) for r in records) / 60:.1f} min"
+             + (f", collection {timings['collect_s'] / 60:.1f} min." if "collect_s" in timings else
+                " (dataset collected beforehand).")
              + (f" Overrides of the scale: context {list(context_overrides)}, stage 1 {list(edar_overrides)}, "
                 f"stage 2 {list(policy_overrides)}." if (context_overrides or edar_overrides or policy_overrides) else "")
              + ("" if floor_result is None else
