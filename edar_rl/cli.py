@@ -7,6 +7,7 @@ Usage::
     edar-rl train-edar data.dir=data/mt10 out_dir=runs/edar
     edar-rl train-policy data.dir=data/mt10 edar_dir=runs/edar/edar out_dir=runs/policy
     edar-rl evaluate agent_dir=runs/policy/agent tasks=MT10
+    edar-rl finetune agent_dir=runs/policy/agent data.dir=data/mt10 out_dir=runs/finetune [method=awr]
     edar-rl summary data/mt10                      # what a dataset holds
     edar-rl <command> --config <name>_toy ...      # the toy config of any recipe
     edar-rl <command> --cfg                        # print the composed config and exit
