@@ -413,7 +413,7 @@ def _read_or(path: Path) -> dict[str, Any]:
 def _eval_cell(plan: _Plan, variant: str, seed: int) -> dict[str, Any]:
     """Evaluate one trained cell under the Meta-World protocol; writes ``cell.json``."""
     from edar_rl.eval.metaworld import evaluate_metaworld
-    from edar_rl.pipeline import AgentEnvFactory, AgentPolicyFactory, _load_agent
+    from edar_rl.pipeline import AgentEnvFactory, AgentPolicyFactory, load_agent_cached
 
     cell = plan.cell_dir(variant, seed)
     agent_dir = str((cell / "policy" / "agent").resolve())
@@ -422,7 +422,7 @@ def _eval_cell(plan: _Plan, variant: str, seed: int) -> dict[str, Any]:
         n_exec = _load_mlp_agent(agent_dir).n_exec
         env_f, pol_f = MLPEnvFactory(agent_dir, horizon), MLPPolicyFactory(agent_dir)
     else:
-        n_exec = _load_agent(agent_dir).n_exec
+        n_exec = load_agent_cached(agent_dir).n_exec
         env_f, pol_f = AgentEnvFactory(agent_dir, max_episode_steps=horizon), AgentPolicyFactory(agent_dir)
     t0 = time.perf_counter()
     summary = evaluate_metaworld(env_f, policy_factory=pol_f, tasks=list(plan.tasks),

@@ -48,6 +48,7 @@ __all__ = [
     "prepare_context",
     "normalization_transform",
     "make_instruction_encoder",
+    "load_agent_cached",
 ]
 
 ContextKind = Literal["sim_state", "images"]
@@ -291,8 +292,8 @@ class Agent:
 
 
 @functools.lru_cache(maxsize=8)
-def _load_agent(path: str) -> Agent:
-    # One load per worker process and checkpoint: the runner asks for the policy per task.
+def load_agent_cached(path: str) -> Agent:
+    """:meth:`Agent.from_pretrained`, once per process and folder (workers ask for it per task and episode)."""
     return Agent.from_pretrained(path)
 
 
@@ -304,7 +305,7 @@ class AgentEnvFactory:
     max_episode_steps: int = 500
 
     def __call__(self, task: str, episode_index: int, seed: int) -> TransformedEnv:
-        return _load_agent(self.agent_dir).make_metaworld_env(
+        return load_agent_cached(self.agent_dir).make_metaworld_env(
             task, episode_index=episode_index, seed=seed, max_episode_steps=self.max_episode_steps
         )
 
@@ -316,4 +317,4 @@ class AgentPolicyFactory:
     agent_dir: str
 
     def __call__(self, task: str):
-        return _load_agent(self.agent_dir).actor()
+        return load_agent_cached(self.agent_dir).actor()

@@ -20,7 +20,7 @@ from typing import Any
 from omegaconf import DictConfig
 
 from edar_rl.eval.metaworld import evaluate_metaworld
-from edar_rl.pipeline import AgentEnvFactory, AgentPolicyFactory, _load_agent
+from edar_rl.pipeline import AgentEnvFactory, AgentPolicyFactory, load_agent_cached
 from recipes.utils import to_container
 
 logger = logging.getLogger(__name__)
@@ -28,7 +28,7 @@ logger = logging.getLogger(__name__)
 
 def main(cfg: DictConfig) -> dict[str, Any]:
     agent_dir = str(Path(cfg.agent_dir).resolve())
-    agent = _load_agent(agent_dir)  # fail here, not in a worker, if the folder is wrong
+    agent = load_agent_cached(agent_dir)  # fail here, not in a worker, if the folder is wrong
     tasks = to_container(cfg)["tasks"]
     horizon = int(cfg.max_episode_steps)
     summary = evaluate_metaworld(
