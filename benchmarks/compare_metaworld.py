@@ -545,7 +545,7 @@ def _plot(agg: dict[str, dict[str, Any]], path: Path, title: str) -> None:
     groups = list(next(iter(agg.values()))["per_group"])
     cols = [*groups, "avg"]
     names = [GROUP_NAMES.get(g, g) for g in groups] + ["Avg."]
-    fig, ax = plt.subplots(figsize=(max(6, 1.4 * len(cols) * max(1, len(agg)) / 3), 3.6))
+    fig, ax = plt.subplots(figsize=(min(11.0, max(6.0, 0.25 * len(cols) * len(agg))), 4.0))
     width = 0.8 / max(1, len(agg))
     x = np.arange(len(cols))
     for i, (variant, a) in enumerate(agg.items()):
