@@ -74,3 +74,19 @@ def test_toy_comparison_end_to_end_and_resume(tmp_path):
     before = cell.stat().st_mtime_ns
     cm.run_comparison(**kwargs, data_dir=out / "data")
     assert cell.stat().st_mtime_ns == before
+
+
+@pytest.mark.parametrize("scale", sorted(cm.SCALES))
+@pytest.mark.parametrize("setting", ["sim_state", "images"])
+def test_scale_overrides_compose(scale, setting):
+    from edar_rl.cli import compose_config
+
+    common = [f"context={setting}", "data.dir=/nonexistent", "seed=0", "logger.tensorboard=false"]
+    edar = compose_config("train_edar", [*cm.SCALES[scale]["edar"], *common, "model.variant=no_future"])
+    policy = compose_config("train_policy", [*cm.SCALES[scale]["policy"], *common, "policy.interface=raw_chunk"])
+    assert edar.model.variant == "no_future" and edar.context.kind == setting
+    assert policy.policy.interface == "raw_chunk"
+    # both stages see the same chunks
+    assert edar.data.chunk_size == policy.data.chunk_size
+    if scale == "paper":
+        assert edar.model.preset == policy.policy.preset == "paper"
