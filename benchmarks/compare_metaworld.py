@@ -586,6 +586,7 @@ def run_comparison(
     edar_overrides: Sequence[str] = (),
     policy_overrides: Sequence[str] = (),
     data_dir: str | Path | None = None,
+    report_only: bool = False,
 ) -> dict[str, Any]:
     """Collect once, train and evaluate every (variant, seed) cell, write the reports.
 
@@ -603,6 +604,8 @@ def run_comparison(
         floor: stop if the raw-chunk baseline's easy-group success is below this (``None``: never).
         context_overrides / edar_overrides / policy_overrides: extra Hydra overrides.
         data_dir: an existing dataset to use instead of collecting into ``out/data``.
+        report_only: train and evaluate nothing: rebuild the reports from the finished cells among
+            ``variants`` x ``seeds`` (a variant may then have fewer seeds than another; the table says so).
 
     Returns:
         ``{"aggregate", "cells", "config", "timings"}`` (also ``results.json``).
@@ -624,7 +627,9 @@ def run_comparison(
     demos = int(demos_per_task or sc["demos_per_task"])
     t_start = time.perf_counter()
     timings: dict[str, float] = {}
-    if data_dir is None:
+    if data_dir is None and report_only:
+        data_dir = out / "data"
+    elif data_dir is None:
         data_dir = out / "data"
         t0 = time.perf_counter()
         # images: render the two views at the size the context uses; sim_state: no rendering at all
@@ -644,6 +649,17 @@ def run_comparison(
     ordered = [v for v in VARIANTS if v in variants]
     records: list[dict[str, Any]] = []
     floor_result = None
+    if report_only:
+        records = [_read(plan.cell_dir(v, s) / "cell.json") for v in ordered for s in seeds
+                   if (plan.cell_dir(v, s) / "cell.json").exists()]
+        if not records:
+            raise FileNotFoundError(f"--report-only: no finished cell in {out / 'cells'} for {ordered} x {list(seeds)}.")
+        ordered = []
+        raw = [r for r in records if r["variant"] == "raw_chunk"]
+        if raw:
+            easy = _stats([r["per_group"].get("easy") for r in raw])["mean"]
+            floor_result = {"easy_success": easy, "threshold": floor,
+                            "passed": None if floor is None or easy is None else easy >= floor}
     if "raw_chunk" in ordered:
         records += _run_cells(plan, [("raw_chunk", s) for s in seeds], jobs)
         easy = _stats([r["per_group"].get("easy") for r in records])["mean"]
@@ -699,6 +715,7 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
     p.add_argument("--floor", type=float, default=0.5)
     p.add_argument("--no-floor", action="store_true", help="do not stop when the raw baseline fails the floor")
     p.add_argument("--data-dir", default=None, help="reuse an existing dataset instead of collecting")
+    p.add_argument("--report-only", action="store_true", help="only rebuild the reports from finished cells")
     p.add_argument("--context-override", nargs="*", default=[], help="Hydra overrides for both stages")
     p.add_argument("--edar-override", nargs="*", default=[], help="Hydra overrides for stage 1")
     p.add_argument("--policy-override", nargs="*", default=[], help="Hydra overrides for stage 2")
@@ -715,7 +732,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
                           demos_per_task=args.demos_per_task, eval_workers=args.eval_workers, jobs=args.jobs,
                           floor=None if args.no_floor else args.floor, context_overrides=args.context_override,
                           edar_overrides=args.edar_override, policy_overrides=args.policy_override,
-                          data_dir=args.data_dir)
+                          data_dir=args.data_dir, report_only=args.report_only)
 
 
 if __name__ == "__main__":
