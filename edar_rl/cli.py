@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import os
 import sys
 from pathlib import Path
 
@@ -51,7 +52,16 @@ def compose_config(config_name: str, overrides: list[str] | None = None):
         return compose(config_name=config_name, overrides=list(overrides or []))
 
 
+def _headless_defaults() -> None:
+    # MuJoCo picks its OpenGL backend when first imported (also in worker processes, which inherit
+    # the environment): without a display only EGL works, so default to it before anything loads.
+    if sys.platform.startswith("linux") and not os.environ.get("DISPLAY"):
+        os.environ.setdefault("MUJOCO_GL", "egl")
+        os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
+
+
 def main(argv: list[str] | None = None) -> int:
+    _headless_defaults()
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = argparse.ArgumentParser(prog="edar-rl", description=__doc__.split("\n\n")[0])
     parser.add_argument("command", choices=sorted([*COMMANDS, "summary"]))

@@ -63,7 +63,7 @@ class ContextSpec:
         camera_names: views rendered for ``"images"``.
         image_size: rendered square size for ``"images"``.
         encoder: image encoder name for :func:`~edar_rl.vision.make_image_encoder`.
-        encoder_kwargs: its keyword arguments (e.g. ``pretrained_path``, ``token_budget``).
+        encoder_kwargs: its keyword arguments (e.g. ``pretrained_path``, ``token_grid``).
         segments: ``(start, stop)`` state ranges, one token each, for ``"sim_state"``.
     """
 
@@ -97,6 +97,11 @@ class ContextSpec:
     def state_tokens(self, state_key: K.NestedKey = K.SIM_STATE_NORM_KEY) -> StateTokens:
         return StateTokens(self.segments, state_key=state_key, tokens_key=K.VISUAL_TOKENS_KEY)
 
+    @functools.cached_property
+    def batch_state_tokens(self) -> StateTokens:
+        """The same cut as :meth:`state_tokens`, reading a flat state at ``"s"`` (training batches)."""
+        return self.state_tokens(state_key="s")
+
 
 def prepare_context(batch: TensorDictBase, spec: ContextSpec) -> TensorDictBase:
     """Turn a :class:`~edar_rl.data.ChunkDataset` batch's context into the tokens the env produces.
@@ -107,7 +112,7 @@ def prepare_context(batch: TensorDictBase, spec: ContextSpec) -> TensorDictBase:
     ``"images"`` batches already hold cached encoder tokens.
     """
     if spec.kind == "sim_state":
-        tok = spec.state_tokens(state_key="s")
+        tok = spec.batch_state_tokens
         for key in (K.VISUAL_TOKENS_KEY, K.FUTURE_VISUAL_TOKENS_KEY):
             flat = batch.get(key).squeeze(-2)  # (B, S)
             batch.set(key, tok(TensorDict({"s": flat}, batch_size=flat.shape[:-1])).get(K.VISUAL_TOKENS_KEY))
