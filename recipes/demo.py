@@ -69,8 +69,12 @@ def main(cfg: DictConfig) -> dict[str, Any]:
     timings: dict[str, float] = {}
 
     data_dir = out / "data"
-    _once(out / "collect.json", collect.main, OmegaConf.create({**c["collect"], "out_dir": str(data_dir),
-                                                                "seed": c["seed"]}))
+    collect_cfg = {**c["collect"], "out_dir": str(data_dir), "seed": c["seed"]}
+    if c["context"]["kind"] == "images":
+        # the image context needs the views rendered into the dataset, at the size the env will render
+        collect_cfg.update(render=True, image_size=c["context"]["image_size"],
+                           camera_names=c["context"]["camera_names"])
+    _once(out / "collect.json", collect.main, OmegaConf.create(collect_cfg))
     timings["collect_s"] = timer()
     data = {**c["data"], "dir": str(data_dir)}
 

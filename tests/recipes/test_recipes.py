@@ -131,8 +131,8 @@ def test_killed_training_resumes_identically(toy_runs, tmp_path):
 def test_demo_toy_with_image_context(tmp_path):
     """The main job's orchestration on the paper's setting (two rendered views, visual tokens), toy sizes."""
     out = tmp_path / "demo"
-    assert main(["demo", "--config", "demo_toy", "context=images", "collect.render=true", "collect.image_size=32",
-                 "context.image_size=32", f"out_dir={out}", "eval.num_workers=1"]) == 0
+    assert main(["demo", "--config", "demo_toy", "context=images", "context.image_size=32", f"out_dir={out}",
+                 "eval.num_workers=1"]) == 0
     results = json.loads((out / "results.json").read_text())
     assert set(results["rows"]) == {"EDAR latent policy", "raw-action baseline"}
     assert "| EDAR latent policy |" in (out / "results.md").read_text()
@@ -140,6 +140,6 @@ def test_demo_toy_with_image_context(tmp_path):
     assert agent["metadata"]["context"]["kind"] == "images"
     assert (out / "data" / "features").is_dir(), "image tokens come from the feature cache"
     # a rerun skips every finished step and reproduces the table
-    assert main(["demo", "--config", "demo_toy", "context=images", "collect.render=true", "collect.image_size=32",
-                 "context.image_size=32", f"out_dir={out}", "eval.num_workers=1"]) == 0
+    assert main(["demo", "--config", "demo_toy", "context=images", "context.image_size=32", f"out_dir={out}",
+                 "eval.num_workers=1"]) == 0
     assert json.loads((out / "results.json").read_text())["rows"] == results["rows"]
