@@ -57,7 +57,71 @@ def _next_key(key: NestedKey) -> tuple:
     return ("next", *key) if isinstance(key, tuple) else ("next", key)
 
 
-class VisualTokens(Transform):
+class _ContextTokens(Transform):
+    """Shared plumbing of :class:`VisualTokens` and :class:`StateTokens`.
+
+    Reads one source entry, writes tokens, optionally drops the source, in an env
+    (``_call``/``_reset``) and on plain TensorDicts (``forward``, which also
+    tokenises the ``"next"`` entry of a transition). Subclasses provide
+    :meth:`_apply_transform` (source tensor -> tokens) and :meth:`_token_spec`
+    (source spec -> tokens spec, validating it).
+    """
+
+    _source_name = "source"  # "image" / "state": used in error messages
+    _missing_hint = ""
+
+    def __init__(self, source_key: NestedKey, tokens_key: NestedKey, keep_source: bool) -> None:
+        super().__init__(in_keys=[source_key], out_keys=[tokens_key])
+        self._source_key = unravel_key(source_key)
+        self.tokens_key = unravel_key(tokens_key)
+        self._keep_source = keep_source
+
+    def _token_spec(self, source_spec: TensorSpec) -> TensorSpec:
+        raise NotImplementedError
+
+    def _tokenize(self, tensordict: TensorDictBase, source_key: NestedKey, tokens_key: NestedKey) -> None:
+        source = tensordict.get(source_key, None)
+        if source is None:
+            raise _missing_key_error(type(self).__name__, source_key, tensordict, self._missing_hint)
+        tensordict.set(tokens_key, self._apply_transform(source))
+        if not self._keep_source:
+            tensordict.exclude(source_key, inplace=True)
+
+    def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
+        self._tokenize(next_tensordict, self._source_key, self.tokens_key)
+        return next_tensordict
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        return self._call(tensordict_reset)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Tokenises a tensordict outside an env (and its ``"next"`` entry if present)."""
+        self._tokenize(tensordict, self._source_key, self.tokens_key)
+        next_source_key = _next_key(self._source_key)
+        if next_source_key in tensordict.keys(True, True):
+            self._tokenize(tensordict, next_source_key, _next_key(self.tokens_key))
+        return tensordict
+
+    def transform_observation_spec(self, observation_spec: TensorSpec) -> TensorSpec:
+        if not isinstance(observation_spec, Composite) or self._source_key not in observation_spec.keys(
+            True, True
+        ):
+            present = (
+                sorted(str(k) for k in observation_spec.keys(True, True))
+                if isinstance(observation_spec, Composite)
+                else []
+            )
+            raise KeyError(
+                f"{type(self).__name__}: the observation spec has no {self._source_name} entry "
+                f"{self._source_key!r}. Keys present: {present}. {self._missing_hint}"
+            )
+        observation_spec[self.tokens_key] = self._token_spec(observation_spec[self._source_key])
+        if not self._keep_source:
+            del observation_spec[self._source_key]
+        return observation_spec
+
+
+class VisualTokens(_ContextTokens):
     """Encodes the current views of an observation into frozen visual tokens.
 
     Reads uint8 images ``[*B, M, 3, H, W]`` at ``image_key`` and writes float32
@@ -86,6 +150,7 @@ class VisualTokens(Transform):
             on large replay-buffer samples); ``None`` encodes all at once.
 
     Examples:
+        >>> from tensordict import TensorDict
         >>> from edar_rl.vision import make_image_encoder
         >>> t = VisualTokens(make_image_encoder("offline", token_grid=2))
         >>> td = TensorDict({"observation": {"image": torch.zeros(4, 2, 3, 64, 64, dtype=torch.uint8)}}, [4])
@@ -109,12 +174,22 @@ class VisualTokens(Transform):
             )
         if encode_batch_size is not None and encode_batch_size < 1:
             raise ValueError(f"VisualTokens: encode_batch_size must be >= 1 or None, got {encode_batch_size}")
-        super().__init__(in_keys=[image_key], out_keys=[tokens_key])
+        super().__init__(image_key, tokens_key, keep_images)
         self.encoder = encoder
-        self.image_key = unravel_key(image_key)
-        self.tokens_key = unravel_key(tokens_key)
-        self.keep_images = keep_images
         self.encode_batch_size = encode_batch_size
+
+    _source_name = "image"
+    _missing_hint = (
+        "Pass image_key= where your images are, or place the transform that renders pixels before VisualTokens."
+    )
+
+    @property
+    def image_key(self) -> NestedKey:
+        return self._source_key
+
+    @property
+    def keep_images(self) -> bool:
+        return self._keep_source
 
     def _apply_transform(self, images: torch.Tensor) -> torch.Tensor:
         check_images(images, min_dims=4, name=f"VisualTokens[{self.image_key!r}]")
@@ -127,64 +202,18 @@ class VisualTokens(Transform):
         tokens = torch.cat([self.encoder(flat[i : i + step]) for i in range(0, flat.shape[0], step)])
         return tokens.reshape(*lead, num_tokens, self.encoder.embed_dim).to(images.device)
 
-    def _encode(self, tensordict: TensorDictBase, image_key: NestedKey, tokens_key: NestedKey) -> None:
-        images = tensordict.get(image_key, None)
-        if images is None:
-            raise _missing_key_error(
-                "VisualTokens",
-                image_key,
-                tensordict,
-                "Pass image_key= where your images are, or place the transform that "
-                "renders pixels before VisualTokens.",
-            )
-        tensordict.set(tokens_key, self._apply_transform(images))
-        if not self.keep_images:
-            tensordict.exclude(image_key, inplace=True)
-
-    def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
-        self._encode(next_tensordict, self.image_key, self.tokens_key)
-        return next_tensordict
-
-    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
-        return self._call(tensordict_reset)
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        """Encodes a tensordict outside an env (replay-buffer samples, datasets)."""
-        self._encode(tensordict, self.image_key, self.tokens_key)
-        next_image_key = _next_key(self.image_key)
-        if next_image_key in tensordict.keys(True, True):
-            self._encode(tensordict, next_image_key, _next_key(self.tokens_key))
-        return tensordict
-
-    def transform_observation_spec(self, observation_spec: TensorSpec) -> TensorSpec:
-        if not isinstance(observation_spec, Composite) or self.image_key not in observation_spec.keys(
-            True, True
-        ):
-            present = (
-                sorted(str(k) for k in observation_spec.keys(True, True))
-                if isinstance(observation_spec, Composite)
-                else []
-            )
-            raise KeyError(
-                f"VisualTokens: the observation spec has no image entry {self.image_key!r}. "
-                f"Keys present: {present}. Pass image_key= or place the transform that "
-                "renders pixels before VisualTokens."
-            )
-        image_spec = observation_spec[self.image_key]
+    def _token_spec(self, image_spec: TensorSpec) -> TensorSpec:
         shape = image_spec.shape
         if len(shape) < 4 or shape[-3] != 3 or image_spec.dtype != torch.uint8:
             raise ValueError(
                 f"VisualTokens: the spec at {self.image_key!r} must be uint8 "
                 f"[*B, M, 3, H, W] (channels first), got {image_spec.dtype} {tuple(shape)}."
             )
-        observation_spec[self.tokens_key] = Unbounded(
+        return Unbounded(
             shape=(*shape[:-4], self.encoder.num_tokens(shape[-4]), self.encoder.embed_dim),
             dtype=torch.float32,
             device=image_spec.device,
         )
-        if not self.keep_images:
-            del observation_spec[self.image_key]
-        return observation_spec
 
     def __repr__(self) -> str:
         return (
@@ -216,7 +245,7 @@ def split_state_into_tokens(
     return tokens
 
 
-class StateTokens(Transform):
+class StateTokens(_ContextTokens):
     """Turns a flat privileged state into context tokens, one per state segment.
 
     The state ``[*B, S]`` at ``state_key`` is cut into the ``segments`` index
@@ -239,6 +268,7 @@ class StateTokens(Transform):
             distinguishable for a model without positional embeddings (default ``False``).
 
     Examples:
+        >>> from tensordict import TensorDict
         >>> t = StateTokens()
         >>> td = TensorDict({"observation": {"sim_state": torch.randn(3, 39)}}, [3])
         >>> t(td)["edar", "visual_tokens"].shape
@@ -260,11 +290,8 @@ class StateTokens(Transform):
                 f"StateTokens: segments must be non-empty (start, stop) ranges with "
                 f"0 <= start < stop, got {segments}"
             )
-        super().__init__(in_keys=[state_key], out_keys=[tokens_key])
+        super().__init__(state_key, tokens_key, keep_state)
         self.segments = segments
-        self.state_key = unravel_key(state_key)
-        self.tokens_key = unravel_key(tokens_key)
-        self.keep_state = keep_state
         self.segment_ids = segment_ids
         self.state_dim = max(b for _, b in segments)
         width = max(b - a for a, b in segments)
@@ -272,6 +299,17 @@ class StateTokens(Transform):
         for i, (a, b) in enumerate(segments):
             index[i, : b - a] = torch.arange(a, b)
         self.register_buffer("_index", index, persistent=False)
+
+    _source_name = "state"
+    _missing_hint = "Pass state_key= where the flat state is."
+
+    @property
+    def state_key(self) -> NestedKey:
+        return self._source_key
+
+    @property
+    def keep_state(self) -> bool:
+        return self._keep_source
 
     @property
     def num_tokens(self) -> int:
@@ -294,58 +332,17 @@ class StateTokens(Transform):
         index = torch.where(index < 0, torch.full_like(index, state.shape[-1]), index)
         return split_state_into_tokens(state, index, self.segment_ids)
 
-    def _tokenize(self, tensordict: TensorDictBase, state_key: NestedKey, tokens_key: NestedKey) -> None:
-        state = tensordict.get(state_key, None)
-        if state is None:
-            raise _missing_key_error(
-                "StateTokens", state_key, tensordict, "Pass state_key= where the flat state is."
-            )
-        tensordict.set(tokens_key, self._apply_transform(state))
-        if not self.keep_state:
-            tensordict.exclude(state_key, inplace=True)
-
-    def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
-        self._tokenize(next_tensordict, self.state_key, self.tokens_key)
-        return next_tensordict
-
-    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
-        return self._call(tensordict_reset)
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        """Tokenises a tensordict outside an env (and its ``"next"`` entry if present)."""
-        self._tokenize(tensordict, self.state_key, self.tokens_key)
-        next_state_key = _next_key(self.state_key)
-        if next_state_key in tensordict.keys(True, True):
-            self._tokenize(tensordict, next_state_key, _next_key(self.tokens_key))
-        return tensordict
-
-    def transform_observation_spec(self, observation_spec: TensorSpec) -> TensorSpec:
-        if not isinstance(observation_spec, Composite) or self.state_key not in observation_spec.keys(
-            True, True
-        ):
-            present = (
-                sorted(str(k) for k in observation_spec.keys(True, True))
-                if isinstance(observation_spec, Composite)
-                else []
-            )
-            raise KeyError(
-                f"StateTokens: the observation spec has no state entry {self.state_key!r}. "
-                f"Keys present: {present}. Pass state_key= where the flat state is."
-            )
-        state_spec = observation_spec[self.state_key]
+    def _token_spec(self, state_spec: TensorSpec) -> TensorSpec:
         if state_spec.shape[-1] < self.state_dim:
             raise ValueError(
                 f"StateTokens: the state spec at {self.state_key!r} has {state_spec.shape[-1]} "
                 f"dims, fewer than the largest segment stop {self.state_dim}."
             )
-        observation_spec[self.tokens_key] = Unbounded(
+        return Unbounded(
             shape=(*state_spec.shape[:-1], self.num_tokens, self.token_dim),
             dtype=torch.float32,
             device=state_spec.device,
         )
-        if not self.keep_state:
-            del observation_spec[self.state_key]
-        return observation_spec
 
     def __repr__(self) -> str:
         return (
