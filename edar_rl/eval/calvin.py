@@ -79,6 +79,7 @@ from edar_rl.eval.runner import (
     _seed_everything,
     run_episodes,
     save_video,
+    write_results,
 )
 from edar_rl.keys import IMAGE_KEY, SUCCESS_KEY
 
@@ -647,7 +648,5 @@ def evaluate_calvin(
     )
     summary = aggregate_calvin(records)
     if out_dir is not None:
-        out = Path(out_dir)
-        (out / "results.json").write_text(json.dumps({"protocol": protocol, **summary, "episodes": records}, indent=2))
-        (out / "results.md").write_text(calvin_markdown(summary))
+        write_results(out_dir, protocol, summary, records, calvin_markdown(summary))
     return {**summary, "episodes": records}

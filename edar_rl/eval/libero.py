@@ -20,7 +20,6 @@ Examples:
 
 from __future__ import annotations
 
-import json
 from collections.abc import Callable, Collection, Mapping, Sequence
 from pathlib import Path
 from typing import Any, Literal
@@ -31,7 +30,7 @@ from edar_rl.envs.libs.libero import (
     LIBERO_NUM_TASKS,
     LIBERO_SUITES,
 )
-from edar_rl.eval.runner import EpisodeSpec, run_episodes
+from edar_rl.eval.runner import EpisodeSpec, run_episodes, write_results
 
 __all__ = [
     "libero_task_name",
@@ -259,7 +258,5 @@ def evaluate_libero(
     )
     summary = aggregate_libero(records)
     if out_dir is not None:
-        out = Path(out_dir)
-        (out / "results.json").write_text(json.dumps({"protocol": protocol, **summary, "episodes": records}, indent=2))
-        (out / "results.md").write_text(libero_markdown(summary))
+        write_results(out_dir, protocol, summary, records, libero_markdown(summary))
     return {**summary, "episodes": records}

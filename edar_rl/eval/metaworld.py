@@ -25,14 +25,13 @@ Examples:
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 from collections.abc import Callable, Collection, Mapping, Sequence
 from pathlib import Path
 from typing import Any, Literal
 
-from edar_rl.eval.runner import run_episodes, specs_from
+from edar_rl.eval.runner import run_episodes, specs_from, write_results
 
 __all__ = [
     "metaworld_specs",
@@ -261,9 +260,5 @@ def evaluate_metaworld(
     )
     summary = aggregate_metaworld(records, groups=groups)
     if out_dir is not None:
-        out = Path(out_dir)
-        (out / "results.json").write_text(
-            json.dumps({"protocol": protocol, **summary, "episodes": records}, indent=2)
-        )
-        (out / "results.md").write_text(metaworld_markdown(summary))
+        write_results(out_dir, protocol, summary, records, metaworld_markdown(summary))
     return {**summary, "episodes": records}

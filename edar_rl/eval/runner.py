@@ -77,6 +77,7 @@ __all__ = [
     "save_video",
     "DETERMINISTIC_FIELDS",
     "specs_from",
+    "write_results",
 ]
 
 logger = logging.getLogger(__name__)
@@ -724,3 +725,16 @@ def specs_from(
         EpisodeSpec(task, i, seed + i, max_steps) for task in tasks for i in range(episodes_per_task)
     ]
 
+
+def write_results(out_dir: str | Path, protocol: Mapping[str, Any], summary: Mapping[str, Any],
+                  records: Sequence[Mapping[str, Any]], markdown: str) -> None:
+    """Write ``results.json`` (protocol, summary, every episode) and ``results.md``, each atomically.
+
+    Shared by every benchmark protocol, so a kill while writing never leaves a half result file.
+    """
+    from edar_rl.checkpoint import atomic_write_bytes
+
+    out = Path(out_dir)
+    payload = {"protocol": dict(protocol), **summary, "episodes": list(records)}
+    atomic_write_bytes(out / "results.json", json.dumps(payload, indent=2).encode())
+    atomic_write_bytes(out / "results.md", markdown.encode())
