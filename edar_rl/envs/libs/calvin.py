@@ -54,6 +54,7 @@ from tensordict.utils import NestedKey
 from torchrl.data.tensor_specs import Bounded, Categorical, Composite, NonTensor, Unbounded
 from torchrl.envs.common import _EnvWrapper
 
+from edar_rl.envs.libs._layout import current_views, layout_observation
 from edar_rl.keys import (
     EPISODE_INDEX_KEY,
     IMAGE_KEY,
@@ -386,24 +387,10 @@ class CalvinWrapper(_EnvWrapper):
     def _read_obs(self, obs: dict) -> TensorDict:
         robot = torch.as_tensor(np.asarray(obs["robot_obs"]), dtype=torch.float32)
         scene = torch.as_tensor(np.asarray(obs["scene_obs"]), dtype=torch.float32)
-        out = TensorDict(
-            {
-                self.state_key: robot,
-                self.sim_state_key: torch.cat([robot, scene]),
-                self.success_key: torch.tensor([self._success]),
-                self.episode_index_key: torch.tensor([self._current_episode_index]),
-            },
-            batch_size=(),
+        return layout_observation(
+            self, state=robot, sim_state=torch.cat([robot, scene]), success=self._success,
+            images=current_views(self) if self.render else None,
         )
-        out.set_non_tensor(self.instruction_key, self.instruction)
-        if self.render:
-            if self.render_images:
-                out.set(self.image_key, self.render_views())
-            else:
-                s = self.image_size
-                # numpy's calloc: torch.zeros fills in parallel and stalls on a busy 2-core machine
-                out.set(self.image_key, torch.from_numpy(np.zeros((len(self.camera_names), 3, s, s), np.uint8)))
-        return out.to(self.device) if self.device is not None else out
 
     def _check_success(self, info: dict) -> bool:
         if self.subtask is None:

@@ -60,6 +60,7 @@ from torchrl.data.tensor_specs import Bounded, Categorical, Composite, NonTensor
 from torchrl.envs import ParallelEnv
 from torchrl.envs.libs.libero import LiberoEnv as _TorchRLLiberoEnv
 
+from edar_rl.envs.libs._layout import current_views, layout_observation
 from edar_rl.keys import (
     EPISODE_INDEX_KEY,
     IMAGE_KEY,
@@ -311,12 +312,6 @@ class LiberoEnv(_TorchRLLiberoEnv):
             frames.append(self._read_image(img[::convention]))
         return torch.stack(frames)
 
-    def _views(self) -> torch.Tensor:
-        if self.render_images:
-            return self.render_views()
-        s = self.image_size
-        return torch.from_numpy(np.zeros((len(self.camera_names), 3, s, s), np.uint8))
-
     def _state8(self, obs: dict) -> torch.Tensor:
         state = np.concatenate(
             [
@@ -366,18 +361,11 @@ class LiberoEnv(_TorchRLLiberoEnv):
         del obs
 
     def _read_obs(self, obs: dict, *, success: bool) -> TensorDict:  # type: ignore[override]
-        out = TensorDict(
-            {
-                self.image_key: self._views(),
-                self.state_key: self._state8(obs),
-                self.sim_state_key: torch.as_tensor(np.asarray(self._env.get_sim_state()), dtype=torch.float32),
-                self.success_key: torch.tensor([bool(success)]),
-                self.episode_index_key: torch.tensor([self._current_episode_index]),
-            },
-            batch_size=(),
+        return layout_observation(
+            self, state=self._state8(obs),
+            sim_state=torch.as_tensor(np.asarray(self._env.get_sim_state()), dtype=torch.float32),
+            success=success, images=current_views(self),
         )
-        out.set_non_tensor(self.instruction_key, self.instruction)
-        return out.to(self.device) if self.device is not None else out
 
 
 def make_libero_env(

@@ -64,6 +64,7 @@ from torchrl.data.tensor_specs import Bounded, Categorical, Composite, NonTensor
 from torchrl.envs import EnvBase, ParallelEnv, SerialEnv
 from torchrl.envs.common import _EnvWrapper
 
+from edar_rl.envs.libs._layout import current_views, layout_observation
 from edar_rl.envs.libs.metaworld_tasks import check_task, resolve_tasks, task_instruction
 from edar_rl.keys import (
     ACTION_KEY,
@@ -382,26 +383,10 @@ class MetaWorldWrapper(_EnvWrapper):
     # -- reset / step -----------------------------------------------------------------------
     def _read_obs(self, obs: np.ndarray) -> TensorDict:
         sim = torch.as_tensor(obs, dtype=torch.float32)
-        out = TensorDict(
-            {
-                self.state_key: sim[:4].clone(),
-                self.sim_state_key: sim,
-                self.success_key: torch.tensor([self._success]),
-                self.episode_index_key: torch.tensor([self._current_episode_index]),
-            },
-            batch_size=(),
+        return layout_observation(
+            self, state=sim[:4].clone(), sim_state=sim, success=self._success,
+            images=current_views(self) if self.render else None,
         )
-        out.set_non_tensor(self.instruction_key, self.instruction)
-        if self.render:
-            if self.render_images:
-                out.set(self.image_key, self.render_views())
-            else:
-                s = self.image_size
-                # numpy's calloc: torch.zeros fills in parallel and stalls on a busy 2-core machine
-                out.set(self.image_key, torch.from_numpy(np.zeros((len(self.camera_names), 3, s, s), np.uint8)))
-        if self.device is not None:
-            out = out.to(self.device)
-        return out
 
     def _reset(self, tensordict: TensorDictBase | None = None, *, episode_index: int | None = None, **kwargs):
         if episode_index is not None:
