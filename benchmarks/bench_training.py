@@ -42,7 +42,7 @@ from edar_rl import keys as K  # noqa: E402
 from edar_rl.modules import EDAR, EDARConfig  # noqa: E402
 from edar_rl.objectives import EDARLoss, make_edar_optimizer  # noqa: E402
 
-__all__ = ["matmul_peak", "context_shapes", "bench_preset", "main"]
+__all__ = ["matmul_peak", "context_shapes", "synthetic_batch", "bench_preset", "main"]
 
 logger = logging.getLogger(__name__)
 
@@ -78,7 +78,8 @@ def context_shapes() -> dict[str, tuple[int, int]]:
     return {"sim_state": (int(n), int(d)), "images": (8, 128)}
 
 
-def _batch(batch_size: int, chunk: int, action_dim: int, ctx: tuple[int, int], gen: torch.Generator) -> TensorDict:
+def synthetic_batch(batch_size: int, chunk: int, action_dim: int, ctx: tuple[int, int], gen: torch.Generator) -> TensorDict:
+    """A stage-1 batch of random normalised chunks and ``(N, D)`` context / future tokens (speed only)."""
     n, d = ctx
     return TensorDict({
         K.ACTION_CHUNK_KEY: torch.randn(batch_size, chunk, action_dim, generator=gen),
@@ -111,7 +112,7 @@ def bench_preset(preset: str, context: str, ctx: tuple[int, int], *, batch_size:
         optim.step()
         sched.step()
 
-    batches = [_batch(batch_size, chunk, action_dim, ctx, gen) for _ in range(4)]
+    batches = [synthetic_batch(batch_size, chunk, action_dim, ctx, gen) for _ in range(4)]
     counter = FlopCounterMode(display=False)
     with counter:
         out = loss_fn(batches[0])

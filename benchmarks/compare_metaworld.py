@@ -59,13 +59,14 @@ import os
 import sys
 import time
 from collections.abc import Sequence
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import torch
 from torch import nn
+from tqdm.auto import tqdm
 
 if __package__ in (None, ""):  # run as a script: make `benchmarks.` and `recipes.` importable
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -450,14 +451,22 @@ def _run_cells(plan: _Plan, cells: list[tuple[str, int]], jobs: int) -> list[dic
     if jobs > 1 and len(todo) > 1:
         import multiprocessing as mp
 
-        with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as pool:
-            for fut in [pool.submit(_train_cell, plan, v, s) for v, s in todo]:
+        with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as pool, \
+                tqdm(total=len(todo), desc=f"train ({jobs} jobs)", unit="cell") as bar:
+            futures = {pool.submit(_train_cell, plan, v, s): (v, s) for v, s in todo}
+            for fut in as_completed(futures):
                 fut.result()
-    for v, s in todo:
-        logger.info("cell %s seed %d: training", v, s)
-        _train_cell(plan, v, s)  # no-op for cells the pool trained
-        logger.info("cell %s seed %d: evaluating", v, s)
-        _eval_cell(plan, v, s)
+                bar.set_postfix_str("{} seed {}".format(*futures[fut]))
+                bar.update()
+    with tqdm(total=len(todo), desc="train + evaluate" if jobs <= 1 else "evaluate", unit="cell",
+              disable=not todo) as bar:
+        for v, s in todo:
+            bar.set_postfix_str(f"{v} seed {s}")
+            _train_cell(plan, v, s)  # no-op for cells the pool trained
+            record = _eval_cell(plan, v, s)
+            logger.info("cell %s seed %d: mean of groups %.1f%%, timings %s", v, s, 100 * record["groups_mean"],
+                        {k: round(t) for k, t in record["timings"].items()})
+            bar.update()
     return [_read(plan.cell_dir(*c) / "cell.json") for c in cells]
 
 
