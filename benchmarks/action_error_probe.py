@@ -1,0 +1,140 @@
+"""Offline action-error probe of a comparison run: where, per task, does each variant lose precision?
+
+For every finished cell of a ``compare_metaworld.py`` output folder, on the same sample of
+demonstration chunks (from the run's own dataset, seeded):
+
+* **stage 1, reconstruction** (latent variants): ``decode(encode(A_t, X_t))`` against ``A_t``;
+* **stage 2, prediction**: the policy's deterministic sample (``Z_0 = 0``, what evaluation runs),
+  decoded by the variant's frozen decoder (latent variants) or taken as the chunk (raw chunks),
+  against the demonstrated chunk.
+
+Errors are the mean squared error in normalised action units over the first ``n_exec`` (executed)
+steps, per task. Success rates say *that* a variant fails a task; this says whether the decoder
+(stage 1) or the latent policy (stage 2) is where the chunk goes wrong. It is an open-loop figure:
+a small error near a goal can still fail a closed-loop episode.
+
+Command::
+
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/action_error_probe.py \\
+        --compare-dir benchmarks/results/compare/sim_state --out benchmarks/results/probe/sim_state
+
+Writes ``probe.json`` and ``probe.md`` in ``--out``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import torch
+
+if __package__ in (None, ""):
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from benchmarks.compare_metaworld import VARIANTS, _task_order  # noqa: E402
+from edar_rl import keys as K  # noqa: E402
+
+__all__ = ["probe_cell", "main"]
+
+
+def _per_task(err: torch.Tensor, task: torch.Tensor, names: Sequence[str]) -> dict[str, float]:
+    return {n: float(err[task == i].mean()) for i, n in enumerate(names) if bool((task == i).any())}
+
+
+@torch.no_grad()
+def probe_cell(cell: Path, batch, names: Sequence[str], instructions: torch.Tensor) -> dict[str, Any]:
+    """Stage-1 and stage-2 errors of one ``cells/<variant>/seed<k>`` folder on ``batch``."""
+    from edar_rl.pipeline import load_agent_cached
+
+    agent = load_agent_cached(str(cell / "policy" / "agent"))
+    n_exec = agent.n_exec
+    actions, context = batch.get(K.ACTION_CHUNK_KEY), batch.get(K.VISUAL_TOKENS_KEY)
+    task = batch.get(K.TASK_KEY).long().reshape(-1)
+    out: dict[str, Any] = {}
+    if agent.edar is not None:
+        edar = agent.edar.eval()
+        z = edar.encode(actions, context if edar.config.encoder_context else None)
+        recon = ((edar.decode_actions(z, context) - actions) ** 2).mean(-1)[:, :n_exec]
+        out["reconstruction"] = {"all": float(recon.mean()), "per_task": _per_task(recon, task, names)}
+    pred = agent.policy.sample(context, batch.get(K.STATE_NORM_KEY), instructions[task], deterministic=True)
+    chunk = pred if agent.edar is None else agent.edar.decode_actions(pred, context)
+    err = ((chunk - actions) ** 2).mean(-1)[:, :n_exec]
+    out["prediction"] = {"all": float(err.mean()), "per_task": _per_task(err, task, names)}
+    return out
+
+
+def _mean(values: list[float]) -> float:
+    return sum(values) / len(values)
+
+
+def _markdown(res: dict[str, Any]) -> str:
+    tasks = res["tasks"]
+    lines = ["# Offline action-error probe", "",
+             f"{res['date']}; comparison folder `{res['compare_dir']}`; {res['num_chunks']} demonstration chunks "
+             f"(sampling seed {res['seed']}); MSE in normalised action units over the executed steps, mean over "
+             f"the seeds {res['seeds']}. Command: `{res['command']}`.", ""]
+    for stage, title in (("prediction", "Stage 2: policy prediction, decoded"),
+                         ("reconstruction", "Stage 1: reconstruction through the frozen EDAR")):
+        lines += [f"## {title}", "", "| variant | all | " + " | ".join(tasks) + " |",
+                  "|---|---:|" + "---:|" * len(tasks)]
+        for variant, per_seed in res["cells"].items():
+            rows = [c[stage] for c in per_seed.values() if stage in c]
+            if not rows:
+                continue
+            cols = [_mean([r["per_task"][t] for r in rows if t in r["per_task"]]) for t in tasks]
+            lines.append(f"| {VARIANTS[variant].label if variant in VARIANTS else variant} | "
+                         f"{_mean([r['all'] for r in rows]):.4f} | " + " | ".join(f"{c:.4f}" for c in cols) + " |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
+    from edar_rl.pipeline import ContextSpec, load_agent_cached, make_instruction_encoder
+    from recipes.utils import make_chunk_dataset, sample_batch
+
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--compare-dir", required=True)
+    p.add_argument("--num-chunks", type=int, default=1000)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", required=True)
+    args = p.parse_args(argv)
+    torch.set_num_threads(1)
+    root = Path(args.compare_dir)
+    cells = sorted(root.glob("cells/*/seed*/cell.json"))
+    if not cells:
+        raise FileNotFoundError(f"no finished cell (cells/<variant>/seed<k>/cell.json) under {root}")
+    config = json.loads((root / "results.json").read_text())["config"] if (root / "results.json").exists() else {}
+    first = load_agent_cached(str(cells[0].parent / "policy" / "agent"))
+    spec: ContextSpec = first.context
+    ds = make_chunk_dataset(config.get("data_dir", root / "data"), spec, chunk_size=first.chunk_size, seed=args.seed,
+                            progress=False)
+    batch = sample_batch(ds, spec, args.num_chunks, torch.Generator().manual_seed(args.seed))
+    names = list(ds.tasks)
+    instructions = make_instruction_encoder(**first.instruction).encode(list(ds.instructions)).float()
+    res: dict[str, Any] = {"date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "compare_dir": str(root),
+                           "num_chunks": args.num_chunks, "seed": args.seed,
+                           "command": "python benchmarks/action_error_probe.py "
+                                      + " ".join(argv if argv is not None else sys.argv[1:]),
+                           "tasks": sorted(names, key=_task_order), "cells": {}}
+    order = {v: i for i, v in enumerate(VARIANTS)}
+    for path in sorted(cells, key=lambda c: (order.get(c.parent.parent.name, 99), c.parent.name)):
+        variant, seed = path.parent.parent.name, path.parent.name
+        if variant == "mlp":  # its agent is not a flow policy (MLPAgent); the probe covers the flow rows
+            continue
+        res["cells"].setdefault(variant, {})[seed] = probe_cell(path.parent, batch, names, instructions)
+    res["seeds"] = sorted({s for per_seed in res["cells"].values() for s in per_seed})
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "probe.json").write_text(json.dumps(res, indent=1))
+    (out / "probe.md").write_text(_markdown(res))
+    print(_markdown(res))
+    return res
+
+
+if __name__ == "__main__":
+    main()
