@@ -74,6 +74,15 @@ def test_toy_comparison_end_to_end_and_resume(tmp_path):
     before = cell.stat().st_mtime_ns
     cm.run_comparison(**kwargs, data_dir=out / "data")
     assert cell.stat().st_mtime_ns == before
+    # the offline probe reads the same cells: reconstruction for EDAR only, prediction for both flow rows
+    from benchmarks import action_error_probe
+
+    probe = action_error_probe.main(["--compare-dir", str(out), "--num-chunks", "32", "--out", str(tmp_path / "probe")])
+    assert set(probe["cells"]) == {"raw_chunk", "edar"}  # the MLP peer is not a flow policy
+    assert "reconstruction" in probe["cells"]["edar"]["seed0"]
+    assert "reconstruction" not in probe["cells"]["raw_chunk"]["seed0"]
+    assert probe["cells"]["edar"]["seed0"]["prediction"]["per_task"]["reach-v3"] >= 0.0
+    assert "| EDAR (ours) |" in (tmp_path / "probe" / "probe.md").read_text()
 
 
 @pytest.mark.parametrize("scale", sorted(cm.SCALES))
