@@ -5,8 +5,8 @@ demonstration chunks (from the run's own dataset, seeded):
 
 * **stage 1, reconstruction** (latent variants): ``decode(encode(A_t, X_t))`` against ``A_t``;
 * **stage 2, prediction**: the policy's deterministic sample (``Z_0 = 0``, what evaluation runs),
-  decoded by the variant's frozen decoder (latent variants) or taken as the chunk (raw chunks),
-  against the demonstrated chunk.
+  decoded by the variant's frozen decoder (latent variants) or taken as the chunk (raw chunks;
+  the MLP peer's regressed chunk), against the demonstrated chunk.
 
 Errors are the mean squared error in normalised action units over the first ``n_exec`` (executed)
 steps, per task. Success rates say *that* a variant fails a task; this says whether the decoder
@@ -36,7 +36,7 @@ import torch
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from benchmarks.compare_metaworld import VARIANTS, _task_order  # noqa: E402
+from benchmarks.compare_metaworld import VARIANTS, _load_mlp_agent, _task_order  # noqa: E402
 from edar_rl import keys as K  # noqa: E402
 
 __all__ = ["probe_cell", "main"]
@@ -51,7 +51,8 @@ def probe_cell(cell: Path, batch, names: Sequence[str], instructions: torch.Tens
     """Stage-1 and stage-2 errors of one ``cells/<variant>/seed<k>`` folder on ``batch``."""
     from edar_rl.pipeline import load_agent_cached
 
-    agent = load_agent_cached(str(cell / "policy" / "agent"))
+    mlp = cell.parent.name == "mlp"
+    agent = (_load_mlp_agent if mlp else load_agent_cached)(str(cell / "policy" / "agent"))
     n_exec = agent.n_exec
     actions, context = batch.get(K.ACTION_CHUNK_KEY), batch.get(K.VISUAL_TOKENS_KEY)
     task = batch.get(K.TASK_KEY).long().reshape(-1)
@@ -61,7 +62,10 @@ def probe_cell(cell: Path, batch, names: Sequence[str], instructions: torch.Tens
         z = edar.encode(actions, context if edar.config.encoder_context else None)
         recon = ((edar.decode_actions(z, context) - actions) ** 2).mean(-1)[:, :n_exec]
         out["reconstruction"] = {"all": float(recon.mean()), "per_task": _per_task(recon, task, names)}
-    pred = agent.policy.sample(context, batch.get(K.STATE_NORM_KEY), instructions[task], deterministic=True)
+    if mlp:  # the peer regresses the normalised chunk directly
+        pred = agent.policy(context, batch.get(K.STATE_NORM_KEY), instructions[task])
+    else:
+        pred = agent.policy.sample(context, batch.get(K.STATE_NORM_KEY), instructions[task], deterministic=True)
     chunk = pred if agent.edar is None else agent.edar.decode_actions(pred, context)
     err = ((chunk - actions) ** 2).mean(-1)[:, :n_exec]
     out["prediction"] = {"all": float(err.mean()), "per_task": _per_task(err, task, names)}
@@ -124,8 +128,6 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     order = {v: i for i, v in enumerate(VARIANTS)}
     for path in sorted(cells, key=lambda c: (order.get(c.parent.parent.name, 99), c.parent.name)):
         variant, seed = path.parent.parent.name, path.parent.name
-        if variant == "mlp":  # its agent is not a flow policy (MLPAgent); the probe covers the flow rows
-            continue
         res["cells"].setdefault(variant, {})[seed] = probe_cell(path.parent, batch, names, instructions)
     res["seeds"] = sorted({s for per_seed in res["cells"].values() for s in per_seed})
     out = Path(args.out)

@@ -74,11 +74,11 @@ def test_toy_comparison_end_to_end_and_resume(tmp_path):
     before = cell.stat().st_mtime_ns
     cm.run_comparison(**kwargs, data_dir=out / "data")
     assert cell.stat().st_mtime_ns == before
-    # the offline probe reads the same cells: reconstruction for EDAR only, prediction for both flow rows
+    # the offline probe reads the same cells: reconstruction for EDAR only, prediction for every row
     from benchmarks import action_error_probe
 
     probe = action_error_probe.main(["--compare-dir", str(out), "--num-chunks", "32", "--out", str(tmp_path / "probe")])
-    assert set(probe["cells"]) == {"raw_chunk", "edar"}  # the MLP peer is not a flow policy
+    assert set(probe["cells"]) == {"raw_chunk", "edar", "mlp"}
     assert "reconstruction" in probe["cells"]["edar"]["seed0"]
     assert "reconstruction" not in probe["cells"]["raw_chunk"]["seed0"]
     assert probe["cells"]["edar"]["seed0"]["prediction"]["per_task"]["reach-v3"] >= 0.0
