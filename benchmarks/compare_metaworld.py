@@ -443,6 +443,21 @@ def _eval_cell(plan: _Plan, variant: str, seed: int) -> dict[str, Any]:
     return record
 
 
+def _build_feature_cache(plan: _Plan) -> float:
+    """Images: encode every frame once, in this process, before any cell starts (returns seconds).
+
+    Every cell reads the same cache; building it here keeps parallel cells from all waiting on
+    one builder (``build_feature_cache`` also locks, so a cell started elsewhere stays safe).
+    """
+    from edar_rl.cli import compose_config
+    from recipes.utils import make_chunk_dataset, make_context_spec
+
+    t0 = time.perf_counter()
+    cfg = compose_config("train_edar", [*SCALES[plan.scale]["edar"], *plan.common(0)])
+    make_chunk_dataset(plan.data_dir, make_context_spec(cfg.context), chunk_size=int(cfg.data.chunk_size), seed=0)
+    return time.perf_counter() - t0
+
+
 def _run_cells(plan: _Plan, cells: list[tuple[str, int]], jobs: int) -> list[dict[str, Any]]:
     todo = [c for c in cells if not (plan.cell_dir(*c) / "cell.json").exists()]
     for c in cells:
@@ -656,6 +671,8 @@ def run_comparison(
               "context_overrides": list(context_overrides), "edar_overrides": list(edar_overrides),
               "policy_overrides": list(policy_overrides), "data_dir": plan.data_dir, "scale_sizes": sc}
     ordered = [v for v in VARIANTS if v in variants]
+    if setting == "images" and not report_only:
+        timings["feature_cache_s"] = _build_feature_cache(plan)
     records: list[dict[str, Any]] = []
     floor_result = None
     if report_only:
@@ -691,8 +708,9 @@ def run_comparison(
              f"Machine: {machine}. Wall time of this invocation {timings['total_s'] / 60:.1f} min "
              f"(finished cells are skipped on a rerun); training + evaluation summed over the cells "
              f"{sum(sum(r.get('timings', {}).values()) for r in records) / 60:.1f} min"
-             + (f", collection {timings['collect_s'] / 60:.1f} min." if "collect_s" in timings else
-                " (dataset collected beforehand).")
+             + (f", collection {timings['collect_s'] / 60:.1f} min" if "collect_s" in timings else
+                " (dataset collected beforehand)")
+             + (f", feature cache {timings['feature_cache_s'] / 60:.1f} min." if "feature_cache_s" in timings else ".")
              + (f" Overrides of the scale: context {list(context_overrides)}, stage 1 {list(edar_overrides)}, "
                 f"stage 2 {list(policy_overrides)}." if (context_overrides or edar_overrides or policy_overrides) else "")
              + ("" if floor_result is None else

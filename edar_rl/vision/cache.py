@@ -42,11 +42,14 @@ continues where it stopped.
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import hashlib
 import json
 import logging
 import os
 import shutil
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -110,7 +113,7 @@ def cache_key(encoder: ImageEncoder, image_shape: tuple[int, ...] | torch.Size) 
 
 def _write_manifest(path: Path, manifest: dict[str, Any]) -> None:
     """Atomically replaces ``path/manifest.json`` (write a temp file, then rename)."""
-    tmp = path / f".{_MANIFEST}.tmp"
+    tmp = path / f".{_MANIFEST}.{os.getpid()}.tmp"  # per process: a second writer never renames ours away
     with open(tmp, "w") as file:
         json.dump(manifest, file, indent=2, sort_keys=True)
         file.flush()
@@ -487,6 +490,38 @@ def build_feature_cache(
     if batch_size < 1:
         raise ValueError(f"build_feature_cache: batch_size must be >= 1, got {batch_size}")
     out_dir = Path(out_dir)
+    # Several processes may ask for the same cache at once (the comparison trains cells in
+    # parallel): one builds it while the others wait on the lock, then find it complete.
+    with _build_lock(out_dir):
+        return _build_feature_cache(source, encoder, out_dir, batch_size=batch_size, block_size=block_size,
+                                    image_key=image_key, tokens_key=tokens_key, overwrite=overwrite,
+                                    progress=progress)
+
+
+@contextlib.contextmanager
+def _build_lock(out_dir: Path) -> Iterator[None]:
+    """An exclusive advisory lock (``fcntl.flock``) on ``<out_dir>.lock`` beside the cache."""
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    with open(out_dir.parent / f".{out_dir.name}.lock", "a") as handle:
+        fcntl.flock(handle, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)
+
+
+def _build_feature_cache(
+    source: Any,
+    encoder: ImageEncoder,
+    out_dir: Path,
+    *,
+    batch_size: int,
+    block_size: int | None,
+    image_key: NestedKey,
+    tokens_key: NestedKey,
+    overwrite: bool,
+    progress: bool,
+) -> FeatureCache:
     frames = _FrameSource(source, image_key)
     if frames.num_frames == 0:
         raise ValueError(f"build_feature_cache: the source {frames.description} has no frames")

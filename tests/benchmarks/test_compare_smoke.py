@@ -85,6 +85,21 @@ def test_toy_comparison_end_to_end_and_resume(tmp_path):
     assert "| EDAR (ours) |" in (tmp_path / "probe" / "probe.md").read_text()
 
 
+@pytest.mark.metaworld
+@pytest.mark.slow
+def test_toy_images_comparison_with_parallel_cells(tmp_path):
+    """Images: the feature cache is built once before the cells, then two cells train in parallel."""
+    pytest.importorskip("metaworld")
+    out = tmp_path / "cmp"
+    res = cm.run_comparison(out=out, setting="images", tasks=["reach-v3"], seeds=[0], scale="toy",
+                            variants=["raw_chunk", "edar", "no_future"], eval_workers=0, jobs=2, floor=None)
+    assert [c["variant"] for c in res["cells"]] == ["raw_chunk", "edar", "no_future"]  # the last two in a pool
+    assert res["timings"]["feature_cache_s"] > 0
+    manifest = json.loads((out / "data" / "features" / "offline-random-conv" / "manifest.json").read_text())
+    assert manifest["complete"] and manifest["frames_done"] == manifest["num_frames"]
+    assert "feature cache" in (out / "results.md").read_text()
+
+
 @pytest.mark.parametrize("scale", sorted(cm.SCALES))
 @pytest.mark.parametrize("setting", ["sim_state", "images"])
 def test_scale_overrides_compose(scale, setting):

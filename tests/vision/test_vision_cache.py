@@ -289,3 +289,27 @@ def test_same_weights_from_another_place_match(tmp_path):
     enc_c = make_image_encoder("dinov3", pretrained_path=str(tmp_path / "other"), image_size=32)
     with pytest.raises(CacheMismatchError, match="weights_sha256"):
         FeatureCache.open(tmp_path / "c", encoder=enc_c)
+
+
+def _build_in_subprocess(frames_dir: str, out_dir: str) -> str:
+    # module-level so that a spawned process can unpickle it
+    frames = TensorDict.load_memmap(frames_dir)
+    # one-frame blocks: a manifest write per frame, so unsynchronised builders would collide
+    return str(build_feature_cache(frames, _encoder(), out_dir, batch_size=1, block_size=1, progress=False).path)
+
+
+def test_concurrent_builders_share_one_cache(tmp_path):
+    """Two processes building the same cache at once (the comparison's parallel cells): both get it, intact."""
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    frames = _frames(num_frames=120)
+    frames.memmap_(tmp_path / "frames")
+    out = tmp_path / "cache"
+    with ProcessPoolExecutor(max_workers=2, mp_context=mp.get_context("spawn")) as pool:
+        futures = [pool.submit(_build_in_subprocess, str(tmp_path / "frames"), str(out)) for _ in range(2)]
+        paths = [f.result(timeout=120) for f in futures]
+    assert paths == [str(out)] * 2
+    cache = FeatureCache.open(out)
+    torch.testing.assert_close(cache.lookup(torch.arange(120)), _reference(frames, batch_size=1))
+    assert not list(out.glob(".*.tmp"))  # no temp manifest left behind
