@@ -738,7 +738,8 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
     p.add_argument("--episodes-per-task", type=int, default=None)
     p.add_argument("--demos-per-task", type=int, default=None)
     p.add_argument("--eval-workers", type=int, default=2)
-    p.add_argument("--jobs", type=int, default=1, help="cells trained in parallel processes")
+    p.add_argument("--jobs", type=int, default=min(os.cpu_count() or 1, 8),
+                   help="cells trained in parallel processes, one torch thread each (default: one per core, at most 8)")
     p.add_argument("--floor", type=float, default=0.5)
     p.add_argument("--no-floor", action="store_true", help="do not stop when the raw baseline fails the floor")
     p.add_argument("--data-dir", default=None, help="reuse an existing dataset instead of collecting")
