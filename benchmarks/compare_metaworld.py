@@ -568,10 +568,13 @@ def _plot(agg: dict[str, dict[str, Any]], path: Path, title: str) -> None:
     import matplotlib.pyplot as plt
     import numpy as np
 
-    groups = list(next(iter(agg.values()))["per_group"])
+    # table order (a JSON round trip may have sorted the keys): variants as in VARIANTS, groups easy -> very hard
+    agg = dict(sorted(agg.items(), key=lambda kv: list(VARIANTS).index(kv[0]) if kv[0] in VARIANTS else len(VARIANTS)))
+    groups = sorted(next(iter(agg.values()))["per_group"],
+                    key=lambda g: list(GROUP_NAMES).index(g) if g in GROUP_NAMES else len(GROUP_NAMES))
     cols = [*groups, "avg"]
     names = [GROUP_NAMES.get(g, g) for g in groups] + ["Avg."]
-    fig, ax = plt.subplots(figsize=(min(11.0, max(6.0, 0.25 * len(cols) * len(agg))), 4.0))
+    fig, ax = plt.subplots(figsize=(min(11.0, max(6.0, 0.25 * len(cols) * len(agg))), 4.6))
     width = 0.8 / max(1, len(agg))
     x = np.arange(len(cols))
     for i, (variant, a) in enumerate(agg.items()):
@@ -584,7 +587,8 @@ def _plot(agg: dict[str, dict[str, Any]], path: Path, title: str) -> None:
     ax.set_ylabel("success (%)")
     ax.set_ylim(0, 105)
     ax.set_title(title, fontsize=9)
-    ax.legend(fontsize=6, ncol=2)
+    # below the axes: inside, the legend covers the bars of the first groups
+    ax.legend(fontsize=7, ncol=4, loc="upper center", bbox_to_anchor=(0.5, -0.08), frameon=False)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
@@ -705,8 +709,12 @@ def run_comparison(
     notes = (f"Setting `{setting}`, scale `{scale}`: {len(task_list)} tasks, {demos} scripted demonstrations per "
              f"task (collection seed 0, shared by every variant), {plan.episodes_per_task} evaluation episodes "
              f"per task and seed (episode i: goal i, seed {plan.eval_seed}+i), training seeds {list(seeds)}. "
-             f"Machine: {machine}. Wall time of this invocation {timings['total_s'] / 60:.1f} min "
-             f"(finished cells are skipped on a rerun); training + evaluation summed over the cells "
+             f"Machine: {machine}. "
+             + ("Report rebuilt from finished cells (--report-only): the wall time of the runs that made them is "
+                "not known here; " if report_only else
+                f"Wall time of this invocation {timings['total_s'] / 60:.1f} min (finished cells are skipped on a "
+                "rerun); ")
+             + "training + evaluation summed over the cells "
              f"{sum(sum(r.get('timings', {}).values()) for r in records) / 60:.1f} min"
              + (f", collection {timings['collect_s'] / 60:.1f} min" if "collect_s" in timings else
                 " (dataset collected beforehand)")

@@ -74,6 +74,10 @@ def test_toy_comparison_end_to_end_and_resume(tmp_path):
     before = cell.stat().st_mtime_ns
     cm.run_comparison(**kwargs, data_dir=out / "data")
     assert cell.stat().st_mtime_ns == before
+    # a report-only rebuild does not pass its own (tiny) wall time off as the run's
+    cm.run_comparison(**kwargs, report_only=True)
+    assert "Report rebuilt from finished cells" in (out / "results.md").read_text()
+    assert "Wall time of this invocation" not in (out / "results.md").read_text()
     # the offline probe reads the same cells: reconstruction for EDAR only, prediction for every row
     from benchmarks import action_error_probe
 
