@@ -111,6 +111,28 @@ def cache_key(encoder: ImageEncoder, image_shape: tuple[int, ...] | torch.Size) 
     return f"{encoder.name}-{hashlib.sha256(payload.encode()).hexdigest()[:16]}"
 
 
+def _check_file_sizes(path: Path, manifest: dict[str, Any]) -> None:
+    """Refuses token / episode memory maps whose size is not the manifest's (a truncated copy, a full disk).
+
+    Must run before ``TensorDict.load_memmap``: loading maps a short file by growing it with
+    zeros, so a cut-off cache would hand out zero tokens silently.
+    """
+    key = manifest["tokens_key"]
+    n = int(manifest["num_frames"])
+    expected = {
+        path / _TOKENS_DIR / (Path(*key) if isinstance(key, list) else Path(key)).with_suffix(".memmap"):
+            n * int(manifest["num_tokens"]) * int(manifest["embed_dim"]) * 4,  # float32
+        path / _TOKENS_DIR / f"{EPISODE_KEY}.memmap": n * 8,  # int64, present when the source had episodes
+    }
+    for filename, size in expected.items():
+        if filename.exists() and filename.stat().st_size != size:
+            raise CacheMismatchError(
+                f"feature cache '{path}': {filename.name} holds {filename.stat().st_size} bytes, the manifest "
+                f"needs {size} ({n} frames): a truncated or partly copied cache. Rebuild it with "
+                "build_feature_cache(source, encoder, out_dir, overwrite=True)."
+            )
+
+
 def _write_manifest(path: Path, manifest: dict[str, Any]) -> None:
     """Atomically replaces ``path/manifest.json`` (write a temp file, then rename)."""
     tmp = path / f".{_MANIFEST}.{os.getpid()}.tmp"  # per process: a second writer never renames ours away
@@ -292,6 +314,7 @@ class FeatureCache:
                 f"feature cache '{path}' has format version {manifest.get('format_version')}, "
                 f"this edar_rl reads version {CACHE_FORMAT_VERSION}: rebuild it."
             )
+        _check_file_sizes(path, manifest)
         cache = cls(path, manifest, TensorDict.load_memmap(path / _TOKENS_DIR))
         cache.check_compatible(encoder=encoder, image_shape=image_shape, source=source, image_key=image_key)
         if not manifest["complete"] and not allow_incomplete:
@@ -583,6 +606,7 @@ def _build_feature_cache(
             "source": frames.description,
         }
         _write_manifest(out_dir, manifest)
+    _check_file_sizes(out_dir, manifest)  # a resumed build must not extend a truncated file with zeros
     tokens = TensorDict.load_memmap(out_dir / _TOKENS_DIR).get(tokens_key)
 
     block = int(manifest["block_size"])

@@ -313,3 +313,18 @@ def test_concurrent_builders_share_one_cache(tmp_path):
     cache = FeatureCache.open(out)
     torch.testing.assert_close(cache.lookup(torch.arange(120)), _reference(frames, batch_size=1))
     assert not list(out.glob(".*.tmp"))  # no temp manifest left behind
+
+
+@pytest.mark.parametrize("name", ["edar/visual_tokens.memmap", "episode.memmap"])
+def test_truncated_cache_is_refused_not_zero_filled(tmp_path, name):
+    frames = _frames()
+    build_feature_cache(frames, _encoder(), tmp_path / "cache", batch_size=8, progress=False)
+    target = tmp_path / "cache" / "tokens" / name
+    size = target.stat().st_size
+    with open(target, "r+b") as handle:
+        handle.truncate(size // 2)
+    with pytest.raises(CacheMismatchError, match="truncated or partly copied"):
+        FeatureCache.open(tmp_path / "cache")
+    with pytest.raises(CacheMismatchError, match="truncated or partly copied"):
+        build_feature_cache(frames, _encoder(), tmp_path / "cache", batch_size=8, progress=False)
+    assert target.stat().st_size == size // 2  # refused before anything mapped (and grew) the file
