@@ -53,7 +53,7 @@ from torchrl.envs.transforms import MultiAction
 
 from edar_rl.data.normalization import NormalizationStats
 from edar_rl.envs.libs.metaworld import MetaWorldEnv
-from edar_rl.envs.transforms import LatentActionTransform
+from edar_rl.envs.transforms import LatentActionTransform, RawChunkTransform
 from edar_rl.keys import ACTION_CHUNK_KEY, EXECUTED_STEPS_KEY, LATENT_KEY
 from edar_rl.modules import EDAR, EDARConfig
 from edar_rl.vision import VisualTokens, make_image_encoder
@@ -147,6 +147,10 @@ def run(args: argparse.Namespace) -> dict:
                 if kind == "baseline":
                     env.append_transform(MultiAction(action_key="action", chunk_key=ACTION_CHUNK_KEY, reward_aggregation="sum"))
                     policy = ReplayPolicy(chunks, ACTION_CHUNK_KEY)
+                elif kind == "raw_transform":
+                    # the same executor and bookkeeping without a decoder: splits the transform's cost
+                    env.append_transform(RawChunkTransform(N_EXEC, A, n_exec=N_EXEC))
+                    policy = ReplayPolicy(chunks, ACTION_CHUNK_KEY)
                 else:
                     env.append_transform(LatentActionTransform(edar, n_exec=N_EXEC, render_inner_steps=kind == "latent_same_render"))
                     policy = ReplayPolicy(latents, LATENT_KEY)
@@ -154,7 +158,7 @@ def run(args: argparse.Namespace) -> dict:
                     env.append_transform(VisualTokens(enc))
                 return env, policy
 
-            kinds = ["baseline", "latent_same_render", "latent"] if render else ["baseline", "latent"]
+            kinds = ["baseline", "latent_same_render", "latent"] if render else ["baseline", "raw_transform", "latent"]
             runs: dict[str, list[dict]] = {k: [] for k in kinds}
             for r in range(args.repeats):
                 for kind in kinds:
@@ -178,6 +182,8 @@ def run(args: argparse.Namespace) -> dict:
                 "cpu_ratio_latent_vs_baseline": med_cpu["latent"] / med_cpu["baseline"],
                 "runs": runs,
             }
+            if "raw_transform" in med:
+                cfg["cpu_ratio_raw_transform_vs_baseline"] = med_cpu["raw_transform"] / med_cpu["baseline"]
             if render:
                 cfg["ratio_latent_same_render_vs_baseline"] = med["latent_same_render"] / med["baseline"]
                 cfg["cpu_ratio_latent_same_render_vs_baseline"] = med_cpu["latent_same_render"] / med_cpu["baseline"]
@@ -221,6 +227,18 @@ def to_markdown(res: dict) -> str:
         "(`render_inner_steps=False`), which plain MultiAction cannot do.",
         "",
     ]
+    for c in res["configs"]:
+        if "raw_transform" in c["median_frames_per_cpu_s"]:
+            mc = c["median_frames_per_cpu_s"]
+            per_chunk = {k: 1e3 / v for k, v in mc.items()}
+            lines.append(
+                f"Cost split ({c['edar_preset']}, {c['setting']}, ms of CPU per chunk): MultiAction "
+                f"{per_chunk['baseline']:.2f}, RawChunkTransform (the same executor and bookkeeping, no decoder) "
+                f"{per_chunk['raw_transform']:.2f} (ratio {c['cpu_ratio_raw_transform_vs_baseline']:.3f}), "
+                f"LatentActionTransform {per_chunk['latent']:.2f}: bookkeeping "
+                f"{per_chunk['raw_transform'] - per_chunk['baseline']:.2f} ms, decoding in the loop "
+                f"{per_chunk['latent'] - per_chunk['raw_transform']:.2f} ms.")
+    lines.append("")
     return "\n".join(lines)
 
 
