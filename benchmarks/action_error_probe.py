@@ -36,7 +36,7 @@ import torch
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from benchmarks.compare_metaworld import VARIANTS, _load_mlp_agent, _task_order  # noqa: E402
+from benchmarks.compare_metaworld import VARIANTS, MLPAgent, _task_order  # noqa: E402
 from edar_rl import keys as K  # noqa: E402
 
 __all__ = ["probe_cell", "main"]
@@ -52,7 +52,7 @@ def probe_cell(cell: Path, batch, names: Sequence[str], instructions: torch.Tens
     from edar_rl.pipeline import load_agent_cached
 
     mlp = cell.parent.name == "mlp"
-    agent = (_load_mlp_agent if mlp else load_agent_cached)(str(cell / "policy" / "agent"))
+    agent = load_agent_cached(str(cell / "policy" / "agent"), MLPAgent if mlp else None)
     n_exec = agent.n_exec
     actions, context = batch.get(K.ACTION_CHUNK_KEY), batch.get(K.VISUAL_TOKENS_KEY)
     task = batch.get(K.TASK_KEY).long().reshape(-1)

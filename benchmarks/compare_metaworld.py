@@ -51,7 +51,6 @@ pipeline would make every other row meaningless.
 from __future__ import annotations
 
 import argparse
-import functools
 import json
 import logging
 import math
@@ -79,8 +78,6 @@ __all__ = [
     "Variant",
     "MLPChunkPolicy",
     "MLPAgent",
-    "MLPEnvFactory",
-    "MLPPolicyFactory",
     "train_mlp",
     "run_comparison",
     "aggregate_cells",
@@ -255,33 +252,6 @@ class MLPAgent(_agent_base()):
                    action_dim=meta["action_dim"])
 
 
-@functools.lru_cache(maxsize=4)
-def _load_mlp_agent(path: str) -> MLPAgent:
-    return MLPAgent.from_pretrained(path)
-
-
-@dataclass(frozen=True)
-class MLPEnvFactory:
-    """Picklable ``(task, episode_index, seed) -> env`` for an :class:`MLPAgent` folder."""
-
-    agent_dir: str
-    max_episode_steps: int = 500
-
-    def __call__(self, task: str, episode_index: int, seed: int):
-        return _load_mlp_agent(self.agent_dir).make_metaworld_env(
-            task, episode_index=episode_index, seed=seed, max_episode_steps=self.max_episode_steps)
-
-
-@dataclass(frozen=True)
-class MLPPolicyFactory:
-    """Picklable ``task -> actor`` for an :class:`MLPAgent` folder."""
-
-    agent_dir: str
-
-    def __call__(self, task: str):
-        return _load_mlp_agent(self.agent_dir).actor()
-
-
 def train_mlp(cfg, *, hidden_dim: int, depth: int) -> dict[str, Any]:
     """Train the MLP peer with the stage-2 data, budget and batch of ``cfg`` (a ``train_policy`` config).
 
@@ -421,12 +391,10 @@ def _eval_cell(plan: _Plan, variant: str, seed: int) -> dict[str, Any]:
     cell = plan.cell_dir(variant, seed)
     agent_dir = str((cell / "policy" / "agent").resolve())
     horizon = int(SCALES[plan.scale]["max_episode_steps"])
-    if VARIANTS[variant].interface == "mlp":
-        n_exec = _load_mlp_agent(agent_dir).n_exec
-        env_f, pol_f = MLPEnvFactory(agent_dir, horizon), MLPPolicyFactory(agent_dir)
-    else:
-        n_exec = load_agent_cached(agent_dir).n_exec
-        env_f, pol_f = AgentEnvFactory(agent_dir, max_episode_steps=horizon), AgentPolicyFactory(agent_dir)
+    agent_cls = MLPAgent if VARIANTS[variant].interface == "mlp" else None
+    n_exec = load_agent_cached(agent_dir, agent_cls).n_exec
+    env_f = AgentEnvFactory(agent_dir, max_episode_steps=horizon, agent_cls=agent_cls)
+    pol_f = AgentPolicyFactory(agent_dir, agent_cls=agent_cls)
     t0 = time.perf_counter()
     summary = evaluate_metaworld(env_f, policy_factory=pol_f, tasks=list(plan.tasks),
                                  episodes_per_task=plan.episodes_per_task, seed=plan.eval_seed,

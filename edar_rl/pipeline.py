@@ -297,9 +297,14 @@ class Agent:
 
 
 @functools.lru_cache(maxsize=8)
-def load_agent_cached(path: str) -> Agent:
-    """:meth:`Agent.from_pretrained`, once per process and folder (workers ask for it per task and episode)."""
-    return Agent.from_pretrained(path)
+def load_agent_cached(path: str, agent_cls: type[Agent] | None = None) -> Agent:
+    """``agent_cls.from_pretrained(path)`` (default :class:`Agent`), once per process, folder and class.
+
+    Workers ask for the agent per task and episode. ``agent_cls`` is for :class:`Agent` subclasses
+    with their own checkpoint kind (the comparison's MLP peer); it must be importable by name so
+    that spawned workers can unpickle the factories below.
+    """
+    return (agent_cls or Agent).from_pretrained(path)
 
 
 @dataclass(frozen=True)
@@ -308,9 +313,10 @@ class AgentEnvFactory:
 
     agent_dir: str
     max_episode_steps: int = 500
+    agent_cls: type[Agent] | None = None
 
     def __call__(self, task: str, episode_index: int, seed: int) -> TransformedEnv:
-        return load_agent_cached(self.agent_dir).make_metaworld_env(
+        return load_agent_cached(self.agent_dir, self.agent_cls).make_metaworld_env(
             task, episode_index=episode_index, seed=seed, max_episode_steps=self.max_episode_steps
         )
 
@@ -320,6 +326,7 @@ class AgentPolicyFactory:
     """Picklable ``task -> actor`` for :func:`edar_rl.eval.runner.run_episodes`."""
 
     agent_dir: str
+    agent_cls: type[Agent] | None = None
 
     def __call__(self, task: str):
-        return load_agent_cached(self.agent_dir).actor()
+        return load_agent_cached(self.agent_dir, self.agent_cls).actor()
