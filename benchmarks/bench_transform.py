@@ -51,7 +51,7 @@ from torchrl.collectors import Collector
 from torchrl.envs import TransformedEnv
 from torchrl.envs.transforms import MultiAction
 
-from edar_rl.data.normalization import NormalizationStats
+from edar_rl.normalization import NormalizationStats
 from edar_rl.envs.libs.metaworld import MetaWorldEnv
 from edar_rl.envs.transforms import LatentActionTransform, RawChunkTransform
 from edar_rl.keys import ACTION_CHUNK_KEY, EXECUTED_STEPS_KEY, LATENT_KEY

@@ -239,7 +239,7 @@ class MLPAgent(_agent_base()):
     @classmethod
     def from_pretrained(cls, path: str | Path) -> MLPAgent:
         from edar_rl.checkpoint import load_checkpoint
-        from edar_rl.data.normalization import NormalizationStats
+        from edar_rl.normalization import NormalizationStats
         from edar_rl.pipeline import ContextSpec
 
         ckpt = load_checkpoint(path, kind=_MLP_KIND)

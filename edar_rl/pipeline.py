@@ -37,7 +37,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.envs import EnvBase, ObservationNorm, Transform, TransformedEnv
 
 from edar_rl import keys as K
-from edar_rl.data.normalization import NormalizationStats
+from edar_rl.normalization import NormalizationStats
 from edar_rl.vision import METAWORLD_STATE_SEGMENTS, StateTokens, VisualTokens, make_image_encoder
 
 __all__ = [

@@ -3,8 +3,8 @@
 - :mod:`~edar_rl.data.format`: the dataset directory every source writes (memory-mapped frames +
   ``meta.json``) and :class:`EdarDataset` to open it;
 - :mod:`~edar_rl.data.chunks`: :class:`ChunkDataset`, the seedable ``(X_t, A_t, X_{t+H})`` sampler;
-- :mod:`~edar_rl.data.normalization`: :class:`NormalizationStats`, the one place actions and
-  states are normalised;
+- :class:`NormalizationStats` (defined in :mod:`edar_rl.normalization`, re-exported here): the
+  one place actions and states are normalised;
 - sources: :func:`collect_metaworld_demos` (scripted experts), :func:`convert_lerobot` (LeRobot
   v2.1 / v3.0 directories), :func:`convert_calvin` (CALVIN splits),
   :func:`write_synthetic_dataset` (tests, toy configs);
@@ -24,7 +24,7 @@ from edar_rl.data.format import (
     merge_datasets,
 )
 from edar_rl.data.lerobot import LeRobotLocalReader, convert_lerobot
-from edar_rl.data.normalization import FeatureStats, NormalizationMode, NormalizationStats
+from edar_rl.normalization import FeatureStats, NormalizationMode, NormalizationStats
 from edar_rl.data.synthetic import write_synthetic_dataset
 
 __all__ = [

@@ -37,7 +37,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import SliceSampler, TensorDictReplayBuffer, TensorStorage
 
 from edar_rl.data.format import EdarDataset
-from edar_rl.data.normalization import NormalizationStats
+from edar_rl.normalization import NormalizationStats
 from edar_rl.keys import (
     ACTION_CHUNK_KEY,
     ACTION_IS_PAD_KEY,

@@ -50,7 +50,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import LazyMemmapStorage
 
 from edar_rl.checkpoint import atomic_write_json
-from edar_rl.data.normalization import NormalizationMode, NormalizationStats
+from edar_rl.normalization import NormalizationMode, NormalizationStats
 from edar_rl.keys import (
     ACTION_KEY,
     EPISODE_KEY,

@@ -24,7 +24,7 @@ LeRobot's dotted names are converted here, at the dataset boundary: ``observatio
 ``observation.environment_state`` -> ``SIM_STATE_KEY``, ``action`` -> ``ACTION_KEY``. Tasks are
 LeRobot's task strings (which are the instructions). Normalisation statistics are recomputed
 from the converted frames (``meta/stats.json`` is not read), so every dataset's statistics come
-from one code path, :class:`~edar_rl.data.normalization.NormalizationStats`.
+from one code path, :class:`~edar_rl.normalization.NormalizationStats`.
 
 Install: ``pip install "edar-rl[lerobot]"`` (``pyarrow``, ``av``).
 """

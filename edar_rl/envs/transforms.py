@@ -70,7 +70,7 @@ from tensordict.utils import NestedKey, unravel_key
 from torchrl.data.tensor_specs import Bounded, Composite, Unbounded
 from torchrl.envs.transforms import Compose, MultiAction, Transform, TransformedEnv
 
-from edar_rl.data.normalization import NormalizationStats
+from edar_rl.normalization import NormalizationStats
 from edar_rl.keys import (
     ACTION_CHUNK_KEY,
     ACTION_KEY,
@@ -104,8 +104,8 @@ def resolve_action_unnormalizer(normalization: NormalizationLike | None, metadat
     """Turns the accepted forms of action statistics into ``normalised chunk -> raw chunk``.
 
     Args:
-        normalization: a :class:`~edar_rl.data.normalization.NormalizationStats`, its
-            :meth:`~edar_rl.data.normalization.NormalizationStats.to_dict` form, a callable,
+        normalization: a :class:`~edar_rl.normalization.NormalizationStats`, its
+            :meth:`~edar_rl.normalization.NormalizationStats.to_dict` form, a callable,
             ``"identity"`` (the policy already emits raw actions), or ``None`` to read
             ``metadata["normalization"]`` (the dict an EDAR checkpoint stores).
         metadata: checkpoint metadata searched when ``normalization`` is ``None``.
@@ -512,7 +512,7 @@ class LatentActionTransform(_ChunkInterfaceTransform):
 
     Examples:
         >>> from edar_rl.modules import EDAR, EDARConfig
-        >>> from edar_rl.data.normalization import NormalizationStats
+        >>> from edar_rl.normalization import NormalizationStats
         >>> cfg = EDARConfig.from_preset("cpu_tiny", action_dim=4, chunk_size=16, context_dim=8, num_context_tokens=3)
         >>> edar = EDAR(cfg, metadata={"normalization": NormalizationStats.from_data(action=torch.randn(50, 4)).to_dict()})
         >>> t = LatentActionTransform(edar, n_exec=8)

@@ -10,7 +10,7 @@ import torch
 from tensordict import TensorDict
 
 from edar_rl.data.format import DatasetWriter, EdarDataset, merge_datasets
-from edar_rl.data.normalization import FeatureStats, NormalizationStats
+from edar_rl.normalization import FeatureStats, NormalizationStats
 from edar_rl.data.synthetic import write_synthetic_dataset
 from edar_rl.keys import ACTION_KEY, EPISODE_KEY, IMAGE_KEY, STATE_KEY, STEP_KEY, TASK_KEY
 

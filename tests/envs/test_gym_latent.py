@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from edar_rl import keys as K
-from edar_rl.data.normalization import NormalizationStats
+from edar_rl.normalization import NormalizationStats
 from edar_rl.modules import EDAR, EDARConfig
 
 _has_metaworld = importlib.util.find_spec("metaworld") is not None

@@ -23,7 +23,7 @@ from torchrl.data.tensor_specs import Bounded, Composite, Unbounded
 from torchrl.envs import Compose, EnvBase, ParallelEnv, SerialEnv, TransformedEnv, check_env_specs
 from torchrl.envs.transforms import RewardSum, StepCounter
 
-from edar_rl.data.normalization import NormalizationStats
+from edar_rl.normalization import NormalizationStats
 from edar_rl.envs.transforms import LatentActionTransform, RawChunkTransform
 from edar_rl.keys import (
     ACTION_CHUNK_KEY,

@@ -48,7 +48,7 @@ class ChunkReplayPolicy:
 @pytest.mark.metaworld
 @pytest.mark.skipif(not _has_mw, reason="needs metaworld (pip install edar-rl[metaworld])")
 def test_edar_replay_succeeds_where_the_expert_does():
-    from edar_rl.data.normalization import NormalizationStats
+    from edar_rl.normalization import NormalizationStats
     from edar_rl.envs.transforms import LatentActionTransform
     from edar_rl.eval.metaworld import MetaWorldEnvFactory, evaluate_metaworld, expert_policy_factory
     from edar_rl.modules import EDAR, EDARConfig

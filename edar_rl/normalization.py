@@ -3,7 +3,9 @@
 The statistics are computed when a dataset is written (see :mod:`edar_rl.data.format`),
 stored in its ``meta.json`` and copied into every checkpoint trained on it (as the JSON-safe
 dict of :meth:`NormalizationStats.to_dict`), so that a policy executed in an environment
-un-normalises its actions with exactly the numbers it was trained with.
+un-normalises its actions with exactly the numbers it was trained with. The module sits at the
+package's top level because both the datasets (:mod:`edar_rl.data`) and the env transforms
+(:mod:`edar_rl.envs`) apply it.
 
 Two modes:
 
