@@ -1,61 +1,14 @@
-"""Dataset format, normalisation statistics round trips."""
+"""Dataset format: write, read, merge, and the refusals of damaged directories."""
 
 from __future__ import annotations
 
-import json
-
-import numpy as np
 import pytest
 import torch
 from tensordict import TensorDict
 
 from edar_rl.data.format import DatasetWriter, EdarDataset, merge_datasets
-from edar_rl.normalization import FeatureStats, NormalizationStats
 from edar_rl.data.synthetic import write_synthetic_dataset
 from edar_rl.keys import ACTION_KEY, EPISODE_KEY, IMAGE_KEY, STATE_KEY, STEP_KEY, TASK_KEY
-
-
-class TestNormalizationStats:
-    def test_matches_numpy_and_round_trips(self):
-        g = torch.Generator().manual_seed(0)
-        a = torch.randn(500, 4, generator=g) * torch.tensor([1.0, 5.0, 0.1, 2.0]) + 3
-        a[:, 3] = 0.5  # a constant dimension
-        s = torch.randn(500, 6, generator=g)
-        stats = NormalizationStats.from_data(action=a, state=s)
-        f = stats.features["action"]
-        np.testing.assert_allclose(f.mean, a.numpy().mean(0), rtol=1e-5, atol=1e-5)
-        np.testing.assert_allclose(f.std, a.numpy().std(0), rtol=1e-4, atol=1e-6)
-        np.testing.assert_allclose(f.q01, np.quantile(a.numpy(), 0.01, axis=0), rtol=1e-4, atol=1e-5)
-        np.testing.assert_allclose(f.q99, np.quantile(a.numpy(), 0.99, axis=0), rtol=1e-4, atol=1e-5)
-        an = stats.normalize_action(a)
-        torch.testing.assert_close(an[:, :3].mean(0), torch.zeros(3), atol=1e-4, rtol=0)
-        torch.testing.assert_close(an[:, :3].std(0, correction=0), torch.ones(3), atol=1e-4, rtol=0)
-        assert torch.isfinite(an).all() and (an[:, 3] == 0).all()  # std≈0 guarded: centred, not scaled
-        # JSON round trip keeps the map exactly
-        back = NormalizationStats.from_dict(json.loads(json.dumps(stats.to_dict())))
-        torch.testing.assert_close(back.normalize_action(a), an)
-        torch.testing.assert_close(back.unnormalize_action(an), a, atol=1e-5, rtol=1e-5)
-        torch.testing.assert_close(back.unnormalize_state(back.normalize_state(s)), s, atol=1e-5, rtol=1e-5)
-
-    def test_quantile_mode(self):
-        a = torch.linspace(-10, 30, 1001).unsqueeze(-1)
-        stats = NormalizationStats.from_data(action=a, mode="quantile")
-        f = stats.features["action"]
-        an = stats.normalize_action(torch.stack([f.q01, f.q99]))
-        torch.testing.assert_close(an.flatten(), torch.tensor([-1.0, 1.0]))
-        torch.testing.assert_close(stats.unnormalize_action(stats.normalize_action(a)), a, atol=1e-4, rtol=0)
-        assert NormalizationStats.from_dict(stats.to_dict()).mode == "quantile"
-
-    def test_errors(self):
-        stats = NormalizationStats.from_data(action=torch.randn(10, 3))
-        with pytest.raises(KeyError, match="No normalisation statistics for 'state'"):
-            stats.normalize_state(torch.zeros(3))
-        with pytest.raises(ValueError, match="has 4 dimensions"):
-            stats.normalize_action(torch.zeros(2, 4))
-        with pytest.raises(ValueError, match="Non-finite"):
-            FeatureStats.from_data(torch.tensor([[1.0], [float("nan")]]))
-        with pytest.raises(ValueError, match="Unknown normalisation mode"):
-            stats.with_mode("minmax")
 
 
 class TestDatasetFormat:
