@@ -508,8 +508,11 @@ def _pm(s: dict[str, Any]) -> str:
     return f"{100 * s['mean']:.1f} ± {100 * s['std']:.1f}" if s["n"] > 1 else f"{100 * s['mean']:.1f}"
 
 
-def comparison_markdown(agg: dict[str, dict[str, Any]], *, title: str, notes: str = "") -> str:
-    """The variant table (rows = variants; Easy / Medium / Hard / Very Hard / Avg.) and per-task tables."""
+def comparison_markdown(agg: dict[str, dict[str, Any]], *, title: str, notes: str = "",
+                        paired: dict[str, dict[str, Any]] | None = None) -> str:
+    """The variant table (rows = variants; Easy / Medium / Hard / Very Hard / Avg.), the paired differences
+    against the reference rows (``paired``: :func:`benchmarks.paired_report.paired_comparisons`) and per-task
+    tables."""
     first = next(iter(agg.values()))
     groups = list(first["per_group"])
     lines = [f"# {title}", "", notes, "",
@@ -520,7 +523,13 @@ def comparison_markdown(agg: dict[str, dict[str, Any]], *, title: str, notes: st
         lines.append(f"| {label} | " + " | ".join(_pm(a["per_group"][g]) for g in groups)
                      + f" | {_pm(a['groups_mean'])} | {len(a['seeds'])} |")
     lines += ["", "Success rates (%), mean ± sample std over training seeds; Avg. is the unweighted mean "
-              "of the evaluated group means (computed per seed, then averaged over seeds).", "", "## Per task", ""]
+              "of the evaluated group means (computed per seed, then averaged over seeds).", ""]
+    if paired:
+        from benchmarks.paired_report import paired_markdown
+
+        labels = {v: VARIANTS[v].label if v in VARIANTS else v for v in {*agg, *paired}}
+        lines.append(paired_markdown(paired, labels=labels, groups=groups, group_names=GROUP_NAMES))
+    lines += ["## Per task", ""]
     tasks = list(first["per_task"])
     lines += ["| Method | " + " | ".join(tasks) + " |", "|---|" + "---:|" * len(tasks)]
     for variant, a in agg.items():
@@ -604,7 +613,9 @@ def run_comparison(
             ``variants`` x ``seeds`` (a variant may then have fewer seeds than another; the table says so).
 
     Returns:
-        ``{"aggregate", "cells", "config", "timings"}`` (also ``results.json``).
+        ``{"aggregate", "paired", "cells", "config", "timings"}`` (also ``results.json``); ``paired``: every
+        row against raw chunks and action-only latents on the same episodes
+        (:func:`benchmarks.paired_report.paired_comparisons`).
     """
     from edar_rl.data.collect import collect_metaworld_demos
     from edar_rl.envs.libs.metaworld_tasks import resolve_tasks
@@ -694,9 +705,14 @@ def run_comparison(
                 f"(threshold {'none' if floor is None else f'{100 * floor:.0f}%'})."))
     title = (f"Meta-World comparison ({setting}, {scale} scale"
              + (", with overrides)" if (context_overrides or edar_overrides or policy_overrides) else ")"))
-    (out / "results.md").write_text(comparison_markdown(agg, title=title, notes=notes))
+    from benchmarks.paired_report import paired_comparisons
+
+    paired = paired_comparisons({(r["variant"], r["seed"]): plan.cell_dir(r["variant"], r["seed"]) for r in records},
+                                tasks=plan.tasks, episodes_per_task=plan.episodes_per_task)
+    (out / "results.md").write_text(comparison_markdown(agg, title=title, notes=notes, paired=paired))
     _plot(agg, out / "results.png", title)
-    result = {"aggregate": agg, "cells": records, "config": config, "timings": timings, "floor": floor_result,
+    result = {"aggregate": agg, "paired": paired, "cells": records, "config": config, "timings": timings,
+              "floor": floor_result,
               "task_set_rationale": TASK_SET_RATIONALE if list(task_list) == list(DEFAULT_TASKS) else None}
     _write(out / "results.json", result)
     return result

@@ -66,6 +66,9 @@ def test_toy_comparison_end_to_end_and_resume(tmp_path):
     assert all(c["num_episodes"] == 1 for c in saved["cells"])
     md = (out / "results.md").read_text()
     assert "| MLP chunked BC (peer) |" in md and "| reach-v3 |" in md
+    # paired differences on the same episodes, from the cells' episode logs
+    assert set(saved["paired"]["raw_chunk"]) == {"edar", "mlp"} and saved["paired"]["raw_chunk"]["edar"]["num_units"] == 1
+    assert "### Against Raw action chunks" in md
     # the MLP peer's folder reloads as an Agent and acts through RawChunkTransform
     agent = cm.MLPAgent.from_pretrained(out / "cells" / "mlp" / "seed0" / "policy" / "agent")
     assert agent.edar is None and type(agent.action_transform()).__name__ == "RawChunkTransform"

@@ -1,0 +1,67 @@
+"""The comparison's paired tables: episode logs of the cells -> paired differences -> markdown."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))  # `benchmarks` lives at the repo root
+
+from benchmarks import compare_metaworld as cm  # noqa: E402
+from benchmarks import paired_report as pr  # noqa: E402
+
+TASKS = ["reach-v3", "push-v3"]
+
+
+def _cell(root: Path, variant: str, seed: int, successes: dict[str, list[int]]) -> Path:
+    cell = root / variant / f"seed{seed}"
+    (cell / "eval").mkdir(parents=True)
+    lines = [json.dumps({"task": t, "episode_index": i, "seed": 1000 + i, "success": bool(ok)})
+             for t, oks in successes.items() for i, ok in enumerate(oks)]
+    # an episode beyond the plan's episodes_per_task and a task outside the plan are ignored
+    lines += [json.dumps({"task": "reach-v3", "episode_index": 9, "seed": 1009, "success": True}),
+              json.dumps({"task": "drawer-close-v3", "episode_index": 0, "seed": 1000, "success": True})]
+    (cell / "eval" / "episodes.jsonl").write_text("\n".join(lines) + "\n")
+    return cell
+
+
+@pytest.fixture()
+def cells(tmp_path):
+    raw = {"reach-v3": [1, 1, 1, 0], "push-v3": [1, 0, 1, 0]}
+    edar = {"reach-v3": [0, 1, 0, 0], "push-v3": [1, 0, 1, 1]}
+    return {(v, s): _cell(tmp_path, v, s, succ) for s in (0, 1)
+            for v, succ in (("raw_chunk", raw), ("edar", edar), ("action_only", raw))}
+
+
+def test_paired_comparisons_against_both_references(cells):
+    paired = pr.paired_comparisons(cells, tasks=TASKS, episodes_per_task=4, num_resamples=200)
+    assert set(paired) == {"raw_chunk", "action_only"}
+    assert set(paired["raw_chunk"]) == {"edar", "action_only"} and set(paired["action_only"]) == {"raw_chunk", "edar"}
+    res = paired["raw_chunk"]["edar"]
+    assert res["num_units"] == 16  # 2 tasks x 4 episodes x 2 seeds
+    assert res["per_group"]["easy"]["diff"] == pytest.approx(0.25 - 0.75)
+    assert res["per_group"]["hard"]["diff"] == pytest.approx(0.25)
+    assert res["groups_mean"]["diff"] == pytest.approx((-0.5 + 0.25) / 2)
+    assert paired["raw_chunk"]["action_only"]["groups_mean"] == {"diff": 0.0, "low": 0.0, "high": 0.0, "n": 16}
+
+
+def test_cells_without_logs_give_no_table(tmp_path):
+    paired = pr.paired_comparisons({("raw_chunk", 0): tmp_path / "a", ("edar", 0): tmp_path / "b"},
+                                   tasks=TASKS, episodes_per_task=4)
+    assert paired == {}
+    assert pr.paired_markdown(paired, labels={}, groups=["easy"], group_names={}) == ""
+
+
+def test_comparison_markdown_has_the_paired_tables(cells):
+    paired = pr.paired_comparisons(cells, tasks=TASKS, episodes_per_task=4, num_resamples=200)
+    records = [{"variant": v, "seed": s, "per_task": {"reach-v3": 0.5, "push-v3": 0.5},
+                "per_group": {"easy": 0.5, "medium": None, "hard": 0.5, "very_hard": None}, "groups_mean": 0.5}
+               for v, s in cells]
+    md = cm.comparison_markdown(cm.aggregate_cells(records), title="t", paired=paired)
+    assert "### Against Raw action chunks" in md and "### Against Action-only latent" in md
+    row = next(line for line in md.splitlines() if line.startswith("| EDAR (ours) | -50.0 ["))
+    assert row.endswith("| 16 |") and "| +25.0 [" in row
+    assert md.index("## Paired differences") < md.index("## Per task")
