@@ -2,9 +2,12 @@
 
 * :mod:`~edar_rl.vision.encoders`: :class:`ImageEncoder` (uint8 views
   ``[B, M, 3, H, W]`` -> tokens ``[B, M * P, D]``), the offline
-  :class:`RandomConvEncoder` (not pretrained, no download, the default),
-  :class:`DINOv3Encoder` / :class:`DINOv2Encoder` through ``transformers``, and
-  :func:`make_image_encoder`.
+  :class:`RandomConvEncoder` (not pretrained, no weights: tests and an explicit
+  baseline), :class:`DINOv3Encoder` / :class:`DINOv2Encoder` through ``transformers``,
+  and :func:`make_image_encoder`.
+* :mod:`~edar_rl.vision.efficientnet`: :class:`EfficientNetLite0Encoder`, ImageNet
+  EfficientNet-Lite0 features from an installed package (pretrained, offline; the
+  default encoder of ``context=images``).
 * :mod:`~edar_rl.vision.transforms`: :class:`VisualTokens` and :class:`StateTokens`,
   TorchRL transforms writing ``VISUAL_TOKENS_KEY``.
 * :mod:`~edar_rl.vision.cache`: :func:`build_feature_cache` / :class:`FeatureCache`,
@@ -20,6 +23,7 @@ from edar_rl.vision.cache import (
     build_feature_cache,
     cache_key,
 )
+from edar_rl.vision.efficientnet import EfficientNetLite0, EfficientNetLite0Encoder
 from edar_rl.vision.encoders import (
     DINOV2_DEFAULT_ID,
     DINOV3_DEFAULT_ID,
@@ -42,6 +46,8 @@ from edar_rl.vision.transforms import (
 __all__ = [
     "ImageEncoder",
     "RandomConvEncoder",
+    "EfficientNetLite0",
+    "EfficientNetLite0Encoder",
     "DINOEncoder",
     "DINOv3Encoder",
     "DINOv2Encoder",

@@ -90,7 +90,7 @@ class TestRandomConvEncoder:
         assert enc.embed_dim == 16
 
     def test_defaults_and_factory(self):
-        assert available_encoders() == ["offline", "dinov3", "dinov2"]
+        assert available_encoders() == ["offline", "efficientnet_lite0", "dinov3", "dinov2"]
         enc = make_image_encoder()
         assert isinstance(enc, RandomConvEncoder)
         assert enc(_images(2, 2, 64, 64)).shape == (2, 2 * 64, 128)
