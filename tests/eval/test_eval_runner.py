@@ -99,12 +99,16 @@ class TestRunEpisodes:
 
     @pytest.mark.slow
     def test_worker_death_and_timeout_are_reported(self, tmp_path):
-        specs = SPECS[:4] + [EpisodeSpec("dies", 0, seed=11, max_steps=50), EpisodeSpec("hangs", 0, seed=12, max_steps=50)]
-        recs = run_episodes(
-            specs, StandInFactory(), policy=GoalSeeker(), num_workers=2, out_dir=tmp_path,
-            episode_timeout_s=4.0, max_retries=0, on_error="record",
-        )
-        by = {(r["task"], r["episode_index"]): r for r in recs}
+        # The genuine episodes and the dying one run beside each other under a timeout no loaded
+        # machine reaches; the hanging episode then runs alone, resumed on the same out_dir, under
+        # a short one, so only it can time out.
+        dies = EpisodeSpec("dies", 0, seed=11, max_steps=50)
+        hangs = EpisodeSpec("hangs", 0, seed=12, max_steps=50)
+        common = dict(policy=GoalSeeker(), num_workers=2, out_dir=tmp_path, max_retries=0, on_error="record")
+        first = run_episodes(SPECS[:4] + [dies], StandInFactory(), episode_timeout_s=600.0, **common)
+        recs = run_episodes(SPECS[:4] + [hangs], StandInFactory(), episode_timeout_s=4.0, **common)
+        by = {(r["task"], r["episode_index"]): r for r in first + recs}
+        assert all(by[s.key]["attempts"] == 1 and "error" not in by[s.key] for s in SPECS[:4])
         assert "died (exit code 3)" in by[("dies", 0)]["error"] and by[("dies", 0)]["attempts"] == 1
         assert "episode_timeout_s=4" in by[("hangs", 0)]["error"]
         assert by[("dies", 0)]["success"] is False
