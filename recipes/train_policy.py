@@ -95,6 +95,7 @@ def main(cfg: DictConfig) -> dict[str, Any]:
     backbone = FlowBackboneConfig.from_preset(
         str(cfg.policy.preset), num_tokens=tokens, token_dim=token_dim, context_dim=d_ctx,
         num_context_tokens=n_ctx, state_dim=ds.normalizer.features["state"].dim, instruction_dim=table.shape[-1],
+        attention=str(cfg.policy.get("attention", "prefix")),
         **dict(cfg.policy.get("backbone") or {}),  # size overrides of the preset, e.g. {hidden_dim: 64}
     )
     policy = LatentFlowPolicy(backbone, interface=interface, num_inference_steps=int(cfg.policy.num_inference_steps))

@@ -14,6 +14,8 @@ from torch import nn
 
 __all__ = ["SelfAttention", "FeedForward", "TransformerBlock", "DualBranchBlock"]
 
+KeyValue = tuple[torch.Tensor, torch.Tensor]  # an attention layer's keys and values, (B, heads, L, D / heads) each
+
 
 class SelfAttention(nn.Module):
     """Multi-head self-attention with an optional boolean mask.
@@ -32,12 +34,43 @@ class SelfAttention(nn.Module):
         self.qkv = nn.Linear(dim, 3 * dim)
         self.proj = nn.Linear(dim, dim)
 
-    def forward(self, x: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+    def project(self, x: torch.Tensor) -> tuple[torch.Tensor, KeyValue]:
+        """Queries, keys and values of ``x``.
+
+        Shape:
+            - x: ``(B, L, D)`` -> queries ``(B, heads, L, D / heads)`` and keys/values of that shape
+        """
         B, L, D = x.shape
         qkv = self.qkv(x).view(B, L, 3, self.num_heads, D // self.num_heads)
         q, k, v = qkv.permute(2, 0, 3, 1, 4)  # each (B, heads, L, D/heads)
-        out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)  # (B, heads, L, D/heads)
-        return self.proj(out.transpose(1, 2).reshape(B, L, D))
+        return q, (k, v)
+
+    def attend(
+        self, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, mask: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """Attention of the queries over the keys/values, then the output projection.
+
+        Shape:
+            - q: ``(B, heads, Lq, Dh)``; k, v: ``(B, heads, Lk, Dh)``; mask ``(Lq, Lk)`` or ``None``
+            - output: ``(B, Lq, heads * Dh)``
+        """
+        out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)  # (B, heads, Lq, Dh)
+        B, _, Lq, _ = q.shape
+        return self.proj(out.transpose(1, 2).reshape(B, Lq, -1))
+
+    def forward(self, x: torch.Tensor, mask: torch.Tensor | None = None, *, past_kv: KeyValue | None = None
+                ) -> torch.Tensor:
+        """Self-attention of ``x``; with ``past_kv`` the queries also attend to cached prefix keys/values.
+
+        Shape:
+            - x: ``(B, L, D)``; past_kv: two ``(B, heads, P, D / heads)``; mask ``(L, P + L)`` or ``None``
+            - output: ``(B, L, D)``
+        """
+        q, (k, v) = self.project(x)
+        if past_kv is not None:
+            k = torch.cat([past_kv[0], k], dim=2)  # (B, heads, P + L, Dh)
+            v = torch.cat([past_kv[1], v], dim=2)
+        return self.attend(q, k, v, mask)
 
 
 class FeedForward(nn.Module):
@@ -70,9 +103,28 @@ class TransformerBlock(nn.Module):
         self.norm_ffn = nn.RMSNorm(dim)
         self.ffn = FeedForward(dim, ffn_ratio)
 
-    def forward(self, x: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
-        x = x + self.attn(self.norm_attn(x), mask)
+    def forward(self, x: torch.Tensor, mask: torch.Tensor | None = None, *, past_kv: KeyValue | None = None
+                ) -> torch.Tensor:
+        x = x + self.attn(self.norm_attn(x), mask, past_kv=past_kv)
         return x + self.ffn(self.norm_ffn(x))
+
+    def key_value(self, x: torch.Tensor) -> KeyValue:
+        """The keys and values this block's attention computes for ``x`` (what a prefix cache stores).
+
+        Shape:
+            - x: ``(B, L, D)`` -> two ``(B, heads, L, D / heads)``
+        """
+        return self.attn.project(self.norm_attn(x))[1]
+
+    def forward_with_kv(self, x: torch.Tensor) -> tuple[torch.Tensor, KeyValue]:
+        """Unmasked :meth:`forward` that also returns its keys and values (one projection for both).
+
+        Shape:
+            - x: ``(B, L, D)`` -> ``(B, L, D)`` and two ``(B, heads, L, D / heads)``
+        """
+        q, (k, v) = self.attn.project(self.norm_attn(x))
+        x = x + self.attn.attend(q, k, v)
+        return x + self.ffn(self.norm_ffn(x)), (k, v)
 
 
 class DualBranchBlock(nn.Module):

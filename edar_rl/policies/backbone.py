@@ -7,10 +7,25 @@ paper plugs EDAR into SmolVLA / pi0 / FLOWER; this backbone is our CPU-sized
 stand-in with the same conditioning (visual tokens, proprio state, language
 instruction) so a larger backbone can be dropped in behind the same signature.
 
-Token sequence (full bidirectional attention, RMSNorm pre-norm blocks shared
-with EDAR, :mod:`edar_rl.modules.blocks`)::
+Token sequence (RMSNorm pre-norm blocks shared with EDAR, :mod:`edar_rl.modules.blocks`)::
 
     [ Pi_x(X_t) (N tokens) | Pi_s(state) | Pi_e(instruction) | time | Pi_a(Z_tau) (T tokens) ]
+      \_____________________ condition prefix _____________/   \____ per-step suffix ____/
+
+**Attention layout** (:attr:`FlowBackboneConfig.attention`):
+
+- ``"prefix"`` (default): the condition tokens attend only to each other; the time and action
+  tokens attend to everything. This is the block-causal layout of pi0 (image and language tokens
+  never attend to the state/action block) and of SmolVLA (the VLM prefix is computed without the
+  action expert), the backbones the paper plugs EDAR into. The prefix then does not depend on
+  ``(Z_tau, tau)``, so :meth:`FlowTransformer.encode_condition` computes its per-layer keys and
+  values once per observation and each Euler step recomputes only the ``1 + T`` suffix tokens,
+  exactly (up to float summation order) what the masked full sequence computes.
+- ``"full"``: bidirectional attention over the whole sequence, so the condition tokens also read
+  the noisy actions and the time, and every Euler step re-runs the backbone over the condition
+  tokens. This was the only layout before the prefix cache existed; checkpoints saved without an
+  ``attention`` field are this layout and load as such
+  (:meth:`FlowBackboneConfig.from_dict`), with unchanged outputs.
 
 Every condition is optional (dimension 0 disables it), so the same class is also
 an unconditional flow for tests.
@@ -20,16 +35,18 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass, replace
-from typing import Any, Literal
+from typing import Any, Literal, NamedTuple
 
 import torch
 from torch import nn
 
-from edar_rl.modules.blocks import TransformerBlock
+from edar_rl.modules.blocks import KeyValue, TransformerBlock
 
-__all__ = ["FlowBackboneConfig", "FlowTransformer", "timestep_embedding"]
+__all__ = ["AttentionLayout", "ConditionCache", "FlowBackboneConfig", "FlowTransformer", "timestep_embedding"]
 
 PresetName = Literal["paper", "cpu_small", "cpu_tiny"]
+AttentionLayout = Literal["prefix", "full"]
+_LAYOUTS = ("prefix", "full")
 
 _PRESETS: dict[str, dict[str, int]] = {
     # The paper's policies are SmolVLA / FLOWER (hundreds of M parameters); "paper"
@@ -55,6 +72,10 @@ class FlowBackboneConfig:
         depth: number of transformer blocks.
         num_heads: attention heads.
         ffn_ratio: feed-forward expansion.
+        attention: ``"prefix"`` (condition tokens attend only to conditions: cached across Euler
+            steps, the pi0 / SmolVLA layout) or ``"full"`` (bidirectional over conditions, time and
+            actions: the layout of checkpoints saved before this option existed). See the module
+            docstring.
     """
 
     num_tokens: int
@@ -67,8 +88,11 @@ class FlowBackboneConfig:
     depth: int = 4
     num_heads: int = 4
     ffn_ratio: int = 4
+    attention: AttentionLayout = "prefix"
 
     def __post_init__(self) -> None:
+        if self.attention not in _LAYOUTS:
+            raise ValueError(f"attention must be one of {_LAYOUTS}, got {self.attention!r}.")
         if self.num_tokens < 1 or self.token_dim < 1:
             raise ValueError(
                 f"num_tokens and token_dim must be >= 1, got {self.num_tokens} and {self.token_dim}."
@@ -100,9 +124,32 @@ class FlowBackboneConfig:
         """Returns a copy with ``fields`` changed."""
         return replace(self, **fields)
 
-    def to_dict(self) -> dict[str, int]:
+    def to_dict(self) -> dict[str, int | str]:
         """JSON-serialisable fields."""
         return asdict(self)
+
+    @classmethod
+    def from_dict(cls, fields: dict[str, Any]) -> FlowBackboneConfig:
+        """Inverse of :meth:`to_dict`; a dict without ``attention`` (saved before the option existed) is ``"full"``.
+
+        Args:
+            fields: a :meth:`to_dict` result, e.g. from a checkpoint's ``config.json``.
+        """
+        return cls(**{"attention": "full", **fields})
+
+
+class ConditionCache(NamedTuple):
+    """What :meth:`FlowTransformer.encode_condition` computes once per observation.
+
+    Attributes:
+        prefix: the embedded condition tokens ``(B, P, d)`` (``"full"`` layout, re-attended every step),
+            or ``None``.
+        kv: per block, the condition prefix's keys and values, each ``(B, heads, P, d / heads)``
+            (``"prefix"`` layout), or ``()``.
+    """
+
+    prefix: torch.Tensor | None
+    kv: tuple[KeyValue, ...]
 
 
 def timestep_embedding(tau: torch.Tensor, dim: int, max_period: float = 10_000.0) -> torch.Tensor:
@@ -127,6 +174,10 @@ class FlowTransformer(nn.Module):
 
     Args:
         config: the sizes.
+
+    The field is split in two so that sampling can reuse the conditioning:
+    :meth:`encode_condition` (depends on the observation only) and :meth:`velocity_from`
+    (the per-Euler-step part); :meth:`forward` is the two in sequence.
 
     Shape:
         - z_tau: ``(B, T, token_dim)``
@@ -178,6 +229,74 @@ class FlowTransformer(nn.Module):
                 "tensor; rebuild the config with its dimension."
             )
 
+    def _condition_tokens(
+        self, context: torch.Tensor | None, state: torch.Tensor | None, instruction: torch.Tensor | None
+    ) -> torch.Tensor | None:
+        cfg = self.config
+        self._check("context", context, cfg.context_dim)
+        self._check("state", state, cfg.state_dim)
+        self._check("instruction", instruction, cfg.instruction_dim)
+        tokens = []
+        if self.context_in is not None:
+            tokens.append(self.context_in(context) + self.context_pos)  # (B, N, d)
+        if self.state_in is not None:
+            tokens.append(self.state_in(state)[:, None])  # (B, 1, d)
+        if self.instruction_in is not None:
+            tokens.append(self.instruction_in(instruction)[:, None])  # (B, 1, d)
+        return torch.cat(tokens, dim=1) if tokens else None  # (B, P, d)
+
+    def encode_condition(
+        self,
+        context: torch.Tensor | None = None,
+        state: torch.Tensor | None = None,
+        instruction: torch.Tensor | None = None,
+    ) -> ConditionCache:
+        """The part of the field that does not depend on ``(Z_tau, tau)``: computed once per observation.
+
+        Shape:
+            - context: ``(B, N, context_dim)``; state: ``(B, state_dim)``; instruction: ``(B, instruction_dim)``
+              (those the config has; ``None`` otherwise)
+
+        Returns:
+            A :class:`ConditionCache` for :meth:`velocity_from`.
+        """
+        prefix = self._condition_tokens(context, state, instruction)
+        if self.config.attention == "full" or prefix is None:
+            return ConditionCache(prefix, ())
+        kv = []
+        x = prefix  # (B, P, d)
+        last = len(self.blocks) - 1
+        for i, block in enumerate(self.blocks):
+            if i == last:  # the prefix's own output after the last block is never read
+                kv.append(block.key_value(x))
+            else:
+                x, layer_kv = block.forward_with_kv(x)
+                kv.append(layer_kv)
+        return ConditionCache(None, tuple(kv))
+
+    def velocity_from(self, condition: ConditionCache, z_tau: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
+        """The field at ``(Z_tau, tau)`` given the observation's :meth:`encode_condition`.
+
+        Shape:
+            - z_tau: ``(B, T, token_dim)``; tau: ``(B,)`` -> ``(B, T, token_dim)``
+        """
+        cfg = self.config
+        time = self.time_mlp(timestep_embedding(tau, cfg.hidden_dim))  # (B, d)
+        # The time embedding is also added to every action token: a single time token
+        # alone makes the field's tau-dependence pass through attention only.
+        actions = self.action_in(z_tau) + self.action_pos + time[:, None]  # (B, T, d)
+        suffix = [time[:, None], actions]  # (B, 1, d), (B, T, d)
+        if condition.kv:
+            x = torch.cat(suffix, dim=1)  # (B, 1 + T, d)
+            for block, kv in zip(self.blocks, condition.kv, strict=True):
+                x = block(x, past_kv=kv)  # the suffix attends to the cached prefix and itself
+        else:
+            prefix = [] if condition.prefix is None else [condition.prefix]
+            x = torch.cat([*prefix, *suffix], dim=1)  # (B, L, d)
+            for block in self.blocks:
+                x = block(x)
+        return self.head(self.norm_out(x[:, -cfg.num_tokens :]))  # (B, T, token_dim)
+
     def forward(
         self,
         z_tau: torch.Tensor,
@@ -186,23 +305,4 @@ class FlowTransformer(nn.Module):
         state: torch.Tensor | None = None,
         instruction: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        cfg = self.config
-        self._check("context", context, cfg.context_dim)
-        self._check("state", state, cfg.state_dim)
-        self._check("instruction", instruction, cfg.instruction_dim)
-        time = self.time_mlp(timestep_embedding(tau, cfg.hidden_dim))  # (B, d)
-        tokens = []
-        if self.context_in is not None:
-            tokens.append(self.context_in(context) + self.context_pos)  # (B, N, d)
-        if self.state_in is not None:
-            tokens.append(self.state_in(state)[:, None])  # (B, 1, d)
-        if self.instruction_in is not None:
-            tokens.append(self.instruction_in(instruction)[:, None])  # (B, 1, d)
-        tokens.append(time[:, None])  # (B, 1, d)
-        # The time embedding is also added to every action token: a single time token
-        # alone makes the field's tau-dependence pass through attention only.
-        actions = self.action_in(z_tau) + self.action_pos + time[:, None]  # (B, T, d)
-        x = torch.cat([*tokens, actions], dim=1)  # (B, L, d)
-        for block in self.blocks:
-            x = block(x)
-        return self.head(self.norm_out(x[:, -cfg.num_tokens :]))  # (B, T, token_dim)
+        return self.velocity_from(self.encode_condition(context, state, instruction), z_tau, tau)

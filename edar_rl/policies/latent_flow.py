@@ -236,8 +236,11 @@ class LatentFlowPolicy(nn.Module):
             "state": None if state is None else state.reshape(n, state.shape[-1]),
             "instruction": None if instruction is None else instruction.reshape(n, instruction.shape[-1]),
         }
+        # The conditioning does not change across Euler steps: encoded once (with the "prefix"
+        # attention layout that is the whole condition stack, see FlowTransformer).
+        condition = self.net.encode_condition(**flat)
         z = euler_integrate(
-            lambda z, tau: self.velocity(z, tau, **flat),
+            lambda z, tau: self.net.velocity_from(condition, z, tau),
             z0.reshape(n, *self.target_shape),
             steps=steps or self.num_inference_steps,
         )
@@ -286,7 +289,7 @@ class LatentFlowPolicy(nn.Module):
         ckpt = load_checkpoint(path, kind=_KIND, map_location=map_location)
         cfg = ckpt.config
         policy = cls(
-            FlowBackboneConfig(**cfg["backbone"]),
+            FlowBackboneConfig.from_dict(cfg["backbone"]),
             interface=cfg["interface"],
             num_inference_steps=cfg["num_inference_steps"],
         )

@@ -18,6 +18,8 @@ from edar_rl.keys import (
 )
 from edar_rl.objectives.flow_matching import FlowMatchingLoss
 from edar_rl.policies import FlowBackboneConfig, FlowPolicyActor, FlowTransformer, LatentFlowPolicy
+from edar_rl.policies.backbone import timestep_embedding
+from edar_rl.policies.flow_matching import euler_integrate
 
 K, D_LAT, N, D, S, E = 4, 4, 3, 8, 4, 16
 
@@ -40,7 +42,67 @@ def _batch(b: int = 6) -> TensorDict:
     )
 
 
+def _naive_field(net: FlowTransformer, z, tau, ctx, s, e) -> torch.Tensor:
+    """The whole token sequence through every block at every call (the computation before the prefix cache),
+    with the layout's mask: under "prefix" the condition rows may not attend to the time/action columns."""
+    cfg = net.config
+    time = net.time_mlp(timestep_embedding(tau, cfg.hidden_dim))
+    cond = [net.context_in(ctx) + net.context_pos, net.state_in(s)[:, None], net.instruction_in(e)[:, None]]
+    x = torch.cat([*cond, time[:, None], net.action_in(z) + net.action_pos + time[:, None]], dim=1)
+    p, length = sum(c.shape[1] for c in cond), x.shape[1]
+    mask = None
+    if cfg.attention == "prefix":
+        mask = torch.ones(length, length, dtype=torch.bool)
+        mask[:p, p:] = False
+    for block in net.blocks:
+        x = block(x, mask)
+    return net.head(net.norm_out(x[:, -cfg.num_tokens:]))
+
+
+def _random_net(attention: str) -> FlowTransformer:
+    torch.manual_seed(0)
+    net = FlowTransformer(_cfg(attention=attention))
+    torch.nn.init.normal_(net.head.weight, std=0.5)  # a non-zero field
+    return net
+
+
 class TestFlowTransformer:
+    def test_prefix_cache_equals_the_masked_full_sequence(self):
+        net = _random_net("prefix")
+        args = [torch.randn(3, K, D_LAT), torch.rand(3), torch.randn(3, N, D), torch.randn(3, S), torch.randn(3, E)]
+        out, ref = net(*args), _naive_field(net, *args)
+        torch.testing.assert_close(out, ref, atol=1e-5, rtol=1e-5)
+        # same function, so the same gradients (training goes through the split path too)
+        g_out = torch.autograd.grad(out.square().sum(), list(net.parameters()))
+        g_ref = torch.autograd.grad(ref.square().sum(), list(net.parameters()))
+        for a, b in zip(g_out, g_ref, strict=True):
+            torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-4)
+        # and the layout matters: the full layout's condition tokens read the actions
+        full = _random_net("full")
+        assert not torch.allclose(full(*args), out, atol=1e-3)
+
+    def test_full_layout_is_the_unchanged_computation(self):
+        net = _random_net("full")
+        args = [torch.randn(3, K, D_LAT), torch.rand(3), torch.randn(3, N, D), torch.randn(3, S), torch.randn(3, E)]
+        assert torch.equal(net(*args), _naive_field(net, *args))
+
+    def test_condition_cache_shapes_and_unconditional_prefix(self):
+        net = _random_net("prefix")
+        cache = net.encode_condition(torch.randn(2, N, D), torch.randn(2, S), torch.randn(2, E))
+        assert cache.prefix is None and len(cache.kv) == net.config.depth
+        heads = net.config.num_heads
+        assert cache.kv[0][0].shape == (2, heads, N + 2, net.config.hidden_dim // heads)
+        bare = FlowTransformer(FlowBackboneConfig.from_preset("cpu_tiny", num_tokens=K, token_dim=D_LAT))
+        assert bare.encode_condition().kv == () and bare(torch.randn(2, K, D_LAT), torch.rand(2)).shape == (2, K, D_LAT)
+
+    def test_attention_option_and_old_configs(self):
+        assert _cfg().attention == "prefix"
+        with pytest.raises(ValueError, match="attention must be one of"):
+            _cfg(attention="causal")
+        old = {k: v for k, v in _cfg().to_dict().items() if k != "attention"}  # a config.json from before
+        assert FlowBackboneConfig.from_dict(old).attention == "full"
+        assert FlowBackboneConfig.from_dict(_cfg().to_dict()) == _cfg()
+
     def test_shapes_and_zero_init(self):
         net = FlowTransformer(_cfg())
         v = net(torch.randn(2, K, D_LAT), torch.rand(2), torch.randn(2, N, D), torch.randn(2, S), torch.randn(2, E))
@@ -75,6 +137,24 @@ class TestFlowTransformer:
 
 
 class TestLatentFlowPolicy:
+    @pytest.mark.parametrize("attention", ["prefix", "full"])
+    def test_sample_encodes_the_condition_once_and_matches_full_recomputation(self, attention, monkeypatch):
+        policy = LatentFlowPolicy(_cfg(attention=attention), num_inference_steps=6)
+        policy.net = _random_net(attention)
+        policy.set_target_statistics(torch.full((K, D_LAT), 0.5), torch.full((K, D_LAT), 2.0))
+        ctx, s, e, z0 = torch.randn(4, N, D), torch.randn(4, S), torch.randn(4, E), torch.randn(4, K, D_LAT)
+        calls = []
+        encode = policy.net.encode_condition
+        monkeypatch.setattr(policy.net, "encode_condition", lambda *a, **kw: calls.append(1) or encode(*a, **kw))
+        out = policy.sample(ctx, s, e, z0=z0)
+        assert len(calls) == 1
+        ref = policy.denormalize_target(
+            euler_integrate(lambda z, tau: _naive_field(policy.net, z, tau, ctx, s, e), z0, steps=6))
+        if attention == "full":  # existing checkpoints: bit-identical samples
+            assert torch.equal(out, ref)
+        else:
+            torch.testing.assert_close(out, ref, atol=1e-5, rtol=1e-5)
+
     def test_sample_shapes_for_any_batch(self):
         policy = LatentFlowPolicy(_cfg())
         ctx, s, e = torch.randn(2, 3, N, D), torch.randn(2, 3, S), torch.randn(2, 3, E)
@@ -121,6 +201,7 @@ class TestLatentFlowPolicy:
         policy.save_pretrained(tmp_path / "ckpt", metadata={"edar": "some/path"})
         loaded = LatentFlowPolicy.from_pretrained(tmp_path / "ckpt")
         assert loaded.interface == "action_only_latent" and loaded.num_inference_steps == 4
+        assert loaded.backbone_config == policy.backbone_config  # the attention layout included
         assert loaded.metadata == {"edar": "some/path"}
         td = _batch(2)
         args = (td[VISUAL_TOKENS_KEY], td[STATE_KEY], td[INSTRUCTION_EMBEDDING_KEY])
