@@ -71,6 +71,7 @@ from torchrl.data.tensor_specs import Bounded, Composite, Unbounded
 from torchrl.envs.transforms import Compose, MultiAction, Transform, TransformedEnv
 
 from edar_rl.normalization import NormalizationStats
+from edar_rl.precision import Precision, autocast, check_precision
 from edar_rl.keys import (
     ACTION_CHUNK_KEY,
     ACTION_KEY,
@@ -384,10 +385,11 @@ class _ChunkHead(Transform):
 
 
 class _LatentDecodeHead(_ChunkHead):
-    def __init__(self, edar: torch.nn.Module, *, context_key: NestedKey, **kwargs: Any) -> None:
+    def __init__(self, edar: torch.nn.Module, *, context_key: NestedKey, precision: Precision, **kwargs: Any) -> None:
         super().__init__(**kwargs)
         self.edar = edar
         self.context_key = unravel_key(context_key)
+        self.precision = precision
 
     def policy_spec_shape(self) -> tuple[int, ...]:
         cfg = self.edar.config
@@ -415,9 +417,11 @@ class _LatentDecodeHead(_ChunkHead):
         context = self._context(tensordict, n, device) if edar.decode_actions_needs_context else None
         # inference_mode is ~40% faster than no_grad for this small decoder on CPU; the clone
         # turns the result back into a normal tensor (later in-place ops on it stay legal).
-        with torch.inference_mode():
+        with torch.inference_mode(), autocast(self.precision, device=device):
             a_hat = edar.decode_actions(z, context)  # (n, H, A), normalised
-        return a_hat.clone().reshape(*lead, *a_hat.shape[-2:])
+        # float() of a bf16 decode is already a copy; fp32 actions reach the env either way
+        a_hat = a_hat.float() if a_hat.dtype != torch.float32 else a_hat.clone()
+        return a_hat.reshape(*lead, *a_hat.shape[-2:])
 
 
 class _RawChunkHead(_ChunkHead):
@@ -509,6 +513,8 @@ class LatentActionTransform(_ChunkInterfaceTransform):
         clip_actions: clip decoded actions to the base env's bounded action spec.
         render_inner_steps: render pixels on the inner steps of a chunk (default ``False``, see
             module docstring; only effective for a base env with ``set_render_images``).
+        precision: ``"fp32"`` (default) or ``"bf16"``: the autocast the decoder (and
+            :meth:`encode`) run under (:mod:`edar_rl.precision`); decoded actions are fp32 either way.
 
     Examples:
         >>> from edar_rl.modules import EDAR, EDARConfig
@@ -538,8 +544,10 @@ class LatentActionTransform(_ChunkInterfaceTransform):
         reward_aggregation: Literal["sum", "mean", "last"] = "sum",
         clip_actions: bool = True,
         render_inner_steps: bool = False,
+        precision: Precision = "fp32",
     ) -> None:
         init_kwargs = {k: v for k, v in locals().items() if k not in ("self", "__class__")}
+        check_precision(precision)
         cfg = edar.config
         if not 1 <= n_exec <= cfg.chunk_size:
             raise ValueError(f"n_exec must be in [1, chunk_size={cfg.chunk_size}], got {n_exec}.")
@@ -549,6 +557,7 @@ class LatentActionTransform(_ChunkInterfaceTransform):
         head = _LatentDecodeHead(
             edar,
             context_key=context_key,
+            precision=precision,
             input_key=latent_key,
             chunk_key=executed_chunk_key,
             n_exec=n_exec,
@@ -569,6 +578,7 @@ class LatentActionTransform(_ChunkInterfaceTransform):
         self.latent_key = unravel_key(latent_key)
         self.context_key = unravel_key(context_key)
         self.chunk_key = unravel_key(chunk_key)
+        self.precision: Precision = precision
         self._normalize = self._resolve_normalizer(normalization)
 
     def _resolve_normalizer(self, normalization: NormalizationLike | None) -> Unnormalizer | None:
@@ -596,9 +606,9 @@ class LatentActionTransform(_ChunkInterfaceTransform):
         device = next(self.edar.parameters()).device
         a = self._normalize(chunk.reshape(n, *chunk.shape[-2:]).to(device))
         ctx = None if context is None else context.reshape(n, *context.shape[-2:]).to(device)
-        with torch.inference_mode():
+        with torch.inference_mode(), autocast(self.precision, device=device):
             z = self.edar.encode(a, ctx)
-        return z.clone().reshape(*lead, *z.shape[-2:]).to(chunk.device)
+        return z.float().clone().reshape(*lead, *z.shape[-2:]).to(chunk.device)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         chunk = tensordict.get(self.chunk_key, None)

@@ -54,6 +54,7 @@ from edar_rl.keys import (
 )
 from edar_rl.policies.backbone import FlowBackboneConfig, FlowTransformer
 from edar_rl.policies.flow_matching import euler_integrate
+from edar_rl.precision import Precision, autocast, check_precision
 
 __all__ = ["ActionInterface", "LatentFlowPolicy", "FlowPolicyActor", "default_out_key"]
 
@@ -81,6 +82,9 @@ class LatentFlowPolicy(nn.Module):
             or ``"raw_chunk"`` (raw ``[H, A]`` chunks). Changes only bookkeeping (default
             output key, checkpoint tag): the network and the maths are identical.
         num_inference_steps: Euler steps at sampling time (paper default: 10).
+        precision: ``"fp32"`` (default) or ``"bf16"``: the autocast :meth:`sample` runs the
+            network under (:mod:`edar_rl.precision`; the Euler state and the weights stay fp32).
+            A runtime choice, not saved in checkpoints; settable as an attribute.
 
     Shape:
         - context: ``(*B, N, D)`` or ``None``; state: ``(*B, S)`` or ``None``;
@@ -100,6 +104,7 @@ class LatentFlowPolicy(nn.Module):
         *,
         interface: ActionInterface = "latent",
         num_inference_steps: int = 10,
+        precision: Precision = "fp32",
     ) -> None:
         super().__init__()
         if interface not in _INTERFACES:
@@ -109,6 +114,7 @@ class LatentFlowPolicy(nn.Module):
         self.backbone_config = backbone
         self.interface: ActionInterface = interface
         self.num_inference_steps = int(num_inference_steps)
+        self.precision: Precision = check_precision(precision)
         self.net = FlowTransformer(backbone)
         shape = (backbone.num_tokens, backbone.token_dim)
         self.register_buffer("target_loc", torch.zeros(shape))
@@ -238,12 +244,13 @@ class LatentFlowPolicy(nn.Module):
         }
         # The conditioning does not change across Euler steps: encoded once (with the "prefix"
         # attention layout that is the whole condition stack, see FlowTransformer).
-        condition = self.net.encode_condition(**flat)
-        z = euler_integrate(
-            lambda z, tau: self.net.velocity_from(condition, z, tau),
-            z0.reshape(n, *self.target_shape),
-            steps=steps or self.num_inference_steps,
-        )
+        with autocast(self.precision, device=ref.device):
+            condition = self.net.encode_condition(**flat)
+            z = euler_integrate(  # z stays fp32: fp32 z0 plus a bf16 velocity promotes
+                lambda z, tau: self.net.velocity_from(condition, z, tau),
+                z0.reshape(n, *self.target_shape),
+                steps=steps or self.num_inference_steps,
+            )
         return self.denormalize_target(z).reshape(*shape, *self.target_shape)
 
     def forward(
@@ -280,8 +287,15 @@ class LatentFlowPolicy(nn.Module):
         return save_checkpoint(path, self.state_dict(), kind=_KIND, config=config, metadata=self.metadata)
 
     @classmethod
-    def from_pretrained(cls, path: str | Path, *, map_location: str | torch.device = "cpu") -> LatentFlowPolicy:
+    def from_pretrained(
+        cls, path: str | Path, *, map_location: str | torch.device = "cpu", precision: Precision = "fp32"
+    ) -> LatentFlowPolicy:
         """Loads a checkpoint written by :meth:`save_pretrained`.
+
+        Args:
+            path: the checkpoint directory.
+            map_location: device of the loaded weights.
+            precision: sampling precision of the loaded policy (not part of the checkpoint).
 
         Raises:
             edar_rl.checkpoint.CheckpointError: missing/damaged files or another kind of checkpoint.
@@ -292,6 +306,7 @@ class LatentFlowPolicy(nn.Module):
             FlowBackboneConfig.from_dict(cfg["backbone"]),
             interface=cfg["interface"],
             num_inference_steps=cfg["num_inference_steps"],
+            precision=precision,
         )
         ckpt.load_into(policy)
         policy.metadata = dict(ckpt.metadata)

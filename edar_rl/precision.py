@@ -1,0 +1,98 @@
+"""Mixed precision in one place: ``"fp32"`` (default) or ``"bf16"`` autocast with fp32 master weights.
+
+``"bf16"`` runs the matrix products (linear layers, attention) under
+:func:`torch.autocast` with ``dtype=torch.bfloat16`` on the CPU (oneDNN uses the
+AMX-BF16 / AVX512-BF16 units where the CPU has them) or on CUDA. Parameters,
+optimiser state, gradients and the residual stream stay fp32: autocast casts
+a copy of each weight per call, a bf16 activation added to an fp32 residual is
+promoted back to fp32, and the losses' reductions (``mse_loss``, ``sum``,
+``mean`` of a difference with an fp32 target) run in fp32 under CPU and CUDA
+autocast. So a ``"bf16"`` model saves the same fp32 checkpoint and can be
+evaluated in either precision.
+
+Where it pays: wide matrices (training batches, the ``paper`` preset). For a
+batch-1 decode of a 128-wide model the per-call cast and oneDNN dispatch cost
+more than the products save, which ``benchmarks/bench_transform.py`` and
+``benchmarks/bench_micro.py`` measure; hence the option, off by default.
+
+Examples:
+    >>> import torch
+    >>> layer = torch.nn.Linear(8, 8)
+    >>> with autocast("bf16", device="cpu"):
+    ...     y = layer(torch.randn(2, 8))
+    >>> y.dtype, layer.weight.dtype
+    (torch.bfloat16, torch.float32)
+    >>> with autocast("fp32", device="cpu"):
+    ...     layer(torch.randn(2, 8)).dtype
+    torch.float32
+"""
+
+from __future__ import annotations
+
+import contextlib
+from typing import Literal, cast
+
+import torch
+from torch import nn
+
+__all__ = ["PRECISIONS", "Precision", "autocast", "check_precision", "module_device"]
+
+Precision = Literal["fp32", "bf16"]
+PRECISIONS: tuple[Precision, ...] = ("fp32", "bf16")
+
+
+def check_precision(precision: str) -> Precision:
+    """Validates a precision name (e.g. from a config).
+
+    Args:
+        precision: ``"fp32"`` or ``"bf16"``.
+
+    Returns:
+        The name, typed.
+
+    Raises:
+        ValueError: for any other name.
+    """
+    if precision not in PRECISIONS:
+        raise ValueError(
+            f"precision must be one of {PRECISIONS}, got {precision!r}; set it to 'fp32' (exact, default) "
+            "or 'bf16' (bfloat16 autocast, fp32 weights)."
+        )
+    return cast(Precision, precision)
+
+
+def module_device(module: nn.Module) -> torch.device:
+    """The device of a module's first parameter or buffer (CPU for a module with neither).
+
+    Args:
+        module: any module.
+
+    Returns:
+        Its device (modules hold no device attribute, STYLE.md §13).
+    """
+    for tensor in (*module.parameters(), *module.buffers()):
+        return tensor.device
+    return torch.device("cpu")
+
+
+def autocast(precision: str, *, device: torch.device | str = "cpu") -> contextlib.AbstractContextManager:
+    """The context a forward pass of ``precision`` runs under.
+
+    Args:
+        precision: ``"fp32"`` (no-op context) or ``"bf16"``.
+        device: where the computation runs (its type picks the autocast backend).
+
+    Returns:
+        A context manager.
+
+    Raises:
+        ValueError: for an unknown precision, or ``"bf16"`` on a device type other than CPU or CUDA.
+    """
+    if check_precision(precision) == "fp32":
+        return contextlib.nullcontext()
+    device_type = torch.device(device).type
+    if device_type not in ("cpu", "cuda"):
+        raise ValueError(
+            f"precision='bf16' autocasts on 'cpu' or 'cuda', not on {device_type!r}; use precision='fp32' there."
+        )
+    return torch.autocast(device_type=device_type, dtype=torch.bfloat16)
