@@ -7,7 +7,7 @@ Command (the recipe entry point)::
 
 What it does, per task (in parallel over processes, one task per job):
 
-- runs Meta-World's scripted expert (:func:`edar_rl.envs.libs.metaworld.run_expert_episode`) in
+- runs Meta-World's scripted expert (:func:`edar_rl.envs.libs.metaworld_experts.run_expert_episode`) in
   :class:`~edar_rl.envs.libs.metaworld.MetaWorldEnv` until ``episodes_per_task`` episodes are
   kept, trying at most ``max_attempts_per_task`` episodes; attempt ``a`` runs Meta-World's fixed
   goal ``a % 50`` and is seeded from ``(seed, task, a)`` only, so the data does not depend on the
@@ -87,7 +87,7 @@ def _episode_seed(seed: int, task: str, attempt: int) -> int:
 
 def _run_episode(env, task: str, attempt: int, cfg: CollectConfig) -> tuple[TensorDict, bool]:
     """One expert episode -> (frames [L], success)."""
-    from edar_rl.envs.libs.metaworld import MetaWorldExpertPolicy, run_expert_episode
+    from edar_rl.envs.libs.metaworld_experts import MetaWorldExpertPolicy, run_expert_episode
 
     ep_seed = _episode_seed(cfg.seed, task, attempt)
     env.set_seed(ep_seed)

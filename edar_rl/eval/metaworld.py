@@ -90,7 +90,7 @@ class MetaWorldEnvFactory:
 
 def expert_policy_factory(task: str):
     """Picklable ``task -> MetaWorldExpertPolicy(task)``: the scripted expert as the policy."""
-    from edar_rl.envs.libs.metaworld import MetaWorldExpertPolicy
+    from edar_rl.envs.libs.metaworld_experts import MetaWorldExpertPolicy
 
     return MetaWorldExpertPolicy(task)
 

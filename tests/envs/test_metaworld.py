@@ -203,7 +203,8 @@ class TestMetaWorldEnv:
 class TestScriptedExpert:
     @pytest.mark.parametrize("task", ["reach-v3", "button-press-topdown-v3"])
     def test_solves_through_env(self, task):
-        from edar_rl.envs.libs.metaworld import MetaWorldEnv, run_expert_episode
+        from edar_rl.envs.libs.metaworld import MetaWorldEnv
+        from edar_rl.envs.libs.metaworld_experts import run_expert_episode
 
         env = MetaWorldEnv(task, render=False)
         for episode in (0, 7):
@@ -215,7 +216,8 @@ class TestScriptedExpert:
         assert not env.terminate_on_success  # restored
 
     def test_success_latches(self):
-        from edar_rl.envs.libs.metaworld import MetaWorldEnv, MetaWorldExpertPolicy
+        from edar_rl.envs.libs.metaworld import MetaWorldEnv
+        from edar_rl.envs.libs.metaworld_experts import MetaWorldExpertPolicy
 
         env = MetaWorldEnv("reach-v3", render=False, max_episode_steps=150)
         td = env.rollout(150, MetaWorldExpertPolicy("reach-v3"))
@@ -227,7 +229,7 @@ class TestScriptedExpert:
     def test_expert_function_and_errors(self):
         from tensordict import TensorDict
 
-        from edar_rl.envs.libs.metaworld import MetaWorldExpertPolicy, scripted_expert
+        from edar_rl.envs.libs.metaworld_experts import MetaWorldExpertPolicy, scripted_expert
 
         action = scripted_expert("push-v3")(np.zeros(39))
         assert action.shape == (4,) and action.dtype == np.float32 and np.abs(action).max() <= 1
@@ -246,7 +248,8 @@ class TestBatched:
         from torchrl.collectors import Collector
         from torchrl.envs.utils import check_env_specs
 
-        from edar_rl.envs.libs.metaworld import MetaWorldExpertPolicy, make_metaworld_env
+        from edar_rl.envs.libs.metaworld import make_metaworld_env
+        from edar_rl.envs.libs.metaworld_experts import MetaWorldExpertPolicy
 
         env = make_metaworld_env(["reach-v3", "push-v3"], serial=True, image_size=16, camera_names=("corner",))
         check_env_specs(env)

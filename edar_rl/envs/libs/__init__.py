@@ -11,13 +11,11 @@ from edar_rl.envs.libs.libero import LIBERO_MAX_STEPS, LIBERO_SUITES, LiberoEnv,
 from edar_rl.envs.libs.metaworld import (
     DEFAULT_CAMERAS,
     MetaWorldEnv,
-    MetaWorldExpertPolicy,
     MetaWorldWrapper,
     make_metaworld_env,
     metaworld_goals,
-    run_expert_episode,
-    scripted_expert,
 )
+from edar_rl.envs.libs.metaworld_experts import MetaWorldExpertPolicy, run_expert_episode, scripted_expert
 from edar_rl.envs.libs.metaworld_tasks import (
     DIFFICULTY_GROUPS,
     MT10_TASKS,

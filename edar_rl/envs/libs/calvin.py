@@ -50,19 +50,10 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from tensordict import TensorDict, TensorDictBase
-from tensordict.utils import NestedKey
-from torchrl.data.tensor_specs import Bounded, Categorical, Composite, NonTensor, Unbounded
+from torchrl.data.tensor_specs import Bounded
 from torchrl.envs.common import _EnvWrapper
 
-from edar_rl.envs.libs._layout import current_views, layout_observation
-from edar_rl.keys import (
-    EPISODE_INDEX_KEY,
-    IMAGE_KEY,
-    INSTRUCTION_KEY,
-    SIM_STATE_KEY,
-    STATE_KEY,
-    SUCCESS_KEY,
-)
+from edar_rl.envs.libs._layout import SimulatorLayout, current_views, layout_observation
 
 _has_calvin = importlib.util.find_spec("calvin_env") is not None
 
@@ -148,7 +139,7 @@ def convert_calvin_action(action: np.ndarray | torch.Tensor) -> np.ndarray:
     return out
 
 
-class CalvinWrapper(_EnvWrapper):
+class CalvinWrapper(SimulatorLayout, _EnvWrapper):
     """Wraps a built ``calvin_env.envs.play_table_env.PlayTableSimEnv``.
 
     Args:
@@ -171,7 +162,9 @@ class CalvinWrapper(_EnvWrapper):
         terminate_on_success (bool): end the episode when the oracle reports success. Defaults to True.
         episode_index (int): first episode index. Defaults to ``0``.
         episode_stride (int): increment of the episode index between resets. Defaults to ``1``.
-        image_key, state_key, sim_state_key, instruction_key, success_key, episode_index_key: output keys.
+        image_key, state_key, sim_state_key, instruction_key, success_key, episode_index_key: output
+            keys (these and the two episode arguments: see
+            :class:`~edar_rl.envs.libs._layout.SimulatorLayout`).
         device: device of the output tensordicts.
 
     Examples:
@@ -202,22 +195,12 @@ class CalvinWrapper(_EnvWrapper):
         initial_states: Sequence[tuple[np.ndarray, np.ndarray]] | None = None,
         max_episode_steps: int = CALVIN_MAX_SUBTASK_STEPS,
         terminate_on_success: bool = True,
-        episode_index: int = 0,
-        episode_stride: int = 1,
-        image_key: NestedKey = IMAGE_KEY,
-        state_key: NestedKey = STATE_KEY,
-        sim_state_key: NestedKey = SIM_STATE_KEY,
-        instruction_key: NestedKey = INSTRUCTION_KEY,
-        success_key: NestedKey = SUCCESS_KEY,
-        episode_index_key: NestedKey = EPISODE_INDEX_KEY,
         **kwargs,
     ):
         if env is not None:
             kwargs["env"] = env
         if int(max_episode_steps) < 1:
             raise ValueError(f"max_episode_steps must be >= 1, got {max_episode_steps}.")
-        if int(episode_stride) < 1 or int(episode_index) < 0:
-            raise ValueError("episode_index must be >= 0 and episode_stride >= 1.")
         self.task_oracle = task_oracle
         self.camera_names = tuple(camera_names)
         self.image_size = int(image_size)
@@ -226,20 +209,9 @@ class CalvinWrapper(_EnvWrapper):
         self.initial_states = list(initial_states) if initial_states is not None else None
         self.max_episode_steps = int(max_episode_steps)
         self.terminate_on_success = bool(terminate_on_success)
-        self.episode_stride = int(episode_stride)
-        self.image_key = image_key
-        self.state_key = state_key
-        self.sim_state_key = sim_state_key
-        self.instruction_key = instruction_key
-        self.success_key = success_key
-        self.episode_index_key = episode_index_key
-        self._next_episode_index = int(episode_index)
-        self._current_episode_index = int(episode_index)
         self.subtask: str | None = None
         self.instruction: str = ""
         self._start_info: dict | None = None
-        self._elapsed = 0
-        self._success = False
         self._set_subtask_fields(subtask, instruction)
         super().__init__(**kwargs)
 
@@ -266,31 +238,11 @@ class CalvinWrapper(_EnvWrapper):
         state = env.get_state_obs()
         n_robot = int(np.asarray(state["robot_obs"]).shape[-1])
         n_scene = int(np.asarray(state["scene_obs"]).shape[-1])
-        obs = Composite(
-            {
-                self.state_key: Unbounded(shape=(n_robot,), dtype=torch.float32, device=self.device),
-                self.sim_state_key: Unbounded(shape=(n_robot + n_scene,), dtype=torch.float32, device=self.device),
-            },
-            shape=(),
-            device=self.device,
-        )
-        if self.render:
-            s = self.image_size
-            obs[self.image_key] = Bounded(
-                low=0, high=255, shape=(len(self.camera_names), 3, s, s), dtype=torch.uint8, device=self.device
-            )
-        obs[self.instruction_key] = NonTensor(shape=(), example_data=self.instruction, device=self.device)
-        obs[self.success_key] = Categorical(2, dtype=torch.bool, shape=(1,), device=self.device)
-        obs[self.episode_index_key] = Unbounded(shape=(1,), dtype=torch.int64, device=self.device)
-        self.observation_spec = obs
-        self.action_spec = Bounded(low=-1.0, high=1.0, shape=(7,), dtype=torch.float32, device=self.device)
-        self.reward_spec = Bounded(low=0.0, high=1.0, shape=(1,), dtype=torch.float32, device=self.device)
-        self.done_spec = Composite(
-            done=Categorical(2, dtype=torch.bool, shape=(1,), device=self.device),
-            terminated=Categorical(2, dtype=torch.bool, shape=(1,), device=self.device),
-            truncated=Categorical(2, dtype=torch.bool, shape=(1,), device=self.device),
-            shape=(),
-            device=self.device,
+        self._set_layout_specs(
+            state_dim=n_robot,
+            sim_state_dim=n_robot + n_scene,
+            action_spec=Bounded(low=-1.0, high=1.0, shape=(7,), dtype=torch.float32, device=self.device),
+            reward_spec=Bounded(low=0.0, high=1.0, shape=(1,), dtype=torch.float32, device=self.device),
         )
 
     def _init_env(self) -> None:
@@ -335,23 +287,7 @@ class CalvinWrapper(_EnvWrapper):
             raise ValueError("set_subtask needs a task_oracle (see CalvinWrapper's arguments).")
         self._set_subtask_fields(subtask, instruction)
         self._start_info = self._env.get_info()
-        self._elapsed = 0
-        self._success = False
-        out = self._read_obs(self._observe())
-        out.update(self.full_done_spec.zero())
-        return out
-
-    def set_episode_index(self, episode_index: int) -> None:
-        """Make the next reset run episode ``episode_index``."""
-        if int(episode_index) < 0:
-            raise ValueError(f"episode_index must be >= 0, got {episode_index}.")
-        self._next_episode_index = int(episode_index)
-
-    def set_render_images(self, render_images: bool) -> None:
-        """Switch camera rendering on/off at run time (images are zeros while off)."""
-        if render_images and not self.render:
-            raise RuntimeError("This env was built with render=False: it has no image entry.")
-        self.render_images = bool(render_images)
+        return self._first_observation(lambda: self._read_obs(self._observe()))
 
     # -- simulator I/O -----------------------------------------------------------------------
     def _cameras_by_name(self) -> list:
@@ -409,37 +345,23 @@ class CalvinWrapper(_EnvWrapper):
         instruction: str | None = None,
         **kwargs,
     ) -> TensorDictBase:
-        if episode_index is not None:
-            self.set_episode_index(episode_index)
-        index = self._next_episode_index
-        self._next_episode_index = index + self.episode_stride
-        self._current_episode_index = index
+        index = self._start_episode(episode_index)
         if subtask is not None or instruction is not None:
             self._set_subtask_fields(subtask if subtask is not None else self.subtask, instruction)
         if robot_obs is None and scene_obs is None and self.initial_states:
             robot_obs, scene_obs = self.initial_states[index % len(self.initial_states)]
         self._sim_call(self._env.reset, robot_obs=robot_obs, scene_obs=scene_obs)
         self._start_info = self._env.get_info()
-        self._elapsed = 0
-        self._success = False
-        out = self._read_obs(self._observe())
-        out.update(self.full_done_spec.zero())
-        return out
+        return self._first_observation(lambda: self._read_obs(self._observe()))
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = convert_calvin_action(tensordict.get("action"))
         obs, _, _, info = self._sim_call(self._env.step, action)
-        self._elapsed += 1
-        self._success = self._success or self._check_success(info)
-        terminated = self.terminate_on_success and self._success
-        truncated = (not terminated) and self._elapsed >= self.max_episode_steps
-        out = self._read_obs(obs)
-        out.set("reward", torch.tensor([float(self._success)], device=self.device))
-        out.set("terminated", torch.tensor([terminated], device=self.device))
-        out.set("truncated", torch.tensor([truncated], device=self.device))
-        out.set("done", torch.tensor([terminated or truncated], device=self.device))
-        return out
-
+        # the oracle is asked only until the subtask first succeeds (success is latched)
+        terminated, truncated = self._count_step(self._success or self._check_success(info))
+        return self._step_output(
+            self._read_obs(obs), reward=float(self._success), terminated=terminated, truncated=truncated
+        )
 
     def close(self, *, raise_if_closed: bool = True) -> None:
         super().close(raise_if_closed=raise_if_closed)

@@ -55,20 +55,11 @@ from typing import Literal
 import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
-from tensordict.utils import NestedKey
-from torchrl.data.tensor_specs import Bounded, Categorical, Composite, NonTensor, Unbounded
+from torchrl.data.tensor_specs import Bounded
 from torchrl.envs import ParallelEnv
 from torchrl.envs.libs.libero import LiberoEnv as _TorchRLLiberoEnv
 
-from edar_rl.envs.libs._layout import current_views, layout_observation
-from edar_rl.keys import (
-    EPISODE_INDEX_KEY,
-    IMAGE_KEY,
-    INSTRUCTION_KEY,
-    SIM_STATE_KEY,
-    STATE_KEY,
-    SUCCESS_KEY,
-)
+from edar_rl.envs.libs._layout import SimulatorLayout, current_views, layout_observation
 
 _has_libero = importlib.util.find_spec("libero") is not None
 
@@ -148,7 +139,7 @@ def quat_to_axis_angle(quat: np.ndarray) -> np.ndarray:
     return q[:3] * 2.0 * np.arccos(w) / den
 
 
-class LiberoEnv(_TorchRLLiberoEnv):
+class LiberoEnv(SimulatorLayout, _TorchRLLiberoEnv):
     """A LIBERO task under the standard evaluation protocol.
 
     Args:
@@ -165,7 +156,9 @@ class LiberoEnv(_TorchRLLiberoEnv):
         settle_steps (int): no-op steps after the initial state. Defaults to ``10``.
         episode_index (int): first episode (initial state ``episode_index % 50``). Defaults to ``0``.
         episode_stride (int): increment between resets. Defaults to ``1``.
-        image_key, state_key, sim_state_key, instruction_key, success_key, episode_index_key: output keys.
+        image_key, state_key, sim_state_key, instruction_key, success_key, episode_index_key: output
+            keys (these and the two episode arguments: see
+            :class:`~edar_rl.envs.libs._layout.SimulatorLayout`).
         **kwargs: forwarded to :class:`torchrl.envs.LiberoEnv` (``env_kwargs``, ``device``...).
 
     Raises:
@@ -187,14 +180,6 @@ class LiberoEnv(_TorchRLLiberoEnv):
         render_quality: Literal["fast", "default"] = "fast",
         max_episode_steps: int | None = None,
         settle_steps: int = LIBERO_SETTLE_STEPS,
-        episode_index: int = 0,
-        episode_stride: int = 1,
-        image_key: NestedKey = IMAGE_KEY,
-        state_key: NestedKey = STATE_KEY,
-        sim_state_key: NestedKey = SIM_STATE_KEY,
-        instruction_key: NestedKey = INSTRUCTION_KEY,
-        success_key: NestedKey = SUCCESS_KEY,
-        episode_index_key: NestedKey = EPISODE_INDEX_KEY,
         **kwargs,
     ):
         _require_libero()
@@ -208,8 +193,6 @@ class LiberoEnv(_TorchRLLiberoEnv):
                     f"(known: {LIBERO_MAX_STEPS})."
                 )
             max_episode_steps = LIBERO_MAX_STEPS[task_suite]
-        if int(episode_index) < 0 or int(episode_stride) < 1:
-            raise ValueError("episode_index must be >= 0 and episode_stride >= 1.")
         if render_quality not in ("fast", "default"):
             raise ValueError(f"render_quality must be 'fast' or 'default', got {render_quality!r}.")
         _ensure_libero_config()
@@ -217,16 +200,8 @@ class LiberoEnv(_TorchRLLiberoEnv):
         self._tuned_context: int | None = None
         self.camera_names = cams
         self.image_size = int(image_size)
+        self.render = True  # always an image entry (see the module docstring)
         self.render_images = True
-        self.episode_stride = int(episode_stride)
-        self.image_key = image_key
-        self.state_key = state_key
-        self.sim_state_key = sim_state_key
-        self.instruction_key = instruction_key
-        self.success_key = success_key
-        self.episode_index_key = episode_index_key
-        self._next_episode_index = int(episode_index)
-        self._current_episode_index = int(episode_index)
         super().__init__(
             task_suite,
             task_id,
@@ -251,12 +226,6 @@ class LiberoEnv(_TorchRLLiberoEnv):
         return super()._build_env(task_suite, task_id, camera_height, camera_width, env_kwargs)
 
     # -- episode selection -------------------------------------------------------------------
-    def set_episode_index(self, episode_index: int) -> None:
-        """Make the next reset run episode ``episode_index`` (initial state ``% 50``)."""
-        if int(episode_index) < 0:
-            raise ValueError(f"episode_index must be >= 0, got {episode_index}.")
-        self._next_episode_index = int(episode_index)
-
     def _select_init_state(self) -> np.ndarray:
         # by episode index, not by this worker's episode counter: the evaluation is then the
         # same for any number of workers
@@ -265,15 +234,8 @@ class LiberoEnv(_TorchRLLiberoEnv):
         return self.init_states[index]
 
     def _reset(self, tensordict: TensorDictBase | None = None, *, episode_index: int | None = None, **kwargs):
-        if episode_index is not None:
-            self.set_episode_index(episode_index)
-        self._current_episode_index = self._next_episode_index
-        self._next_episode_index += self.episode_stride
+        self._start_episode(episode_index)
         return super()._reset(tensordict, **kwargs)
-
-    def set_render_images(self, render_images: bool) -> None:
-        """Switch rendering on or off at run time (images are zeros while off)."""
-        self.render_images = bool(render_images)
 
     def _disable_camera_observables(self) -> None:
         # we render ourselves (see the module docstring); the setting survives hard resets
@@ -327,36 +289,18 @@ class LiberoEnv(_TorchRLLiberoEnv):
         self._disable_camera_observables()
         self._action_dim = len(env.env.action_spec[0])
         sim_dim = int(np.asarray(env.get_sim_state()).shape[-1])
-        s = self.image_size
-        spec = Composite(
-            {
-                self.image_key: Bounded(
-                    low=0, high=255, shape=(len(self.camera_names), 3, s, s), dtype=torch.uint8, device=self.device
-                ),
-                self.state_key: Unbounded(shape=(8,), dtype=torch.float32, device=self.device),
-                self.sim_state_key: Unbounded(shape=(sim_dim,), dtype=torch.float32, device=self.device),
-            },
-            shape=(),
-            device=self.device,
-        )
-        spec[self.instruction_key] = NonTensor(shape=(), example_data=self.instruction, device=self.device)
-        spec[self.success_key] = Categorical(2, dtype=torch.bool, shape=(1,), device=self.device)
-        spec[self.episode_index_key] = Unbounded(shape=(1,), dtype=torch.int64, device=self.device)
-        self.observation_spec = spec
         low, high = env.env.action_spec
-        self.action_spec = Bounded(
-            low=torch.as_tensor(low, dtype=torch.float32),
-            high=torch.as_tensor(high, dtype=torch.float32),
-            shape=(self._action_dim,),
-            dtype=torch.float32,
-            device=self.device,
-        )
-        self.reward_spec = Bounded(low=0.0, high=1.0, shape=(1,), device=self.device)
-        self.done_spec = Composite(
-            done=Categorical(2, dtype=torch.bool, shape=(1,), device=self.device),
-            terminated=Categorical(2, dtype=torch.bool, shape=(1,), device=self.device),
-            truncated=Categorical(2, dtype=torch.bool, shape=(1,), device=self.device),
-            shape=(),
+        self._set_layout_specs(
+            state_dim=8,
+            sim_state_dim=sim_dim,
+            action_spec=Bounded(
+                low=torch.as_tensor(low, dtype=torch.float32),
+                high=torch.as_tensor(high, dtype=torch.float32),
+                shape=(self._action_dim,),
+                dtype=torch.float32,
+                device=self.device,
+            ),
+            reward_spec=Bounded(low=0.0, high=1.0, shape=(1,), device=self.device),
         )
         del obs
 

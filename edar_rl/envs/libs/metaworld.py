@@ -36,6 +36,8 @@ run time (``env.set_render_images(False)``; the image entry is then all zeros) a
 be rendered on demand with :meth:`MetaWorldWrapper.render_views`, so a chunk executor can
 render only at chunk boundaries.
 
+The scripted experts live in :mod:`edar_rl.envs.libs.metaworld_experts`.
+
 .. note::
     Headless rendering needs an OpenGL backend: ``MUJOCO_GL=egl`` (or ``osmesa``). On Linux
     without a display this module sets ``MUJOCO_GL=egl`` if the variable is unset and MuJoCo
@@ -50,31 +52,19 @@ import importlib.util
 import logging
 import os
 import sys
-import warnings
 import weakref
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from typing import Any, Literal
 
 import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
-from tensordict.utils import NestedKey
-from tensordict.nn import TensorDictModuleBase
-from torchrl.data.tensor_specs import Bounded, Categorical, Composite, NonTensor, Unbounded
+from torchrl.data.tensor_specs import Bounded, Unbounded
 from torchrl.envs import EnvBase, ParallelEnv, SerialEnv
 from torchrl.envs.common import _EnvWrapper
 
-from edar_rl.envs.libs._layout import current_views, layout_observation
+from edar_rl.envs.libs._layout import SimulatorLayout, current_views, layout_observation
 from edar_rl.envs.libs.metaworld_tasks import check_task, resolve_tasks, task_instruction
-from edar_rl.keys import (
-    ACTION_KEY,
-    EPISODE_INDEX_KEY,
-    IMAGE_KEY,
-    INSTRUCTION_KEY,
-    SIM_STATE_KEY,
-    STATE_KEY,
-    SUCCESS_KEY,
-)
 
 if sys.platform.startswith("linux") and not os.environ.get("DISPLAY") and "mujoco" not in sys.modules:
     # MuJoCo picks its GL backend at import; without a display GLFW cannot create a context.
@@ -87,10 +77,7 @@ logger = logging.getLogger(__name__)
 __all__ = [
     "MetaWorldWrapper",
     "MetaWorldEnv",
-    "MetaWorldExpertPolicy",
     "make_metaworld_env",
-    "scripted_expert",
-    "run_expert_episode",
     "metaworld_goals",
     "DEFAULT_CAMERAS",
     "NUM_GOALS",
@@ -144,7 +131,7 @@ def metaworld_goals(task: str, goal_seed: int = 0) -> tuple[Any, ...]:
     return tuple(metaworld.MT1(task, seed=goal_seed).train_tasks)
 
 
-class MetaWorldWrapper(_EnvWrapper):
+class MetaWorldWrapper(SimulatorLayout, _EnvWrapper):
     """Wraps a built Meta-World v3 simulator (``SawyerXYZEnv``) as a TorchRL env.
 
     See the module docstring for the emitted layout, the goal protocol and rendering.
@@ -165,12 +152,12 @@ class MetaWorldWrapper(_EnvWrapper):
         max_episode_steps (int): truncation horizon. Defaults to ``500`` (Meta-World's).
         terminate_on_success (bool): set ``terminated`` at the first successful step. Defaults
             to ``False`` (the episode runs to the horizon; ``success`` stays latched).
-        episode_index (int): the first episode this instance runs. Defaults to ``0``.
-        episode_stride (int): increment of the episode index between resets. Defaults to ``1``.
         goal_seed (int): seed of the 50-goal set (see :func:`metaworld_goals`). Defaults to ``0``.
         instruction (str): overrides the task's English instruction.
+        episode_index, episode_stride (int): the first episode and the increment between resets;
         image_key, state_key, sim_state_key, instruction_key, success_key, episode_index_key
-            (NestedKey): output keys, defaults from :mod:`edar_rl.keys`.
+            (NestedKey): output keys, defaults from :mod:`edar_rl.keys` (all six and the two
+            episode arguments: see :class:`~edar_rl.envs.libs._layout.SimulatorLayout`).
         device: device of the output tensordicts.
 
     Examples:
@@ -201,16 +188,8 @@ class MetaWorldWrapper(_EnvWrapper):
         upright: bool = True,
         max_episode_steps: int = 500,
         terminate_on_success: bool = False,
-        episode_index: int = 0,
-        episode_stride: int = 1,
         goal_seed: int = 0,
         instruction: str | None = None,
-        image_key: NestedKey = IMAGE_KEY,
-        state_key: NestedKey = STATE_KEY,
-        sim_state_key: NestedKey = SIM_STATE_KEY,
-        instruction_key: NestedKey = INSTRUCTION_KEY,
-        success_key: NestedKey = SUCCESS_KEY,
-        episode_index_key: NestedKey = EPISODE_INDEX_KEY,
         **kwargs,
     ):
         if env is not None:
@@ -221,10 +200,6 @@ class MetaWorldWrapper(_EnvWrapper):
             raise ValueError(f"image_size must be a positive int, got {image_size}.")
         if int(max_episode_steps) < 1:
             raise ValueError(f"max_episode_steps must be >= 1, got {max_episode_steps}.")
-        if int(episode_stride) < 1:
-            raise ValueError(f"episode_stride must be >= 1, got {episode_stride}.")
-        if int(episode_index) < 0:
-            raise ValueError(f"episode_index must be >= 0, got {episode_index}.")
         cams = tuple(camera_names) if camera_names else ()
         # attributes are set before super().__init__: _EnvWrapper.__getattr__ forwards unknown
         # names to the simulator, which would hide a typo here.
@@ -237,19 +212,8 @@ class MetaWorldWrapper(_EnvWrapper):
         self.upright = bool(upright)
         self.max_episode_steps = int(max_episode_steps)
         self.terminate_on_success = bool(terminate_on_success)
-        self.episode_stride = int(episode_stride)
         self.goal_seed = int(goal_seed)
         self.instruction = instruction
-        self.image_key = image_key
-        self.state_key = state_key
-        self.sim_state_key = sim_state_key
-        self.instruction_key = instruction_key
-        self.success_key = success_key
-        self.episode_index_key = episode_index_key
-        self._next_episode_index = int(episode_index)
-        self._current_episode_index = int(episode_index)
-        self._elapsed = 0
-        self._success = False
         self._renderer = None
         super().__init__(**kwargs)
 
@@ -281,35 +245,11 @@ class MetaWorldWrapper(_EnvWrapper):
         return env
 
     def _make_specs(self, env) -> None:
-        s = self.image_size
-        obs = Composite(
-            {
-                self.state_key: Unbounded(shape=(4,), dtype=torch.float32, device=self.device),
-                self.sim_state_key: Unbounded(shape=(39,), dtype=torch.float32, device=self.device),
-            },
-            shape=(),
-            device=self.device,
-        )
-        if self.render:
-            obs[self.image_key] = Bounded(
-                low=0,
-                high=255,
-                shape=(len(self.camera_names), 3, s, s),
-                dtype=torch.uint8,
-                device=self.device,
-            )
-        obs[self.instruction_key] = NonTensor(shape=(), example_data=self.instruction, device=self.device)
-        obs[self.success_key] = Categorical(2, dtype=torch.bool, shape=(1,), device=self.device)
-        obs[self.episode_index_key] = Unbounded(shape=(1,), dtype=torch.int64, device=self.device)
-        self.observation_spec = obs
-        self.action_spec = Bounded(low=-1.0, high=1.0, shape=(4,), dtype=torch.float32, device=self.device)
-        self.reward_spec = Unbounded(shape=(1,), dtype=torch.float32, device=self.device)
-        self.done_spec = Composite(
-            done=Categorical(2, dtype=torch.bool, shape=(1,), device=self.device),
-            terminated=Categorical(2, dtype=torch.bool, shape=(1,), device=self.device),
-            truncated=Categorical(2, dtype=torch.bool, shape=(1,), device=self.device),
-            shape=(),
-            device=self.device,
+        self._set_layout_specs(
+            state_dim=4,
+            sim_state_dim=39,
+            action_spec=Bounded(low=-1.0, high=1.0, shape=(4,), dtype=torch.float32, device=self.device),
+            reward_spec=Unbounded(shape=(1,), dtype=torch.float32, device=self.device),
         )
 
     def _init_env(self) -> None:
@@ -322,27 +262,7 @@ class MetaWorldWrapper(_EnvWrapper):
         if seed is not None:
             self._env.seed(int(seed))
 
-    # -- public controls --------------------------------------------------------------------
-    def set_episode_index(self, episode_index: int) -> None:
-        """Make the next reset run episode ``episode_index`` (then continue with the stride)."""
-        if int(episode_index) < 0:
-            raise ValueError(f"episode_index must be >= 0, got {episode_index}.")
-        self._next_episode_index = int(episode_index)
-
-    def set_render_images(self, render_images: bool) -> None:
-        """Switch rendering on or off at run time (images are zeros while off)."""
-        if render_images and not self.render:
-            raise RuntimeError(
-                "This env was built with render=False (or without cameras): it has no image entry. "
-                "Build it with render=True and camera_names=... to switch rendering on."
-            )
-        self.render_images = bool(render_images)
-
-    @property
-    def current_episode_index(self) -> int:
-        """The episode index of the running episode."""
-        return self._current_episode_index
-
+    # -- rendering --------------------------------------------------------------------------
     def render_views(self) -> torch.Tensor:
         """Render every camera of the current state now.
 
@@ -389,34 +309,18 @@ class MetaWorldWrapper(_EnvWrapper):
         )
 
     def _reset(self, tensordict: TensorDictBase | None = None, *, episode_index: int | None = None, **kwargs):
-        if episode_index is not None:
-            self.set_episode_index(episode_index)
-        index = self._next_episode_index
-        self._next_episode_index = index + self.episode_stride
-        self._current_episode_index = index
+        index = self._start_episode(episode_index)
         self._env.set_task(self._goals[index % len(self._goals)])
         obs, _ = self._env.reset()
-        self._elapsed = 0
-        self._success = False
-        out = self._read_obs(obs)
-        out.update(self.full_done_spec.zero())
-        return out
+        return self._first_observation(lambda: self._read_obs(obs))
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = tensordict.get("action").detach().to("cpu", torch.float32).numpy()
         # the simulator takes any float; the benchmark's action space is [-1, 1]
         action = np.clip(action, -1.0, 1.0)
         obs, reward, _, _, info = self._env.step(action)
-        self._elapsed += 1
-        self._success = self._success or bool(info["success"])
-        terminated = self.terminate_on_success and self._success
-        truncated = (not terminated) and self._elapsed >= self.max_episode_steps
-        out = self._read_obs(obs)
-        out.set("reward", torch.tensor([float(reward)], dtype=torch.float32, device=self.device))
-        out.set("terminated", torch.tensor([terminated], device=self.device))
-        out.set("truncated", torch.tensor([truncated], device=self.device))
-        out.set("done", torch.tensor([terminated or truncated], device=self.device))
-        return out
+        terminated, truncated = self._count_step(info["success"])
+        return self._step_output(self._read_obs(obs), reward=reward, terminated=terminated, truncated=truncated)
 
     def close(self, *, raise_if_closed: bool = True) -> None:
         if self._renderer is not None:
@@ -510,139 +414,3 @@ def make_metaworld_env(
     cls = SerialEnv if serial else ParallelEnv
     # every worker's specs are equal except the instruction string: let each report its own
     return cls(len(makers), makers, **({} if serial else {"metadata_from_workers": True}))
-
-
-# -- scripted experts -------------------------------------------------------------------------
-def scripted_expert(task: str) -> Callable[[np.ndarray], np.ndarray]:
-    """Meta-World's scripted expert of ``task`` as ``sim_state[39] -> action[4]``.
-
-    Wraps ``metaworld.policies.ENV_POLICY_MAP[task]``; the experts read the full 39-d
-    observation (goal included), i.e. :data:`~edar_rl.keys.SIM_STATE_KEY`.
-
-    Args:
-        task: a Meta-World v3 task name.
-
-    Returns:
-        A function mapping a ``float`` array ``[39]`` to a ``float32`` action ``[4]`` in ``[-1, 1]``.
-
-    Examples:
-        >>> expert = scripted_expert("reach-v3")
-        >>> expert(np.zeros(39)).shape
-        (4,)
-    """
-    _require_metaworld()
-    from metaworld.policies import ENV_POLICY_MAP
-
-    check_task(task)
-    policy = ENV_POLICY_MAP[task]()
-
-    def act(sim_state: np.ndarray) -> np.ndarray:
-        obs = np.asarray(sim_state, dtype=np.float64).reshape(39)
-        with warnings.catch_warnings():
-            # the experts use large P-gains on purpose and warn about it on every call
-            warnings.filterwarnings("ignore", message=r"Constant\(s\) may be too high")
-            action = policy.get_action(obs)
-        return np.clip(action, -1.0, 1.0).astype(np.float32)
-
-    return act
-
-
-class MetaWorldExpertPolicy(TensorDictModuleBase):
-    """The scripted experts as a TorchRL policy (reads the sim state, writes the action).
-
-    Works on unbatched and batched tensordicts (``SerialEnv``/``ParallelEnv`` over tasks):
-    row ``b`` uses ``tasks[b]``.
-
-    Args:
-        tasks: one task name for every row, or one per row of a flat batch.
-        noise_std: std of Gaussian noise added to the expert action (then clipped to [-1, 1]),
-            for diverse demonstrations. ``0`` gives the plain expert.
-        generator: the noise generator (seed it for reproducible noisy demos).
-        sim_state_key: where the 39-d observation is read.
-        action_key: where the action is written.
-
-    Examples:
-        >>> env = MetaWorldEnv("reach-v3", render=False, terminate_on_success=True)
-        >>> td = env.rollout(500, MetaWorldExpertPolicy("reach-v3"))
-        >>> bool(td["next", "success"].any())
-        True
-    """
-
-    def __init__(
-        self,
-        tasks: str | Sequence[str],
-        *,
-        noise_std: float = 0.0,
-        generator: torch.Generator | None = None,
-        sim_state_key: NestedKey = SIM_STATE_KEY,
-        action_key: NestedKey = ACTION_KEY,
-    ):
-        super().__init__()
-        self.tasks = (tasks,) if isinstance(tasks, str) else tuple(tasks)
-        self._experts = [scripted_expert(t) for t in self.tasks]
-        self.noise_std = float(noise_std)
-        self.generator = generator
-        self.sim_state_key = sim_state_key
-        self.action_key = action_key
-        self.in_keys = [sim_state_key]
-        self.out_keys = [action_key]
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        sim = tensordict.get(self.sim_state_key, None)
-        if sim is None:
-            raise KeyError(
-                f"MetaWorldExpertPolicy reads {self.sim_state_key!r}, which is missing; keys present: "
-                f"{list(tensordict.keys(True, True))}."
-            )
-        flat = sim.detach().to("cpu", torch.float64).reshape(-1, sim.shape[-1]).numpy()
-        if len(self._experts) not in (1, flat.shape[0]):
-            raise ValueError(f"{len(self._experts)} tasks for a batch of {flat.shape[0]} rows.")
-        experts = self._experts * flat.shape[0] if len(self._experts) == 1 else self._experts
-        action = torch.from_numpy(np.stack([e(row) for e, row in zip(experts, flat)]))
-        if self.noise_std > 0:
-            noise = torch.randn(action.shape, generator=self.generator) * self.noise_std
-            action = (action + noise).clamp(-1.0, 1.0)
-        tensordict.set(self.action_key, action.reshape(*sim.shape[:-1], 4).to(sim.device))
-        return tensordict
-
-
-def run_expert_episode(
-    env: MetaWorldWrapper,
-    *,
-    episode_index: int | None = None,
-    max_steps: int | None = None,
-    stop_on_success: bool = True,
-    noise_std: float = 0.0,
-    generator: torch.Generator | None = None,
-) -> TensorDictBase:
-    """Run one scripted-expert episode in ``env`` and return the trajectory.
-
-    Args:
-        env: a (non-batched) :class:`MetaWorldEnv` / :class:`MetaWorldWrapper`.
-        episode_index: which episode (goal) to run; default: the env's next one.
-        max_steps: cap on the steps (default: the env's horizon).
-        stop_on_success: end the episode at the first success (its last step then has
-            ``terminated=True``), as demonstrations usually do.
-        noise_std: Gaussian action noise (see :class:`MetaWorldExpertPolicy`).
-        generator: noise generator.
-
-    Returns:
-        A TorchRL rollout ``[T]`` (TED layout, ``("next", ...)`` entries).
-
-    Examples:
-        >>> env = MetaWorldEnv("reach-v3", image_size=32)
-        >>> traj = run_expert_episode(env, episode_index=3)
-        >>> bool(traj["next", "success"][-1])
-        True
-    """
-    if env.batch_size != torch.Size([]):
-        raise ValueError(f"run_expert_episode needs an unbatched env, got batch size {tuple(env.batch_size)}.")
-    policy = MetaWorldExpertPolicy(env.task, noise_std=noise_std, generator=generator, sim_state_key=env.sim_state_key)
-    horizon = env.max_episode_steps if max_steps is None else min(int(max_steps), env.max_episode_steps)
-    td = env.reset(episode_index=episode_index) if episode_index is not None else env.reset()
-    previous = env.terminate_on_success
-    env.terminate_on_success = previous or stop_on_success
-    try:
-        return env.rollout(horizon, policy, auto_reset=False, tensordict=td, break_when_any_done=True)
-    finally:
-        env.terminate_on_success = previous
