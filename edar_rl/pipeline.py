@@ -21,7 +21,7 @@ normalisation statistics; :meth:`Agent.wrap_env` appends, in order::
     InstructionEmbedding                              # after the chunk executor
 
 The observation transforms sit *after* the chunk executor so they run once per
-executed chunk, not on the inner steps (DESIGN.md, "Rendering cost").
+executed chunk, not on the inner steps (rendering dominates the cost of a CPU step).
 """
 
 from __future__ import annotations

@@ -68,7 +68,8 @@ def module_device(module: nn.Module) -> torch.device:
         module: any module.
 
     Returns:
-        Its device (modules hold no device attribute, STYLE.md §13).
+        Its device (read from a parameter or buffer: modules keep no device attribute, which
+        would go stale after ``.to()``).
     """
     for tensor in (*module.parameters(), *module.buffers()):
         return tensor.device

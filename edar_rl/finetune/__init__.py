@@ -1,4 +1,4 @@
-"""Fine-tuning a trained agent from its own rollouts (issue 7).
+"""Fine-tuning a trained agent from its own rollouts.
 
 * :mod:`~edar_rl.finetune.rollouts`: TorchRL ``Collector`` rollouts through the agent's
   env into an on-disk ``TensorDictReplayBuffer`` (save / reload / resume), and the

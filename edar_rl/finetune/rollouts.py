@@ -1,4 +1,4 @@
-"""Latent-policy rollouts in a TorchRL replay buffer on disk (issue 7, step 1).
+"""Latent-policy rollouts in a TorchRL replay buffer on disk (the first step of fine-tuning).
 
 The agent acts through its env (:meth:`~edar_rl.pipeline.Agent.make_metaworld_env`:
 ``LatentActionTransform`` decodes each latent and executes ``n_exec`` actions with

@@ -15,7 +15,7 @@ queries, N visual positions)::
     every layer: shared self-attention, FFN_act on latent/query positions,
                  FFN_vis on visual positions; heads o_act (queries), o_vis (visual)
 
-Decisions where the paper leaves a choice (see DESIGN.md):
+Decisions where the paper leaves a choice, each with its reason:
 
 * **Decoder mask** (``decoder_mask``). Default ``"appendix_a"``, the paper's final
   design: visual positions attend to every token; action queries attend to the

@@ -46,7 +46,8 @@ def effect_cosine_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor
     """:math:`1 - \\cos(\\mathrm{sg}(X_{t+H}), \\hat X_{t+H})` per token, averaged over tokens.
 
     Per patch token, averaged over the patches of each view and over views —
-    the "feature field" reading of the paper's per-view cosine (DESIGN.md). All
+    the "feature field" reading of the paper's per-view cosine (the decoder
+    predicts a feature per patch, so each patch is compared on its own). All
     views carry the same number of tokens, so the mean over all ``N = M·P``
     tokens equals the mean over views of per-view means. The target is
     detached here (stop-gradient), whatever the caller passes.

@@ -233,7 +233,7 @@ class TestFeatureCacheLookups:
 
 
 class TestDatasetCoupling:
-    """The cache reads edar_rl's dataset format (issue 5) and feeds its ChunkDataset."""
+    """The cache reads edar_rl's dataset format and feeds its ChunkDataset."""
 
     def test_edar_dataset_directory(self, tmp_path):
         from edar_rl.data.format import DatasetWriter, EdarDataset

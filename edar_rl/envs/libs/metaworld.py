@@ -39,9 +39,9 @@ render only at chunk boundaries.
 The scripted experts live in :mod:`edar_rl.envs.libs.metaworld_experts`.
 
 .. note::
-    Headless rendering needs an OpenGL backend: ``MUJOCO_GL=egl`` (or ``osmesa``). On Linux
-    without a display this module sets ``MUJOCO_GL=egl`` if the variable is unset and MuJoCo
-    is not imported yet.
+    Headless rendering needs an OpenGL backend, ``MUJOCO_GL=egl`` (or ``osmesa``), set before
+    MuJoCo is first imported (importing ``torchrl.envs`` already imports it): export it in the
+    shell, as ``run.sh`` does; the ``edar-rl`` CLI and the test suite default to ``egl``.
 """
 
 from __future__ import annotations
@@ -50,8 +50,6 @@ import atexit
 import functools
 import importlib.util
 import logging
-import os
-import sys
 import weakref
 from collections.abc import Sequence
 from typing import Any, Literal
@@ -65,10 +63,6 @@ from torchrl.envs.common import _EnvWrapper
 
 from edar_rl.envs.libs._layout import SimulatorLayout, current_views, layout_observation
 from edar_rl.envs.libs.metaworld_tasks import check_task, resolve_tasks, task_instruction
-
-if sys.platform.startswith("linux") and not os.environ.get("DISPLAY") and "mujoco" not in sys.modules:
-    # MuJoCo picks its GL backend at import; without a display GLFW cannot create a context.
-    os.environ.setdefault("MUJOCO_GL", "egl")
 
 _has_metaworld = importlib.util.find_spec("metaworld") is not None
 
