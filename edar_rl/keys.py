@@ -31,6 +31,8 @@ tokens, ``H`` chunk length, ``A`` action dim, ``K`` latent tokens)::
             instruction_embedding: float32 [*B, E]  # sentence embedding of the instruction
             executed_chunk: float32 [*B, n_exec, A] # raw actions LatentActionTransform ran
             executed_steps: int64 [*B, 1]           # how many of them ran before a done
+            steering_action: float32 [*B, K * d_latent]  # latent-space RL action in [-1, 1] (noise z_0 or residual)
+            rl_reward: float32 [*B, 1]              # under "next": the shaped reward the critic fits
         ),
         next: TensorDict(...)                       # TorchRL's TED layout
     )
@@ -80,6 +82,8 @@ __all__ = [
     "EPISODE_INDEX_KEY",
     "STATE_NORM_KEY",
     "SIM_STATE_NORM_KEY",
+    "STEERING_ACTION_KEY",
+    "RL_REWARD_KEY",
 ]
 
 #: Full simulator observation (object poses, goal, ...), the privileged-state context.
@@ -125,3 +129,8 @@ EPISODE_INDEX_KEY: NestedKey = "episode_index"
 STATE_NORM_KEY: NestedKey = (EDAR_KEY, "state_normalized")
 #: Privileged simulator state normalised with the dataset statistics (the "sim_state" context).
 SIM_STATE_NORM_KEY: NestedKey = (EDAR_KEY, "sim_state_normalized")
+#: The latent-space RL actor's action, flat ``[K * d_latent]`` in ``[-1, 1]``
+#: (:class:`~edar_rl.finetune.latent_sac.FlowSteeringTransform` maps it to ``Z_t``).
+STEERING_ACTION_KEY: NestedKey = (EDAR_KEY, "steering_action")
+#: The shaped reward latent-space RL fits (under ``"next"``; the task reward stays at ``REWARD_KEY``).
+RL_REWARD_KEY: NestedKey = (EDAR_KEY, "rl_reward")

@@ -5,12 +5,22 @@
   success filter of self-imitation;
 * :mod:`~edar_rl.finetune.awr`: the RL option, advantage-weighted flow matching in
   latent space with a TorchRL value estimator (:class:`AdvantageWeightedFlowLoss`);
-* :mod:`~edar_rl.finetune.mixing`: batches that mix rollouts with the demonstrations.
+* :mod:`~edar_rl.finetune.mixing`: batches that mix rollouts with the demonstrations;
+* :mod:`~edar_rl.finetune.latent_sac`: online SAC that steers the frozen flow policy through its
+  initial noise or a bounded latent residual (DSRL, issue 17), on TorchRL's ``SACLoss``.
 """
 
 from __future__ import annotations
 
 from edar_rl.finetune.awr import AdvantageWeightedFlowLoss, ConditionValueNet, make_value_operator
+from edar_rl.finetune.latent_sac import (
+    AgentSteeringEnvFactory,
+    EpisodeEvaluator,
+    FlowSteeringTransform,
+    LatentSACTrainer,
+    MetaWorldRawEnvFactory,
+    load_sac_actor,
+)
 from edar_rl.finetune.mixing import (
     DEMO_BATCH_KEY,
     ROLLOUT_BATCH_KEY,
@@ -46,4 +56,10 @@ __all__ = [
     "rollout_summary",
     "save_rollout_buffer",
     "successful_transitions",
+    "AgentSteeringEnvFactory",
+    "EpisodeEvaluator",
+    "FlowSteeringTransform",
+    "LatentSACTrainer",
+    "MetaWorldRawEnvFactory",
+    "load_sac_actor",
 ]
