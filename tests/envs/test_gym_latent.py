@@ -35,6 +35,23 @@ def _base():
     return MetaWorldEnv("reach-v3", render=False, camera_names=None, max_episode_steps=MAX_STEPS, seed=0)
 
 
+def _agent(edar: EDAR):
+    """A stand-in agent: an untrained tiny flow policy with fitted latent statistics, the given EDAR."""
+    from edar_rl.pipeline import Agent, ContextSpec
+    from edar_rl.policies import FlowBackboneConfig, LatentFlowPolicy
+
+    cfg = edar.config
+    policy = LatentFlowPolicy(
+        FlowBackboneConfig.from_preset("cpu_tiny", num_tokens=cfg.num_latent_tokens, token_dim=cfg.latent_dim)
+    )
+    policy.fit_target_statistics(torch.randn(256, cfg.num_latent_tokens, cfg.latent_dim) * 0.5 + 0.2)
+    stats = NormalizationStats.from_data(
+        action=torch.rand(200, 4) * 1.6 - 0.8, state=torch.randn(200, 4), sim_state=torch.randn(200, 39)
+    )
+    return Agent(policy, edar, context=ContextSpec(), normalization=stats, instruction={"kind": "hashed", "dim": 16},
+                 n_exec=N_EXEC, chunk_size=CHUNK, action_dim=4)
+
+
 @pytest.fixture
 def edar() -> EDAR:
     return _edar()
@@ -112,19 +129,9 @@ class TestLatentGymEnv:
 
     def test_from_agent_uses_policy_statistics_and_normalised_obs(self, edar):
         from edar_rl.envs.gym_latent import LatentGymEnv
-        from edar_rl.pipeline import Agent, ContextSpec
-        from edar_rl.policies import FlowBackboneConfig, LatentFlowPolicy
 
-        cfg = edar.config
-        policy = LatentFlowPolicy(
-            FlowBackboneConfig.from_preset("cpu_tiny", num_tokens=cfg.num_latent_tokens, token_dim=cfg.latent_dim)
-        )
-        policy.fit_target_statistics(torch.randn(256, cfg.num_latent_tokens, cfg.latent_dim) * 0.5 + 0.2)
-        stats = NormalizationStats.from_data(
-            action=torch.rand(200, 4) * 1.6 - 0.8, state=torch.randn(200, 4), sim_state=torch.randn(200, 39)
-        )
-        agent = Agent(policy, edar, context=ContextSpec(), normalization=stats, instruction={"kind": "hashed", "dim": 16},
-                      n_exec=N_EXEC, chunk_size=CHUNK, action_dim=4)
+        agent = _agent(edar)
+        policy, stats = agent.policy, agent.normalization
         env = LatentGymEnv.from_agent(agent, _base())
         try:
             torch.testing.assert_close(env.latent_loc, policy.target_loc.expand(env.latent_shape))
@@ -164,3 +171,32 @@ class TestLatentGymEnv:
         _, reward, *_, info = gym_env.step(action)
         assert np.isfinite(info["executed_chunk"]).all() and np.abs(info["executed_chunk"]).max() <= 1.0
         assert np.isfinite(reward)
+
+    @pytest.mark.skipif(not _has_sb3, reason='pip install "edar-rl[sb3]"')
+    def test_readme_sac_snippet_learns_a_few_hundred_steps(self, edar):
+        # The README's second route, as written there: LatentGymEnv.from_agent + SB3 SAC, one gym step per chunk.
+        from stable_baselines3 import SAC
+
+        from edar_rl.envs.gym_latent import LatentGymEnv
+        from edar_rl.envs.libs.metaworld import MetaWorldEnv
+
+        gym_env = LatentGymEnv.from_agent(_agent(edar), MetaWorldEnv("reach-v3", render=False,
+                                                                     max_episode_steps=MAX_STEPS))
+        try:
+            model = SAC("MlpPolicy", gym_env, learning_starts=50, batch_size=64, seed=0, device="cpu",
+                        policy_kwargs={"net_arch": [64, 64]})
+            actor_before = [p.detach().clone() for p in model.actor.parameters()]
+            critic_before = [p.detach().clone() for p in model.critic.parameters()]
+            model.learn(300)
+            assert model.num_timesteps == 300 and model.replay_buffer.size() == 300
+            stored = model.replay_buffer.actions[:300]
+            assert np.abs(stored).max() <= 1.0 and stored.std() > 0.1  # the box SAC explores, tanh-squashed
+            # 250 updates reached both networks
+            assert any(not torch.equal(b, p) for b, p in zip(actor_before, model.actor.parameters()))
+            assert any(not torch.equal(b, p) for b, p in zip(critic_before, model.critic.parameters()))
+            obs, _ = gym_env.reset(seed=1)
+            action, _ = model.predict(obs, deterministic=True)
+            *_, info = gym_env.step(action)
+            assert np.isfinite(info["executed_chunk"]).all() and info["executed_steps"] == N_EXEC
+        finally:
+            gym_env.close()
