@@ -61,7 +61,7 @@ from typing import Any, Literal
 
 import torch
 from tensordict import TensorDictBase
-from tensordict.nn import NormalParamExtractor, TensorDictModule
+from tensordict.nn import NormalParamExtractor, TensorDictModule, TensorDictSequential
 from tensordict.utils import NestedKey, unravel_key
 from torch import nn
 from torchrl.collectors import Collector
@@ -368,11 +368,11 @@ def make_sac_actor(
     if not isinstance(action_spec, Bounded) or action_spec.ndim < 1:
         raise TypeError(f"SAC needs a Bounded action spec, got {type(action_spec).__name__}.")
     dim = int(action_spec.shape[-1])
-    net = nn.Sequential(
-        ConditionMLP(obs_shapes, 2 * dim, pool=pool, hidden=hidden, depth=depth, zero_output=True),
-        NormalParamExtractor(),
+    module = TensorDictSequential(
+        TensorDictModule(ConditionMLP(obs_shapes, 2 * dim, pool=pool, hidden=hidden, depth=depth, zero_output=True),
+                         in_keys=list(obs_keys), out_keys=["params"]),
+        TensorDictModule(NormalParamExtractor(), in_keys=["params"], out_keys=["loc", "scale"]),
     )
-    module = TensorDictModule(net, in_keys=list(obs_keys), out_keys=["loc", "scale"])
     low, high = action_spec.space.low.reshape(-1, dim)[0], action_spec.space.high.reshape(-1, dim)[0]
     return ProbabilisticActor(
         module,

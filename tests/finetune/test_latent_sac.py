@@ -3,6 +3,7 @@ trainer's learning on a toy task whose right noise is known, and its exact resum
 
 from __future__ import annotations
 
+import importlib.util
 import math
 import sys
 from pathlib import Path
@@ -241,3 +242,55 @@ class TestLatentSACTrainer:
                                    lr=1e-3, learning_starts=32, success_bonus=1.0, alpha_init=0.01, evaluator=evaluator)
         summary = trainer.train(400, eval_every=10_000, checkpoint_every=10_000)
         assert summary["evals"][0]["success_rate"] == 0.0 and summary["evals"][-1]["success_rate"] >= 0.75
+
+
+@pytest.mark.metaworld
+@pytest.mark.skipif(importlib.util.find_spec("metaworld") is None, reason="pip install edar-rl[metaworld]")
+class TestMetaWorld:
+    """The factories on the real env: the agent's transform stack with steering appended, and raw actions."""
+
+    def _agent(self):
+        from edar_rl.modules import EDAR, EDARConfig
+        from edar_rl.normalization import NormalizationStats
+        from edar_rl.pipeline import Agent, ContextSpec
+        from edar_rl.policies import FlowBackboneConfig, LatentFlowPolicy
+
+        torch.manual_seed(0)
+        edar = EDAR(EDARConfig.from_preset("cpu_tiny", action_dim=4, chunk_size=16, context_dim=18,
+                                           num_context_tokens=5))
+        backbone = FlowBackboneConfig.from_preset("cpu_tiny", num_tokens=4, token_dim=4, context_dim=18,
+                                                  num_context_tokens=5, state_dim=4, instruction_dim=16)
+        stats = NormalizationStats.from_data(action=torch.rand(200, 4) * 1.6 - 0.8, state=torch.randn(200, 4),
+                                             sim_state=torch.randn(200, 39))
+        return Agent(LatentFlowPolicy(backbone, num_inference_steps=2), edar, context=ContextSpec(),
+                     normalization=stats, instruction={"kind": "hashed", "dim": 16}, n_exec=8, chunk_size=16,
+                     action_dim=4)
+
+    def test_steering_the_agent_on_metaworld(self, tmp_path):
+        from edar_rl.finetune.latent_sac import AgentSteeringEnvFactory, agent_observation_keys
+
+        agent = self._agent()
+        factory = AgentSteeringEnvFactory(agent, "reach-v3", episode_offset=100, max_episode_steps=24)
+        env = factory(0)
+        check_env_specs(env)
+        env.close()
+        keys = agent_observation_keys(agent)
+        assert keys == [K.VISUAL_TOKENS_KEY, K.STATE_NORM_KEY, K.INSTRUCTION_EMBEDDING_KEY]
+        evaluator = EpisodeEvaluator(AgentSteeringEnvFactory(agent, "reach-v3", seed=1000, seed_per_episode=True,
+                                                             max_episode_steps=24), range(2), max_steps=4)
+        trainer = LatentSACTrainer(factory, out_dir=tmp_path, obs_keys=keys, hidden=32, depth=1, batch_size=8,
+                                   learning_starts=4, utd_ratio=1, success_bonus=1.0, evaluator=evaluator)
+        summary = trainer.train(48, eval_every=24, checkpoint_every=24)
+        # 24-step episodes of 8-step chunks: 3 RL steps each
+        assert summary["env_steps"] == 48 and summary["rl_steps"] == 6 and summary["episodes"] == 2
+        assert [e["env_steps"] for e in summary["evals"]] == [0, 24, 48]
+        assert all(e["env_steps_mean"] == 24 for e in summary["evals"])
+
+    def test_sac_from_scratch_on_raw_actions(self, tmp_path):
+        from edar_rl.finetune.latent_sac import MetaWorldRawEnvFactory
+
+        trainer = LatentSACTrainer(MetaWorldRawEnvFactory("reach-v3", max_episode_steps=10), out_dir=tmp_path,
+                                   obs_keys=[K.STATE_KEY, K.SIM_STATE_KEY], action_key=K.ACTION_KEY, hidden=32,
+                                   depth=1, batch_size=8, learning_starts=4, utd_ratio=1)
+        summary = trainer.train(20)
+        assert summary["env_steps"] == 20 and summary["rl_steps"] == 20 and summary["updates"] == 17
