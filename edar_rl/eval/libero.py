@@ -20,9 +20,9 @@ Examples:
 
 from __future__ import annotations
 
-from collections.abc import Callable, Collection, Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any
 
 from edar_rl.envs.libs.libero import (
     LIBERO_MAX_STEPS,
@@ -30,7 +30,13 @@ from edar_rl.envs.libs.libero import (
     LIBERO_NUM_TASKS,
     LIBERO_SUITES,
 )
-from edar_rl.eval.runner import EpisodeSpec, run_episodes, write_results
+from edar_rl.eval.episode import EpisodeSpec
+from edar_rl.eval.runner import run_protocol
+
+if TYPE_CHECKING:
+    from typing_extensions import Unpack
+
+    from edar_rl.eval.runner import RunOptions
 
 __all__ = [
     "libero_task_name",
@@ -198,15 +204,8 @@ def evaluate_libero(
     num_init_states: int = LIBERO_NUM_INIT_STATES,
     task_ids: Sequence[int] | None = None,
     seed: int = 0,
-    num_workers: int = 1,
-    backend: Literal["process", "ray"] = "process",
     out_dir: str | Path | None = None,
-    overwrite: bool = False,
-    episode_timeout_s: float = 1800.0,
-    max_retries: int = 1,
-    on_error: Literal["raise", "record"] = "raise",
-    video_episodes: Collection[tuple[str, int]] = (),
-    progress: bool = False,
+    **run_options: Unpack[RunOptions],
 ) -> dict:
     """Evaluate a policy on LIBERO suites under the standard protocol.
 
@@ -219,15 +218,10 @@ def evaluate_libero(
         num_init_states: initial states per task (50 in the protocol).
         task_ids: restrict to these task indices.
         seed: seed of initial state 0.
-        num_workers: worker processes (one simulator each).
-        backend: ``"process"`` or ``"ray"``.
         out_dir: ``episodes.jsonl``, ``results.json``, ``results.md``, ``videos/``; a rerun resumes.
-        overwrite: discard earlier results.
-        episode_timeout_s: wall-clock limit per episode (LIBERO env creation alone takes 7-25 s on CPU).
-        max_retries: retries of an episode whose env raised/crashed/timed out.
-        on_error: ``"raise"`` or ``"record"``.
-        video_episodes: ``(task, episode_index)`` pairs to film.
-        progress: tqdm progress bar.
+        **run_options: workers (one simulator each), backend, timeouts, retries, videos, progress
+            bar: see :class:`~edar_rl.eval.runner.RunOptions`. The default ``episode_timeout_s``
+            (1800 s) includes building the env, which alone takes 7-25 s for LIBERO on CPU.
 
     Returns:
         :func:`aggregate_libero`'s summary plus ``"episodes"`` (every record).
@@ -240,23 +234,7 @@ def evaluate_libero(
         "task_ids": None if task_ids is None else list(task_ids),
         "seed": seed,
     }
-    records = run_episodes(
-        specs,
-        env_factory,
-        policy=policy,
-        policy_factory=policy_factory,
-        num_workers=num_workers,
-        backend=backend,
-        out_dir=out_dir,
-        protocol=protocol,
-        overwrite=overwrite,
-        episode_timeout_s=episode_timeout_s,
-        max_retries=max_retries,
-        on_error=on_error,
-        video_episodes=video_episodes,
-        progress=progress,
+    return run_protocol(
+        specs, env_factory, protocol=protocol, aggregate=aggregate_libero, markdown=libero_markdown,
+        policy=policy, policy_factory=policy_factory, out_dir=out_dir, **run_options,
     )
-    summary = aggregate_libero(records)
-    if out_dir is not None:
-        write_results(out_dir, protocol, summary, records, libero_markdown(summary))
-    return {**summary, "episodes": records}

@@ -27,11 +27,17 @@ from __future__ import annotations
 
 import logging
 import math
-from collections.abc import Callable, Collection, Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any
 
-from edar_rl.eval.runner import run_episodes, specs_from, write_results
+from edar_rl.eval.episode import specs_from
+from edar_rl.eval.runner import run_protocol
+
+if TYPE_CHECKING:
+    from typing_extensions import Unpack
+
+    from edar_rl.eval.runner import RunOptions
 
 __all__ = [
     "metaworld_specs",
@@ -194,16 +200,9 @@ def evaluate_metaworld(
     episodes_per_task: int = 10,
     seed: int = 0,
     max_steps: int = 500,
-    num_workers: int = 1,
-    backend: Literal["process", "ray"] = "process",
     out_dir: str | Path | None = None,
-    overwrite: bool = False,
     groups: Mapping[str, Sequence[str]] | None = None,
-    episode_timeout_s: float = 1800.0,
-    max_retries: int = 1,
-    on_error: Literal["raise", "record"] = "raise",
-    video_episodes: Collection[tuple[str, int]] = (),
-    progress: bool = False,
+    **run_options: Unpack[RunOptions],
 ) -> dict:
     """Evaluate a policy on Meta-World under the official protocol.
 
@@ -217,17 +216,12 @@ def evaluate_metaworld(
         episodes_per_task: episodes per task.
         seed: seed of episode 0 (episode ``i`` uses ``seed + i``).
         max_steps: policy-step cap per episode.
-        num_workers: worker processes (``0``: in-process).
-        backend: ``"process"`` or ``"ray"``.
         out_dir: where ``episodes.jsonl``, ``results.json``, ``results.md`` and
             ``videos/`` are written; a rerun on it resumes.
-        overwrite: discard earlier results in ``out_dir``.
         groups: difficulty groups (default: the paper's four).
-        episode_timeout_s: wall-clock limit per episode.
-        max_retries: retries of an episode whose env raised/crashed/timed out.
-        on_error: ``"raise"`` or ``"record"`` (see :func:`~edar_rl.eval.runner.run_episodes`).
-        video_episodes: ``(task, episode_index)`` pairs to film.
-        progress: tqdm progress bar.
+        **run_options: workers, backend, timeouts, retries, videos, progress bar: see
+            :class:`~edar_rl.eval.runner.RunOptions` (``video_episodes`` are ``(task,
+            episode_index)`` pairs).
 
     Returns:
         :func:`aggregate_metaworld`'s summary plus ``"episodes"`` (every record); the same
@@ -242,23 +236,7 @@ def evaluate_metaworld(
         "seed": seed,
         "max_steps": max_steps,
     }
-    records = run_episodes(
-        specs,
-        env_factory,
-        policy=policy,
-        policy_factory=policy_factory,
-        num_workers=num_workers,
-        backend=backend,
-        out_dir=out_dir,
-        protocol=protocol,
-        overwrite=overwrite,
-        episode_timeout_s=episode_timeout_s,
-        max_retries=max_retries,
-        on_error=on_error,
-        video_episodes=video_episodes,
-        progress=progress,
+    return run_protocol(
+        specs, env_factory, protocol=protocol, aggregate=lambda records: aggregate_metaworld(records, groups=groups),
+        markdown=metaworld_markdown, policy=policy, policy_factory=policy_factory, out_dir=out_dir, **run_options,
     )
-    summary = aggregate_metaworld(records, groups=groups)
-    if out_dir is not None:
-        write_results(out_dir, protocol, summary, records, metaworld_markdown(summary))
-    return {**summary, "episodes": records}

@@ -1,8 +1,9 @@
 """Deterministic, resumable, fault-tolerant parallel episode runner.
 
 Every benchmark protocol in :mod:`edar_rl.eval` reduces to a list of
-:class:`EpisodeSpec` work items — ``(task, episode_index, seed)`` plus an
-optional JSON payload (a CALVIN chain, say). :func:`run_episodes` runs them on
+:class:`~edar_rl.eval.episode.EpisodeSpec` work items — ``(task, episode_index, seed)``
+plus an optional JSON payload (a CALVIN chain, say) — and an episode function that runs
+one of them (:mod:`edar_rl.eval.episode`). :func:`run_episodes` runs them on
 ``num_workers`` spawned processes (or in-process with ``num_workers=0``, or on
 Ray), and guarantees:
 
@@ -37,7 +38,8 @@ to ``env_factory``: the caller appends ``VisualTokens`` /
 ``LatentActionTransform`` etc. inside it.
 
 The rollout itself is TorchRL's :meth:`~torchrl.envs.EnvBase.rollout` with
-``break_when_any_done=True``; nothing here steps an env by hand. We do not use
+``break_when_any_done=True`` (:func:`~edar_rl.eval.episode.rollout_with_stats`);
+nothing steps an env by hand. We do not use
 :class:`torchrl.collectors.Evaluator` / ``MultiSyncDataCollector`` because they
 keep one env per worker and hand out trajectories in completion order, which
 ties the episode-to-initial-state assignment to scheduling — exactly what the
@@ -53,26 +55,28 @@ import logging
 import multiprocessing as mp
 import os
 import queue
-import random
 import time
 import traceback
-from collections.abc import Callable, Collection, Iterable, Mapping, Sequence
+from collections.abc import Callable, Collection, Mapping, Sequence
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal, TypedDict
 
-import numpy as np
 import torch
 from tensordict import TensorDictBase
-from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from edar_rl.keys import EXECUTED_STEPS_KEY, IMAGE_KEY, REWARD_KEY, SUCCESS_KEY
+from edar_rl.eval.episode import EpisodeFn, EpisodeSpec, rollout_episode, save_video, specs_from
+
+if TYPE_CHECKING:
+    from typing_extensions import Unpack
 
 __all__ = [
     "EpisodeSpec",
     "EpisodeFailedError",
     "EpisodeLog",
     "EpisodeFn",
+    "RunOptions",
     "run_episodes",
+    "run_protocol",
     "rollout_episode",
     "save_video",
     "DETERMINISTIC_FIELDS",
@@ -101,38 +105,6 @@ EPISODES_FILE = "episodes.jsonl"
 RUN_FILE = "run.json"
 
 
-@dataclasses.dataclass(frozen=True)
-class EpisodeSpec:
-    """One evaluation work item.
-
-    Args:
-        task: task name as the env factory understands it (``"reach-v3"``,
-            ``"libero_spatial/3"``, ``"calvin"``).
-        episode_index: index of the episode within the task; selects the
-            initial state / goal (Meta-World goal index, LIBERO init state,
-            CALVIN chain).
-        seed: seed of the episode (env and policy RNGs).
-        max_steps: cap on policy steps of the rollout.
-        payload: JSON-serialisable extra data the episode function reads (a
-            CALVIN chain's initial condition and instructions).
-    """
-
-    task: str
-    episode_index: int
-    seed: int
-    max_steps: int
-    payload: Mapping[str, Any] | None = None
-
-    @property
-    def key(self) -> tuple[str, int]:
-        """``(task, episode_index)``: unique within a run."""
-        return (self.task, self.episode_index)
-
-    def describe(self) -> str:
-        """Human-readable identity used in error messages."""
-        return f"task={self.task!r} episode_index={self.episode_index} seed={self.seed}"
-
-
 class EpisodeFailedError(RuntimeError):
     """An episode failed on every attempt (raised, crashed its worker, or timed out)."""
 
@@ -145,135 +117,6 @@ class EpisodeFailedError(RuntimeError):
             "Results of finished episodes are kept in episodes.jsonl: fix the cause and rerun with the "
             "same out_dir to resume, or pass on_error='record' to log the failure and continue."
         )
-
-
-#: ``episode_fn(spec, env_factory, policy) -> record`` — runs one item in a worker.
-EpisodeFn = Callable[[EpisodeSpec, Callable[..., Any], Callable[[TensorDictBase], TensorDictBase]], dict]
-
-
-# ----------------------------------------------------------------------------- episode functions
-def _seed_everything(seed: int) -> None:
-    torch.manual_seed(seed)
-    np.random.seed(seed % 2**32)
-    random.seed(seed)
-
-
-def _reset_policy(policy: Any) -> None:
-    # Stateful policies (chunk queues, recurrent states) must not leak across episodes.
-    reset = getattr(policy, "reset", None)
-    if callable(reset):
-        reset()
-
-
-def _rollout_stats(rollout: TensorDictBase, *, success_key=SUCCESS_KEY) -> dict:
-    """Success / length / return of one rollout of batch size ``[T]``."""
-    nxt = rollout.get("next")
-    keys = nxt.keys(True, True)
-    if success_key not in keys:
-        raise KeyError(
-            f"The rollout has no success entry at ('next', {success_key!r}); "
-            f"keys present under 'next': {sorted(map(str, keys))}. The env must emit a boolean "
-            "success flag (edar_rl.keys.SUCCESS_KEY) at every step."
-        )
-    success = nxt.get(success_key).reshape(rollout.shape[0], -1).any(-1)  # (T,)
-    success_steps = success.nonzero()
-    length = int(rollout.shape[0])
-    if EXECUTED_STEPS_KEY in rollout.keys(True, True):
-        env_steps = int(rollout.get(EXECUTED_STEPS_KEY).sum())
-    elif EXECUTED_STEPS_KEY in keys:
-        env_steps = int(nxt.get(EXECUTED_STEPS_KEY).sum())
-    else:
-        env_steps = length
-    ret = float(nxt.get(REWARD_KEY).sum()) if REWARD_KEY in keys else float("nan")
-    return {
-        "success": bool(success.any()),
-        "length": length,
-        "env_steps": env_steps,
-        "success_step": int(success_steps[0, 0]) if success_steps.numel() else None,
-        "return": ret,
-    }
-
-
-def _frames(rollout: TensorDictBase, image_key) -> np.ndarray:
-    """``(T+1, H, W*M, 3)`` uint8 frames, views side by side."""
-    keys = rollout.keys(True, True)
-    if image_key not in keys:
-        raise KeyError(
-            f"Video requested but the rollout has no {image_key!r} entry; keys present: "
-            f"{sorted(map(str, keys))}. Build the env with rendering on (e.g. MetaWorldEnv(render=True))."
-        )
-    imgs = torch.cat([rollout.get(image_key), rollout.get(("next", *_as_tuple(image_key)))[-1:]], 0)
-    if imgs.ndim == 4:  # (T, 3, H, W): a single view
-        imgs = imgs.unsqueeze(1)
-    # (T, M, 3, H, W) -> (T, H, M*W, 3)
-    t, m, c, h, w = imgs.shape
-    return imgs.permute(0, 3, 1, 4, 2).reshape(t, h, m * w, c).to(torch.uint8).cpu().numpy()
-
-
-def _as_tuple(key) -> tuple:
-    return key if isinstance(key, tuple) else (key,)
-
-
-def save_video(frames: np.ndarray, path: str | Path, fps: int = 20) -> Path:
-    """Write ``(T, H, W, 3)`` uint8 frames as mp4 (with ``imageio-ffmpeg``) or GIF.
-
-    Args:
-        frames: video frames.
-        path: target path without or with extension; the extension is chosen
-            from what is installed (``.mp4`` needs ``pip install imageio-ffmpeg``).
-        fps: frames per second.
-
-    Returns:
-        The written path.
-    """
-    import imageio.v2 as imageio
-
-    path = Path(path)
-    if importlib.util.find_spec("imageio_ffmpeg") is not None:
-        path = path.with_suffix(".mp4")
-        imageio.mimsave(path, list(frames), fps=fps, macro_block_size=1)
-    else:
-        path = path.with_suffix(".gif")
-        imageio.mimsave(path, list(frames), duration=1000.0 / fps, loop=0)
-    return path
-
-
-def rollout_episode(
-    spec: EpisodeSpec,
-    env_factory: Callable[..., Any],
-    policy: Callable[[TensorDictBase], TensorDictBase],
-    *,
-    video_path: str | None = None,
-    image_key=IMAGE_KEY,
-    success_key=SUCCESS_KEY,
-) -> dict:
-    """Run one single-task episode: fresh env, one ``env.rollout``, success at any step.
-
-    Args:
-        spec: the work item.
-        env_factory: ``env_factory(task, episode_index, seed) -> EnvBase``.
-        policy: the acting policy.
-        video_path: where to save the episode's frames (``None``: no video).
-        image_key: frames for the video.
-        success_key: boolean success entry.
-
-    Returns:
-        The record fields ``success``, ``length`` (policy steps), ``env_steps``
-        (simulator steps; differs from ``length`` under chunked execution),
-        ``success_step`` and ``return`` (plus ``video``).
-    """
-    _seed_everything(spec.seed)
-    env = env_factory(spec.task, spec.episode_index, spec.seed)
-    try:
-        _reset_policy(policy)
-        with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
-            rollout = env.rollout(spec.max_steps, policy, break_when_any_done=True, auto_cast_to_device=True)
-        rec = _rollout_stats(rollout, success_key=success_key)
-        if video_path is not None:
-            rec["video"] = str(save_video(_frames(rollout, image_key), video_path))
-    finally:
-        env.close()
-    return rec
 
 
 # ----------------------------------------------------------------------------- the JSONL log
@@ -713,19 +556,6 @@ def _ray_run_one(job: _Job, spec: EpisodeSpec) -> tuple[dict, float]:
     return _WorkerState(job).run(spec), time.perf_counter() - t0
 
 
-def specs_from(
-    tasks: Iterable[str], episodes_per_task: int, *, seed: int, max_steps: int
-) -> list[EpisodeSpec]:
-    """``episodes_per_task`` items per task, episode ``i`` seeded ``seed + i``.
-
-    The seed depends on the episode index only, so the same goal/initial state
-    gets the same seed in every run, whatever the task order or worker count.
-    """
-    return [
-        EpisodeSpec(task, i, seed + i, max_steps) for task in tasks for i in range(episodes_per_task)
-    ]
-
-
 def write_results(out_dir: str | Path, protocol: Mapping[str, Any], summary: Mapping[str, Any],
                   records: Sequence[Mapping[str, Any]], markdown: str) -> None:
     """Write ``results.json`` (protocol, summary, every episode) and ``results.md``, each atomically.
@@ -738,3 +568,65 @@ def write_results(out_dir: str | Path, protocol: Mapping[str, Any], summary: Map
     payload = {"protocol": dict(protocol), **summary, "episodes": list(records)}
     atomic_write_bytes(out / "results.json", json.dumps(payload, indent=2).encode())
     atomic_write_bytes(out / "results.md", markdown.encode())
+
+
+class RunOptions(TypedDict, total=False):
+    """How a protocol's episodes run: the keyword arguments of :func:`run_episodes` that every
+    ``evaluate_*`` protocol passes through (see :func:`run_episodes` for each one's meaning).
+
+    Keys: ``num_workers`` (int), ``backend`` (``"process"`` | ``"ray"``), ``overwrite`` (bool),
+    ``episode_timeout_s`` (float), ``worker_start_timeout_s`` (float), ``max_retries`` (int),
+    ``on_error`` (``"raise"`` | ``"record"``), ``video_episodes`` (``(task, episode_index)``
+    pairs) and ``progress`` (bool).
+    """
+
+    num_workers: int
+    backend: Literal["process", "ray"]
+    overwrite: bool
+    episode_timeout_s: float
+    worker_start_timeout_s: float
+    max_retries: int
+    on_error: Literal["raise", "record"]
+    video_episodes: Collection[tuple[str, int]]
+    progress: bool
+
+
+def run_protocol(
+    specs: Sequence[EpisodeSpec],
+    env_factory: Callable[..., Any],
+    *,
+    protocol: Mapping[str, Any],
+    aggregate: Callable[[list[dict]], dict],
+    markdown: Callable[[dict], str],
+    policy: Callable[[TensorDictBase], TensorDictBase] | None = None,
+    policy_factory: Callable[[str], Any] | None = None,
+    episode_fn: EpisodeFn = rollout_episode,
+    out_dir: str | Path | None = None,
+    **run_options: Unpack[RunOptions],
+) -> dict:
+    """The tail every benchmark protocol shares: run the items, aggregate, write the results.
+
+    Args:
+        specs: the protocol's work items.
+        env_factory: picklable ``env_factory(task, episode_index, seed)``.
+        protocol: JSON-able description, stored in ``run.json`` and ``results.json``.
+        aggregate: ``records -> summary`` (e.g. :func:`~edar_rl.eval.metaworld.aggregate_metaworld`).
+        markdown: ``summary -> results.md`` text.
+        policy: picklable policy shared by all tasks (exclusive with ``policy_factory``).
+        policy_factory: picklable ``task -> policy``.
+        episode_fn: runs one item (CALVIN's chains have their own).
+        out_dir: where the log and the results go; ``None`` keeps them in memory.
+        **run_options: how the episodes run, see :class:`RunOptions`.
+
+    Returns:
+        ``aggregate(records)`` plus ``"episodes"`` (every record); the same is written to
+        ``results.json`` (and the table to ``results.md``) when ``out_dir`` is given.
+    """
+    records = run_episodes(
+        specs, env_factory, policy=policy, policy_factory=policy_factory, episode_fn=episode_fn, out_dir=out_dir,
+        protocol=protocol, **run_options,
+    )
+    summary = aggregate(records)
+    if out_dir is not None:
+        write_results(out_dir, protocol, summary, records, markdown(summary))
+    return {**summary, "episodes": records}

@@ -1,4 +1,5 @@
-"""CALVIN protocol: the official chain generator (golden values) and the chain bookkeeping."""
+"""CALVIN protocol: the official chain generator (edar_rl.eval.calvin_chains, golden values) and the chain
+bookkeeping (edar_rl.eval.calvin)."""
 
 from __future__ import annotations
 
@@ -13,15 +14,11 @@ from tensordict import TensorDict
 from torchrl.data import Bounded, Composite, NonTensor, Unbounded
 from torchrl.envs import EnvBase, StepCounter, TransformedEnv
 
-from edar_rl.eval.calvin import (
-    EP_LEN,
+from edar_rl.eval.calvin import EP_LEN, aggregate_calvin, calvin_chain_specs, calvin_markdown, evaluate_calvin
+from edar_rl.eval.calvin_chains import (
     TASK_CATEGORIES,
     TASK_TRANSITIONS,
-    aggregate_calvin,
-    calvin_chain_specs,
-    calvin_markdown,
     check_sequence,
-    evaluate_calvin,
     decode_chains,
     encode_chains,
     fnv1_32,

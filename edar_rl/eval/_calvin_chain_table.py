@@ -1,10 +1,10 @@
-"""The official 1000 CALVIN evaluation chains, as :func:`edar_rl.eval.calvin.generate_sequences` makes them.
+"""The official 1000 CALVIN evaluation chains, as :func:`edar_rl.eval.calvin_chains.generate_sequences` makes them.
 
-Packed by :func:`edar_rl.eval.calvin.encode_chains` (6 bytes per chain: index of the initial
-state in :func:`~edar_rl.eval.calvin.initial_states`, then 5 indices into
-:data:`~edar_rl.eval.calvin.TASK_TRANSITIONS`). Regenerate with::
+Packed by :func:`edar_rl.eval.calvin_chains.encode_chains` (6 bytes per chain: index of the initial
+state in :func:`~edar_rl.eval.calvin_chains.initial_states`, then 5 indices into
+:data:`~edar_rl.eval.calvin_chains.TASK_TRANSITIONS`). Regenerate with::
 
-    python -c "from edar_rl.eval.calvin import *; print(encode_chains(generate_sequences(1000)))"
+    python -c "from edar_rl.eval.calvin_chains import *; print(encode_chains(generate_sequences(1000)))"
 
 ``tests/eval/test_eval_calvin.py`` checks this table against the generator and against values
 from the original ``calvin_agent`` code.
