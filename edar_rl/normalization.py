@@ -30,6 +30,8 @@ from typing import Any, Literal
 import numpy as np
 import torch
 
+from edar_rl._errors import missing_key_error
+
 __all__ = ["FeatureStats", "NormalizationStats", "NormalizationMode"]
 
 NormalizationMode = Literal["mean_std", "quantile"]
@@ -109,7 +111,7 @@ class FeatureStats:
     def from_dict(cls, d: Mapping[str, Any]) -> FeatureStats:
         missing = [name for name in (*_FIELDS, "count") if name not in d]
         if missing:
-            raise KeyError(f"Feature statistics miss the fields {missing}; present: {sorted(d)}.")
+            raise missing_key_error(f"Feature statistics miss the fields {missing}", d, noun="Fields")
         return cls(
             **{name: torch.tensor(d[name], dtype=torch.float32) for name in _FIELDS},
             count=int(d["count"]),
@@ -144,7 +146,7 @@ class NormalizationStats:
         if mode not in ("mean_std", "quantile"):
             raise ValueError(f"Unknown normalisation mode {mode!r}: use 'mean_std' or 'quantile'.")
         if "action" not in features:
-            raise KeyError(f"NormalizationStats needs 'action' statistics; got features {sorted(features)}.")
+            raise missing_key_error("NormalizationStats needs 'action' statistics", features, noun="Features")
         self.features: dict[str, FeatureStats] = dict(features)
         self.mode: NormalizationMode = mode
         self.eps = float(eps)
@@ -179,10 +181,13 @@ class NormalizationStats:
         scale = torch.where(spread > self.eps, spread, torch.ones_like(spread))
         return center.clone(), scale
 
-    def _get(self, name: str, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def _affine_of(self, name: str) -> tuple[torch.Tensor, torch.Tensor]:
         if name not in self._affine:
-            raise KeyError(f"No normalisation statistics for {name!r}; available: {sorted(self._affine)}.")
-        center, scale = self._affine[name]
+            raise missing_key_error(f"No normalisation statistics for {name!r}", self._affine, noun="Features")
+        return self._affine[name]
+
+    def _get(self, name: str, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        center, scale = self._affine_of(name)
         if x.shape[-1] != center.shape[-1]:
             raise ValueError(
                 f"{name!r} has {x.shape[-1]} dimensions but its statistics have {center.shape[-1]}: "
@@ -195,9 +200,7 @@ class NormalizationStats:
 
         For transforms that apply the same map inside an env (TorchRL's ``ObservationNorm``).
         """
-        if name not in self._affine:
-            raise KeyError(f"No normalisation statistics for {name!r}; available: {sorted(self._affine)}.")
-        center, scale = self._affine[name]
+        center, scale = self._affine_of(name)
         return center.clone(), scale.clone()
 
     def normalize(self, name: str, x: torch.Tensor) -> torch.Tensor:
@@ -236,7 +239,7 @@ class NormalizationStats:
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> NormalizationStats:
         if "features" not in d:
-            raise KeyError(f"Not a NormalizationStats dict: no 'features' entry (keys: {sorted(d)}).")
+            raise missing_key_error("Not a NormalizationStats dict: no 'features' entry", d)
         return cls(
             {name: FeatureStats.from_dict(s) for name, s in d["features"].items()},
             mode=d.get("mode", "mean_std"),

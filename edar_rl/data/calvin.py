@@ -44,6 +44,7 @@ import torch
 import torch.nn.functional as F
 from tensordict import TensorDict
 
+from edar_rl._errors import missing_key_error
 from edar_rl.data.format import DatasetWriter
 from edar_rl.keys import ACTION_KEY, IMAGE_KEY, SIM_STATE_KEY, STATE_KEY
 
@@ -166,7 +167,7 @@ class CalvinReader:
             needed = [*self.views, "robot_obs", "scene_obs", self.action]
             missing = [k for k in needed if k not in z.files]
             if missing:
-                raise KeyError(f"{path} misses {missing}; arrays present: {sorted(z.files)}.")
+                raise missing_key_error(f"{path} misses {missing}", z.files, noun="Arrays")
             return {k: z[k] for k in needed}
 
     def _resize(self, img: np.ndarray) -> torch.Tensor:

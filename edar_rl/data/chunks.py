@@ -36,6 +36,7 @@ import torch.nn.functional as F
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import SliceSampler, TensorDictReplayBuffer, TensorStorage
 
+from edar_rl._errors import missing_key_error
 from edar_rl.data.format import EdarDataset
 from edar_rl.normalization import NormalizationStats
 from edar_rl.keys import (
@@ -174,9 +175,9 @@ class ChunkDataset:
         self.image_size = None
         if context == "images":
             if IMAGE_KEY not in present:
-                raise KeyError(
-                    f"context='images' but {self.dataset.path} has no {IMAGE_KEY} frames; keys present: "
-                    f"{sorted(map(str, present))}. Use context='sim_state' or 'tokens'."
+                raise missing_key_error(
+                    f"context='images' but {self.dataset.path} has no {IMAGE_KEY} frames", present,
+                    hint="Use context='sim_state' or 'tokens'.",
                 )
             self._images = _plain(frames.get(IMAGE_KEY))
             if views is not None:
@@ -194,10 +195,7 @@ class ChunkDataset:
                 token_cache = token_cache.tokens  # an edar_rl.vision.cache.FeatureCache
             if isinstance(token_cache, TensorDictBase):
                 if VISUAL_TOKENS_KEY not in token_cache.keys(include_nested=True):
-                    raise KeyError(
-                        f"token_cache has no {VISUAL_TOKENS_KEY}; keys present: "
-                        f"{sorted(map(str, token_cache.keys(include_nested=True, leaves_only=True)))}."
-                    )
+                    raise missing_key_error(f"token_cache has no {VISUAL_TOKENS_KEY}", token_cache)
                 token_cache = token_cache.get(VISUAL_TOKENS_KEY)
             if token_cache.ndim != 3 or token_cache.shape[0] != self.meta.num_frames:
                 raise ValueError(

@@ -49,6 +49,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import LazyMemmapStorage
 
+from edar_rl._errors import missing_key_error
 from edar_rl.checkpoint import atomic_write_json
 from edar_rl.normalization import NormalizationMode, NormalizationStats
 from edar_rl.keys import (
@@ -225,7 +226,7 @@ class DatasetWriter:
         present = set(frames.keys(include_nested=True, leaves_only=True))
         missing = [k for k in _REQUIRED_FRAME_KEYS if k not in present]
         if missing:
-            raise KeyError(f"Episode frames miss {missing}; keys present: {sorted(map(str, present))}.")
+            raise missing_key_error(f"Episode frames miss {missing}", present)
         keys = [k for k in (*_REQUIRED_FRAME_KEYS, *_OPTIONAL_FRAME_KEYS) if k in present]
         if not self._episodes:
             self._keys = keys

@@ -50,6 +50,7 @@ from tensordict import TensorDictBase
 from tensordict.utils import NestedKey, unravel_key
 from torchrl.envs import EnvBase, Transform, TransformedEnv
 
+from edar_rl._errors import missing_key_error
 from edar_rl.keys import (
     EXECUTED_CHUNK_KEY,
     EXECUTED_STEPS_KEY,
@@ -198,9 +199,9 @@ class LatentGymEnv(gym.Env):
         sizes = []
         for key in self.obs_keys:
             if key not in present:
-                raise KeyError(
-                    f"LatentGymEnv: observation {key!r} is not produced by the env; observations present: "
-                    f"{sorted(present, key=str)}. Pass obs_keys= (e.g. (STATE_KEY, SIM_STATE_KEY) for a raw env)."
+                raise missing_key_error(
+                    f"LatentGymEnv: observation {key!r} is not produced by the env", present, noun="Observations",
+                    hint="Pass obs_keys= (e.g. (STATE_KEY, SIM_STATE_KEY) for a raw env).",
                 )
             shape = tuple(obs_spec[key].shape)
             if key in self.pool_keys:
@@ -279,9 +280,7 @@ class LatentGymEnv(gym.Env):
         for key in self.obs_keys:
             value = td.get(key, None)
             if value is None:
-                raise KeyError(
-                    f"LatentGymEnv: the env returned no {key!r}; keys present: {sorted(td.keys(True, True), key=str)}."
-                )
+                raise missing_key_error(f"LatentGymEnv: the env returned no {key!r}", td)
             value = value.float()
             if key in self.pool_keys:
                 value = value.mean(-2)

@@ -70,6 +70,7 @@ from tensordict.utils import NestedKey, unravel_key
 from torchrl.data.tensor_specs import Bounded, Composite, Unbounded
 from torchrl.envs.transforms import Compose, MultiAction, Transform, TransformedEnv
 
+from edar_rl._errors import keys_present, missing_key_error
 from edar_rl.normalization import NormalizationStats
 from edar_rl.precision import Precision, autocast, check_precision
 from edar_rl.keys import (
@@ -90,10 +91,6 @@ NormalizationLike = NormalizationStats | Mapping[str, Any] | Callable[[torch.Ten
 
 #: Where :class:`LatentActionTransform` looks for the action statistics in ``edar.metadata``.
 METADATA_NORMALIZATION_KEYS = ("normalization", "action_normalization")
-
-
-def _keys_present(tensordict: TensorDictBase) -> list[NestedKey]:
-    return sorted(tensordict.keys(True, True), key=str)
 
 
 def _identity(x: torch.Tensor) -> torch.Tensor:
@@ -123,7 +120,7 @@ def resolve_action_unnormalizer(normalization: NormalizationLike | None, metadat
         else:
             raise ValueError(
                 "No action normalisation statistics: the EDAR checkpoint's metadata has none of "
-                f"{list(METADATA_NORMALIZATION_KEYS)} (keys present: {sorted(metadata)}). Pass "
+                f"{list(METADATA_NORMALIZATION_KEYS)} (keys present: {keys_present(metadata)}). Pass "
                 "normalization=NormalizationStats (from the training dataset's meta.json), or "
                 "normalization='identity' if the decoder outputs raw actions."
             )
@@ -237,9 +234,7 @@ class _ChunkExecutor(MultiAction):
         self._env_action_info()
         chunk = tensordict.get(self.chunk_key, None)
         if chunk is None:
-            raise KeyError(
-                f"{type(self).__name__}: no chunk at {self.chunk_key!r}; keys present: {_keys_present(tensordict)}."
-            )
+            raise missing_key_error(f"{type(self).__name__}: no chunk at {self.chunk_key!r}", tensordict)
         if chunk.shape[-2] != self.n_exec:
             raise ValueError(f"expected {self.n_exec} actions to execute, got a chunk of shape {tuple(chunk.shape)}.")
         if self.clip_actions and self._bounds is not None:
@@ -360,10 +355,8 @@ class _ChunkHead(Transform):
             if self.parent is None:
                 # Replay-buffer extend with data that carries no policy output: pass through.
                 return tensordict
-            raise KeyError(
-                f"{type(self.container).__name__ if self.container is not None else type(self).__name__}: the policy "
-                f"must write {self.input_key!r} before env.step; keys present: {_keys_present(tensordict)}."
-            )
+            owner = type(self.container).__name__ if self.container is not None else type(self).__name__
+            raise missing_key_error(f"{owner}: the policy must write {self.input_key!r} before env.step", tensordict)
         if not torch.isfinite(value).all():
             raise ValueError(
                 f"non-finite values (NaN/inf) at {self.input_key!r}: refusing to decode and execute them. "
@@ -398,10 +391,10 @@ class _LatentDecodeHead(_ChunkHead):
     def _context(self, tensordict: TensorDictBase, n: int, device: torch.device) -> torch.Tensor | None:
         ctx = tensordict.get(self.context_key, None)
         if ctx is None:
-            raise KeyError(
+            raise missing_key_error(
                 f"LatentActionTransform: this EDAR's decoder reads the current visual tokens at "
-                f"{self.context_key!r} (main-text mask), but they are missing; keys present: "
-                f"{_keys_present(tensordict)}. Append VisualTokens after LatentActionTransform, or pass context_key=."
+                f"{self.context_key!r} (main-text mask), but they are missing", tensordict,
+                hint="Append VisualTokens after LatentActionTransform, or pass context_key=.",
             )
         return ctx.reshape(n, *ctx.shape[-2:]).to(device)
 
@@ -615,17 +608,17 @@ class LatentActionTransform(_ChunkInterfaceTransform):
         if chunk is None:
             if self.missing_tolerance:
                 return tensordict
-            raise KeyError(
+            raise missing_key_error(
                 f"LatentActionTransform.forward encodes {self.chunk_key!r} into {self.latent_key!r}, but the "
-                f"tensordict has no {self.chunk_key!r}; keys present: {_keys_present(tensordict)}."
+                f"tensordict has no {self.chunk_key!r}", tensordict,
             )
         context = None
         if self.edar.config.encoder_context:
             context = tensordict.get(self.context_key, None)
             if context is None:
-                raise KeyError(
-                    f"LatentActionTransform.forward: this EDAR's encoder reads the visual tokens at "
-                    f"{self.context_key!r}; keys present: {_keys_present(tensordict)}."
+                raise missing_key_error(
+                    f"LatentActionTransform.forward: this EDAR's encoder reads the visual tokens at {self.context_key!r}",
+                    tensordict,
                 )
         tensordict.set(self.latent_key, self.encode(chunk, context))
         return tensordict

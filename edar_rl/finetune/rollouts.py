@@ -48,6 +48,7 @@ from torchrl.collectors import Collector
 from torchrl.data import LazyMemmapStorage, RandomSampler, TensorDictReplayBuffer
 from torchrl.envs.utils import ExplorationType
 
+from edar_rl._errors import missing_key_error
 from edar_rl import keys as K
 from edar_rl.checkpoint import atomic_write_json
 
@@ -197,9 +198,9 @@ def _select_transition(batch: TensorDictBase) -> TensorDictBase:
     needed = [_next(K.EXECUTED_CHUNK_KEY), K.LATENT_KEY if K.ACTION_CHUNK_KEY not in present else K.ACTION_CHUNK_KEY]
     missing = [k for k in needed if k not in present]
     if missing:
-        raise KeyError(
-            f"collected transitions lack {missing}: the env must be the agent's (LatentActionTransform / "
-            f"RawChunkTransform); keys present: {sorted(present, key=str)}."
+        raise missing_key_error(
+            f"collected transitions lack {missing}", present,
+            hint="The env must be the agent's (LatentActionTransform / RawChunkTransform).",
         )
     return batch.select(*keys).clone()
 
@@ -345,7 +346,7 @@ def episode_success(data: TensorDictBase, *, success_key: NestedKey = K.SUCCESS_
     nxt = _next(success_key)
     for key in (nxt, episode_key):
         if key not in keys:
-            raise KeyError(f"episode_success needs {key!r}; keys present: {sorted(keys, key=str)}.")
+            raise missing_key_error(f"episode_success needs {key!r}", keys)
     success = data.get(nxt).reshape(-1).bool()
     episode = data.get(episode_key).reshape(-1).long()
     ids, inverse = torch.unique(episode, return_inverse=True)

@@ -12,6 +12,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 
+from edar_rl._errors import missing_key_error
 from edar_rl import keys as K
 from edar_rl.modules.edar import EDAR
 
@@ -22,8 +23,7 @@ def get_entry(td: TensorDictBase, key: NestedKey, owner: str) -> torch.Tensor:
     """``td.get(key)`` that fails with the key name and the keys present."""
     value = td.get(key, default=None)
     if value is None:
-        present = sorted(str(k) for k in td.keys(include_nested=True, leaves_only=True))
-        raise KeyError(f"{owner} needs the entry {key!r}, which is missing. Keys present: {present}.")
+        raise missing_key_error(f"{owner} needs the entry {key!r}, which is missing", td)
     return value
 
 

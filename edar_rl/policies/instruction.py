@@ -33,6 +33,7 @@ from tensordict.utils import NestedKey
 from torchrl.data.tensor_specs import Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
+from edar_rl._errors import missing_key_error
 from edar_rl.keys import INSTRUCTION_EMBEDDING_KEY, INSTRUCTION_KEY
 
 __all__ = [
@@ -263,10 +264,7 @@ class InstructionEmbedding(Transform):
         if value is None:
             if self.missing_tolerance:
                 return tensordict
-            raise KeyError(
-                f"InstructionEmbedding: {in_key!r} not found; keys present: "
-                f"{sorted(tensordict.keys(True, True), key=str)}."
-            )
+            raise missing_key_error(f"InstructionEmbedding: {in_key!r} not found", tensordict)
         strings = _flatten_strings(value)
         shape = tensordict.batch_size
         if isinstance(strings, str):

@@ -60,6 +60,7 @@ from torchrl.data import ReplayBuffer, TensorStorage
 from torchrl.envs.transforms import Transform
 from tqdm.auto import tqdm
 
+from edar_rl._errors import missing_key_error
 from edar_rl.keys import (
     EPISODE_KEY,
     FUTURE_VISUAL_TOKENS_KEY,
@@ -196,9 +197,8 @@ class _FrameSource:
                 f"{tuple(source.batch_size)}; flatten episodes first (td.reshape(-1))."
             )
         if image_key not in source.keys(True, True):
-            raise KeyError(
-                f"build_feature_cache: image key {image_key!r} not found in the source. Keys "
-                f"present: {sorted(str(k) for k in source.keys(True, True))}. Pass image_key=."
+            raise missing_key_error(
+                f"build_feature_cache: image key {image_key!r} not found in the source", source, hint="Pass image_key=."
             )
         self.td = source
         self.image_key = image_key
@@ -678,9 +678,8 @@ class CachedVisualTokens(Transform):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         index = tensordict.get(self.index_key, None)
         if index is None:
-            raise KeyError(
-                f"CachedVisualTokens: frame index key {self.index_key!r} not found. Keys present: "
-                f"{sorted(str(k) for k in tensordict.keys(True, True))}. Pass index_key=."
+            raise missing_key_error(
+                f"CachedVisualTokens: frame index key {self.index_key!r} not found", tensordict, hint="Pass index_key=."
             )
         index = index.to(torch.long)
         if index.shape != tensordict.batch_size:

@@ -24,6 +24,7 @@ from tensordict.utils import NestedKey, unravel_key
 from torchrl.data.tensor_specs import Composite, TensorSpec, Unbounded
 from torchrl.envs.transforms import Transform
 
+from edar_rl._errors import missing_key_error
 from edar_rl.keys import IMAGE_KEY, SIM_STATE_KEY, VISUAL_TOKENS_KEY
 from edar_rl.vision.encoders import ImageEncoder, check_images
 
@@ -40,16 +41,6 @@ logger = logging.getLogger(__name__)
 #: (0:4), object 1 position + quaternion (4:11), object 2 position + quaternion
 #: (11:18), the previous frame's copy of those 18 values (18:36), goal (36:39).
 METAWORLD_STATE_SEGMENTS: tuple[tuple[int, int], ...] = ((0, 4), (4, 11), (11, 18), (18, 36), (36, 39))
-
-
-def _keys_present(tensordict: TensorDictBase) -> list:
-    return sorted((str(k) for k in tensordict.keys(True, True)))
-
-
-def _missing_key_error(owner: str, key: NestedKey, tensordict: TensorDictBase, hint: str) -> KeyError:
-    return KeyError(
-        f"{owner}: key {key!r} not found. Keys present: {_keys_present(tensordict)}. {hint}"
-    )
 
 
 def _next_key(key: NestedKey) -> tuple:
@@ -82,7 +73,9 @@ class _ContextTokens(Transform):
     def _tokenize(self, tensordict: TensorDictBase, source_key: NestedKey, tokens_key: NestedKey) -> None:
         source = tensordict.get(source_key, None)
         if source is None:
-            raise _missing_key_error(type(self).__name__, source_key, tensordict, self._missing_hint)
+            raise missing_key_error(
+                f"{type(self).__name__}: key {source_key!r} not found", tensordict, hint=self._missing_hint
+            )
         tensordict.set(tokens_key, self._apply_transform(source))
         if not self._keep_source:
             tensordict.exclude(source_key, inplace=True)
@@ -106,14 +99,10 @@ class _ContextTokens(Transform):
         if not isinstance(observation_spec, Composite) or self._source_key not in observation_spec.keys(
             True, True
         ):
-            present = (
-                sorted(str(k) for k in observation_spec.keys(True, True))
-                if isinstance(observation_spec, Composite)
-                else []
-            )
-            raise KeyError(
-                f"{type(self).__name__}: the observation spec has no {self._source_name} entry "
-                f"{self._source_key!r}. Keys present: {present}. {self._missing_hint}"
+            raise missing_key_error(
+                f"{type(self).__name__}: the observation spec has no {self._source_name} entry {self._source_key!r}",
+                observation_spec if isinstance(observation_spec, Composite) else [],
+                hint=self._missing_hint,
             )
         observation_spec[self.tokens_key] = self._token_spec(observation_spec[self._source_key])
         if not self._keep_source:

@@ -120,7 +120,7 @@ class TestLatentGymEnv:
         base = _base()
         with pytest.raises(ValueError, match="LatentActionTransform"):
             LatentGymEnv(base)
-        with pytest.raises(KeyError, match="edar_rl|observations present"):
+        with pytest.raises(KeyError, match="Observations present"):
             LatentGymEnv.from_edar(edar, base, obs_keys=(K.VISUAL_TOKENS_KEY,))
         with pytest.raises(ValueError, match="latent_bound"):
             LatentGymEnv.from_edar(edar, base, latent_bound=0.0)

@@ -233,7 +233,7 @@ class TestScriptedExpert:
 
         action = scripted_expert("push-v3")(np.zeros(39))
         assert action.shape == (4,) and action.dtype == np.float32 and np.abs(action).max() <= 1
-        with pytest.raises(KeyError, match="sim_state.*keys present"):
+        with pytest.raises(KeyError, match="sim_state.*Keys present"):
             MetaWorldExpertPolicy("push-v3")(TensorDict({"x": torch.zeros(1)}))
         noisy = MetaWorldExpertPolicy("push-v3", noise_std=0.5, generator=torch.Generator().manual_seed(0))
         out = noisy(TensorDict({SIM_STATE_KEY: torch.zeros(3, 39)}, batch_size=[3]))

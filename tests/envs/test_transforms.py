@@ -244,7 +244,7 @@ class TestLatentActionTransform:
 
     def test_missing_latent_names_key_and_lists_present(self, edar):
         env = _make_env(edar)
-        with pytest.raises(KeyError, match=r"must write \('edar', 'latent'\).*keys present.*count"):
+        with pytest.raises(KeyError, match=r"must write \('edar', 'latent'\).*Keys present.*count"):
             env.step(env.reset())
 
     def test_main_text_mask_decodes_with_current_visual_tokens(self):

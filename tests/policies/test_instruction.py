@@ -141,7 +141,7 @@ class TestInstructionEmbedding:
         t = InstructionEmbedding(HashedInstructionEncoder(8), in_key=("task", "text"), out_key=("task", "emb"))
         td = t(TensorDict({("task", "text"): NonTensorData("pick puck")}, []))
         assert td["task", "emb"].shape == (8,)
-        with pytest.raises(KeyError, match="not found; keys present"):
+        with pytest.raises(KeyError, match=r"not found\. Keys present"):
             t(TensorDict({"x": torch.zeros(1)}, []))
 
     def test_env_single_and_serial(self):

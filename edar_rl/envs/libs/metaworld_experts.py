@@ -17,6 +17,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 
+from edar_rl._errors import missing_key_error
 from edar_rl.envs.libs.metaworld import MetaWorldEnv, MetaWorldWrapper, _require_metaworld  # noqa: F401 - MetaWorldEnv: the examples
 from edar_rl.envs.libs.metaworld_tasks import check_task
 from edar_rl.keys import ACTION_KEY, SIM_STATE_KEY
@@ -101,9 +102,9 @@ class MetaWorldExpertPolicy(TensorDictModuleBase):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         sim = tensordict.get(self.sim_state_key, None)
         if sim is None:
-            raise KeyError(
-                f"MetaWorldExpertPolicy reads {self.sim_state_key!r}, which is missing; keys present: "
-                f"{list(tensordict.keys(True, True))}."
+            raise missing_key_error(
+                f"MetaWorldExpertPolicy reads {self.sim_state_key!r}, which is missing", tensordict,
+                hint="Pass sim_state_key= where the env writes the 39-d Meta-World observation.",
             )
         flat = sim.detach().to("cpu", torch.float64).reshape(-1, sim.shape[-1]).numpy()
         if len(self._experts) not in (1, flat.shape[0]):
