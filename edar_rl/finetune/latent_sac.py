@@ -72,6 +72,7 @@ from torchrl.modules import ProbabilisticActor, TanhNormal, ValueOperator
 from torchrl.objectives import SACLoss, SoftUpdate, ValueEstimators
 
 from edar_rl import keys as K
+from edar_rl._errors import missing_key_error
 from edar_rl.checkpoint import CheckpointError, atomic_write_json, load_checkpoint, save_checkpoint
 from edar_rl.finetune.rollouts import load_rollout_buffer, make_rollout_buffer, save_rollout_buffer
 from edar_rl.training import load_training_state, save_training_state
@@ -91,19 +92,19 @@ __all__ = [
     "AgentSteeringEnvFactory",
     "MetaWorldRawEnvFactory",
     "agent_observation_keys",
+    "ActionSpace",
+    "train_metaworld_sac",
 ]
 
 logger = logging.getLogger(__name__)
 
 SteeringMode = Literal["noise", "latent"]
+#: What the SAC actor of :func:`train_metaworld_sac` chooses: the flow's noise, a latent residual, or raw actions.
+ActionSpace = Literal["noise", "latent", "raw"]
 #: DSRL's half-width of the noise box (``action_magnitude`` in the authors' robomimic configs).
 DSRL_NOISE_BOUND = 1.5
 _ACTOR_KIND = "latent_sac_actor"
 _CHECKPOINT = "checkpoint"
-
-
-def _keys_present(td: TensorDictBase) -> list:
-    return sorted(td.keys(True, True), key=str)
 
 
 def _next(key: NestedKey) -> tuple[str, ...]:
@@ -210,10 +211,10 @@ class FlowSteeringTransform(Transform):
         for name, key in self._conditions.items():
             value = tensordict.get(key, None)
             if value is None:
-                raise KeyError(
-                    f"FlowSteeringTransform: the flow policy conditions on {key!r}, which is missing; keys present: "
-                    f"{_keys_present(tensordict)}. Append this transform last (after the observation transforms), "
-                    "or pass context_key=/state_key=/instruction_key=."
+                raise missing_key_error(
+                    f"FlowSteeringTransform: the flow policy conditions on {key!r}, which is missing", tensordict,
+                    hint="Append this transform last (after the observation transforms), or pass "
+                    "context_key=/state_key=/instruction_key=.",
                 )
             cond[name] = value
         a = action.reshape(*action.shape[:-1], *self.latent_shape).to(self.policy.target_loc)  # (*B, K, d)
@@ -225,8 +226,7 @@ class FlowSteeringTransform(Transform):
     def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = tensordict.get(self.action_key, None)
         if action is None:
-            raise KeyError(f"FlowSteeringTransform: no RL action at {self.action_key!r}; keys present: "
-                           f"{_keys_present(tensordict)}.")
+            raise missing_key_error(f"FlowSteeringTransform: no RL action at {self.action_key!r}", tensordict)
         tensordict.set(self.latent_key, self.latent(action, tensordict).to(action.device))
         return tensordict
 
@@ -243,9 +243,9 @@ class FlowSteeringTransform(Transform):
     def transform_input_spec(self, input_spec: Composite) -> Composite:
         actions = input_spec["full_action_spec"]
         if self.latent_key not in actions.keys(True, True):
-            raise KeyError(
-                f"FlowSteeringTransform: the env has no latent action {self.latent_key!r} to steer; its actions are "
-                f"{list(actions.keys(True, True))}. Append LatentActionTransform (agent.wrap_env) before this one."
+            raise missing_key_error(
+                f"FlowSteeringTransform: the env has no latent action {self.latent_key!r} to steer", actions,
+                noun="Actions", hint="Append LatentActionTransform (agent.wrap_env) before this one.",
             )
         device = actions[self.latent_key].device
         del actions[self.latent_key]
@@ -335,8 +335,8 @@ def _input_shapes(env: EnvBase, keys: Sequence[NestedKey]) -> list[tuple[int, ..
     shapes = []
     for key in keys:
         if key not in present:
-            raise KeyError(f"observation {key!r} is not produced by the env; observations present: "
-                           f"{sorted(present, key=str)}. Pass obs_keys=.")
+            raise missing_key_error(f"observation {key!r} is not produced by the env", present,
+                                    noun="Observations", hint="Pass obs_keys=.")
         shapes.append(tuple(spec[key].shape[len(env.batch_size):]))
     return shapes
 
@@ -578,8 +578,8 @@ class LatentSACTrainer:
             shapes = _input_shapes(probe, self.obs_keys)
             actions = probe.full_action_spec
             if self.action_key not in actions.keys(True, True):
-                raise KeyError(f"the env has no action {self.action_key!r}; its actions are "
-                               f"{list(actions.keys(True, True))}. Pass action_key=.")
+                raise missing_key_error(f"the env has no action {self.action_key!r}", actions, noun="Actions",
+                                        hint="Pass action_key=.")
             action_spec = actions[self.action_key]
             self._has_executed_steps = _next(K.EXECUTED_STEPS_KEY) in probe.fake_tensordict().keys(True, True)
         finally:
@@ -747,7 +747,7 @@ class LatentSACTrainer:
                 needed.append(_next(K.SUCCESS_KEY))
             missing = [k for k in needed if k not in present]
             if missing:
-                raise KeyError(f"collected transitions lack {missing}; keys present: {sorted(present, key=str)}.")
+                raise missing_key_error(f"collected transitions lack {missing}", present)
             self._stored_keys = [k for k in wanted if k in present]
         return batch.select(*self._stored_keys).reshape(-1).clone()
 
@@ -966,3 +966,102 @@ class MetaWorldRawEnvFactory:
         seed = self.seed + episode if self.seed_per_episode else self.seed
         return MetaWorldEnv(self.task, seed=seed, episode_index=self.episode_offset + episode, render=False,
                             camera_names=None, max_episode_steps=self.max_episode_steps, terminate_on_success=True)
+
+
+def train_metaworld_sac(
+    task: str,
+    *,
+    out_dir: str | Path,
+    agent: Any = None,
+    action_space: ActionSpace = "noise",
+    env_steps: int = 50_000,
+    noise_bound: float = DSRL_NOISE_BOUND,
+    residual_scale: float = 0.5,
+    episode_offset: int = 100,
+    max_episode_steps: int = 500,
+    eval_episodes: int = 10,
+    eval_seed: int = 1000,
+    eval_every: int = 5_000,
+    checkpoint_every: int = 5_000,
+    gamma_env: float = 0.99,
+    reward_scale: float = 1.0,
+    success_bonus: float | None = None,
+    max_step_reward: float = 10.0,
+    hidden: int = 256,
+    depth: int = 3,
+    num_qvalue_nets: int = 2,
+    lr: float = 3e-4,
+    batch_size: int = 256,
+    utd_ratio: int = 4,
+    tau: float = 0.005,
+    alpha_init: float = 1.0,
+    target_entropy: float | Literal["auto"] = "auto",
+    buffer_size: int = 100_000,
+    learning_starts: int = 256,
+    seed: int = 0,
+    tensorboard: bool = False,
+) -> dict[str, Any]:
+    """SAC on one Meta-World task, in the agent's noise / latent space or on raw actions; resumable.
+
+    Training runs on goals ``episode_offset, episode_offset + 1, ...``; the evaluation on goals
+    ``0 .. eval_episodes - 1`` with seeds ``eval_seed + i`` under deterministic exploration (the
+    project's Meta-World protocol), at env step 0 (the starting policy: ``a = 0`` is the BC
+    policy's deterministic sample in the latent spaces) and every ``eval_every`` env steps.
+
+    Args:
+        task: Meta-World task name.
+        out_dir: the run folder (a rerun resumes it).
+        agent: the :class:`~edar_rl.pipeline.Agent` to steer (not needed for ``action_space="raw"``).
+        action_space: ``"noise"`` (DSRL), ``"latent"`` (residual around the BC prediction) or ``"raw"``
+            (SAC from scratch on one-step actions, the baseline a user would try first).
+        env_steps: simulator steps of training.
+        noise_bound, residual_scale: see :class:`FlowSteeringTransform`.
+        episode_offset: first training goal.
+        max_episode_steps: env steps per episode (success ends it earlier).
+        eval_episodes, eval_seed, eval_every: the periodic evaluation.
+        checkpoint_every: env steps between checkpoints.
+        gamma_env: discount per env step (per RL step: ``gamma_env ** n`` for ``n`` env steps per action).
+        reward_scale: factor on the task reward.
+        success_bonus: added at success; ``None``: :func:`absorbing_success_bonus` with ``max_step_reward``.
+        max_step_reward: the task's largest reward per env step (Meta-World v3: 10).
+        hidden, depth, num_qvalue_nets, lr, batch_size, utd_ratio, tau, alpha_init, target_entropy,
+        buffer_size, learning_starts, seed, tensorboard: see :class:`LatentSACTrainer`.
+
+    Returns:
+        The trainer's summary plus ``task``, ``action_space`` and ``wall_s``.
+    """
+    import time
+
+    if action_space not in ("noise", "latent", "raw"):
+        raise ValueError(f"action_space must be 'noise', 'latent' or 'raw', got {action_space!r}.")
+    t0 = time.perf_counter()
+    if action_space == "raw":
+        steps_per_action = 1
+        train_envs = MetaWorldRawEnvFactory(task, episode_offset=episode_offset, seed=seed,
+                                            max_episode_steps=max_episode_steps)
+        eval_envs = MetaWorldRawEnvFactory(task, seed=eval_seed, seed_per_episode=True,
+                                           max_episode_steps=max_episode_steps)
+        obs_keys, action_key = [K.STATE_KEY, K.SIM_STATE_KEY], K.ACTION_KEY
+    else:
+        if agent is None:
+            raise ValueError(f"action_space={action_space!r} steers an agent's flow policy: pass agent=.")
+        steps_per_action = int(agent.n_exec)
+        steer = dict(mode=action_space, noise_bound=noise_bound, residual_scale=residual_scale,
+                     max_episode_steps=max_episode_steps)
+        train_envs = AgentSteeringEnvFactory(agent, task, episode_offset=episode_offset, seed=seed, **steer)
+        eval_envs = AgentSteeringEnvFactory(agent, task, seed=eval_seed, seed_per_episode=True, **steer)
+        obs_keys, action_key = agent_observation_keys(agent), K.STEERING_ACTION_KEY
+    if success_bonus is None:
+        success_bonus = absorbing_success_bonus(reward_scale=reward_scale, max_step_reward=max_step_reward,
+                                                gamma_env=gamma_env, steps_per_action=steps_per_action)
+    evaluator = EpisodeEvaluator(eval_envs, range(eval_episodes),
+                                 max_steps=math.ceil(max_episode_steps / steps_per_action) + 1)
+    trainer = LatentSACTrainer(
+        train_envs, out_dir=out_dir, obs_keys=obs_keys, action_key=action_key, hidden=hidden, depth=depth,
+        num_qvalue_nets=num_qvalue_nets, lr=lr, batch_size=batch_size, utd_ratio=utd_ratio,
+        gamma=gamma_env**steps_per_action, tau=tau, alpha_init=alpha_init, target_entropy=target_entropy,
+        reward_scale=reward_scale, success_bonus=success_bonus, buffer_size=buffer_size,
+        learning_starts=learning_starts, seed=seed, evaluator=evaluator, tensorboard=tensorboard,
+    )
+    summary = trainer.train(env_steps, eval_every=eval_every, checkpoint_every=checkpoint_every)
+    return {"task": task, "action_space": action_space, **summary, "wall_s": time.perf_counter() - t0}

@@ -99,7 +99,7 @@ class TestFlowSteeringTransform:
         with pytest.raises(ValueError, match="noise_bound"):
             FlowSteeringTransform(policy, noise_bound=0.0)
         t = FlowSteeringTransform(policy, state_key=K.STATE_KEY)
-        with pytest.raises(KeyError, match="observation.*keys present"):
+        with pytest.raises(KeyError, match="observation.*Keys present"):
             t.inv(TensorDict({K.STEERING_ACTION_KEY: torch.zeros(1, 4)}, [1]))
         with pytest.raises(KeyError, match="no RL action"):
             t.inv(TensorDict({K.STATE_KEY: torch.zeros(1, 2)}, [1]))
@@ -228,7 +228,7 @@ class TestLatentSACTrainer:
             load_sac_actor(tmp_path / "checkpoint")
 
     def test_missing_observation_is_named(self, parts, tmp_path):
-        with pytest.raises(KeyError, match="observations present"):
+        with pytest.raises(KeyError, match="Observations present"):
             _trainer(parts, tmp_path, obs_keys=[K.SIM_STATE_KEY])
 
     @pytest.mark.slow
