@@ -15,10 +15,14 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import tempfile
 import time
 from pathlib import Path
+
+# MuJoCo picks its GL backend when torchrl first imports it; the collection renders headless.
+os.environ.setdefault("MUJOCO_GL", "egl")
 
 import torch
 from tensordict import MemoryMappedTensor
