@@ -97,3 +97,20 @@ def test_bf16_training_step_matches_fp32():
     (l32, g32), (l16, g16) = results["fp32"], results["bf16"]
     assert abs(l16.item() - l32.item()) / l32.item() < 2e-2
     assert torch.nn.functional.cosine_similarity(g16, g32, dim=0) > 0.99
+
+
+def test_cpu_autocast_keeps_attention_in_fp32(monkeypatch):
+    """CPU bf16 flash attention is several times slower than fp32 at these lengths: blocks run it in fp32."""
+    from edar_rl.modules import blocks
+
+    seen = []
+    sdpa = blocks.F.scaled_dot_product_attention
+    monkeypatch.setattr(blocks.F, "scaled_dot_product_attention",
+                        lambda q, k, v, **kw: seen.append(q.dtype) or sdpa(q, k, v, **kw))
+    attn = blocks.SelfAttention(16, 2)
+    x = torch.randn(3, 5, 16)
+    ref = attn(x)
+    with autocast("bf16"):
+        out = attn(x)
+    assert seen == [torch.float32, torch.float32]
+    assert out.dtype == torch.bfloat16 and _rel(out.float(), ref) < 3e-2

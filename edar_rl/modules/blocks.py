@@ -54,7 +54,13 @@ class SelfAttention(nn.Module):
             - q: ``(B, heads, Lq, Dh)``; k, v: ``(B, heads, Lk, Dh)``; mask ``(Lq, Lk)`` or ``None``
             - output: ``(B, Lq, heads * Dh)``
         """
-        out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)  # (B, heads, Lq, Dh)
+        if q.device.type == "cpu" and torch.is_autocast_enabled("cpu"):
+            # CPU bf16 attention is slower than fp32 at these lengths (fwd+bwd of 64x4x28x32: flash 58-79 ms
+            # vs 13 ms fp32, benchmarks/RESULTS.md §3.1): under CPU autocast attention runs in fp32.
+            with torch.autocast("cpu", enabled=False):
+                out = F.scaled_dot_product_attention(q.float(), k.float(), v.float(), attn_mask=mask)
+        else:
+            out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)  # (B, heads, Lq, Dh)
         B, _, Lq, _ = q.shape
         return self.proj(out.transpose(1, 2).reshape(B, Lq, -1))
 

@@ -95,6 +95,22 @@ class TestEDARLoss:
             sched.step()
         assert math.isclose(optim.param_groups[0]["lr"], 1e-5, rel_tol=1e-6)
 
+    def test_fused_adam_is_the_loop_update(self):
+        torch.manual_seed(0)
+        fused_model, loop_model = make(), make()
+        loop_model.load_state_dict(fused_model.state_dict())
+        fused, _ = make_edar_optimizer(fused_model, total_steps=10, lr=1e-2)
+        loop, _ = make_edar_optimizer(loop_model, total_steps=10, lr=1e-2, fused=False)
+        assert fused.defaults["fused"] and not loop.defaults["fused"]
+        for _ in range(5):
+            grads = [torch.randn_like(p) for p in fused_model.parameters()]
+            for model, opt in ((fused_model, fused), (loop_model, loop)):
+                for p, g in zip(model.parameters(), grads, strict=True):
+                    p.grad = g.clone()
+                opt.step()
+        for a, b in zip(fused_model.parameters(), loop_model.parameters(), strict=True):
+            torch.testing.assert_close(a, b, atol=1e-6, rtol=1e-6)
+
 
 def _synthetic_effect_task(gen: torch.Generator, b: int, scenes: torch.Tensor, chunks: torch.Tensor,
                            effects: torch.Tensor) -> TensorDict:
