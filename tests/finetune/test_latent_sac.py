@@ -294,3 +294,19 @@ class TestMetaWorld:
                                    depth=1, batch_size=8, learning_starts=4, utd_ratio=1)
         summary = trainer.train(20)
         assert summary["env_steps"] == 20 and summary["rl_steps"] == 20 and summary["updates"] == 17
+
+    def test_train_metaworld_sac_evaluates_on_the_protocol_goals(self, tmp_path):
+        from edar_rl.finetune.latent_sac import train_metaworld_sac
+
+        summary = train_metaworld_sac("reach-v3", out_dir=tmp_path, action_space="raw", env_steps=20, eval_episodes=1,
+                                      eval_every=20, max_episode_steps=10, hidden=32, depth=1, batch_size=8,
+                                      learning_starts=4, utd_ratio=1)
+        assert summary["action_space"] == "raw" and summary["env_steps"] == 20
+        assert [e["env_steps"] for e in summary["evals"]] == [0, 20]
+        assert summary["config"]["gamma"] == pytest.approx(0.99)  # one env step per raw action
+        # the absorbing bonus: 10 per step forever at gamma 0.99
+        assert summary["config"]["success_bonus"] == pytest.approx(10.0 / (1 - 0.99))
+        with pytest.raises(ValueError, match="pass agent="):
+            train_metaworld_sac("reach-v3", out_dir=tmp_path / "x", action_space="noise")
+        with pytest.raises(ValueError, match="action_space"):
+            train_metaworld_sac("reach-v3", out_dir=tmp_path / "x", action_space="actions")
