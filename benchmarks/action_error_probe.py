@@ -98,8 +98,7 @@ def _markdown(res: dict[str, Any]) -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
-    from edar_rl.pipeline import ContextSpec, load_agent_cached, make_instruction_encoder
-    from recipes.utils import make_chunk_dataset, sample_batch
+    from edar_rl.pipeline import ContextSpec, load_agent_cached, make_chunk_dataset, make_instruction_encoder, sample_batch
 
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--compare-dir", required=True)

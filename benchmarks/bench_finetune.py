@@ -75,7 +75,7 @@ def starting_agent(a: argparse.Namespace, work: Path) -> tuple[Path, Path]:
 def evaluate(agent_dir: Path, out: Path, a: argparse.Namespace) -> dict:
     from omegaconf import OmegaConf
 
-    from recipes import evaluate as ev
+    from edar_rl.recipes import evaluate as ev
 
     cfg = OmegaConf.create({"agent_dir": str(agent_dir), "tasks": list(a.tasks), "episodes_per_task": a.eval_episodes,
                             "seed": 1000, "max_episode_steps": a.max_steps, "num_workers": a.workers,

@@ -64,11 +64,13 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from torch import nn
 from tqdm.auto import tqdm
 
-if __package__ in (None, ""):  # run as a script: make `benchmarks.` and `recipes.` importable
+if __package__ in (None, ""):  # run as a script: make `benchmarks.` importable
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from edar_rl.pipeline import MLPAgent  # noqa: E402 - the peer's agent, re-exported for the harness's users
+from edar_rl.policies.mlp import MLPChunkPolicy  # noqa: E402
 
 __all__ = [
     "DEFAULT_TASKS",
@@ -164,146 +166,29 @@ SCALES: dict[str, dict[str, Any]] = {
 
 
 # ----------------------------------------------------------------------------------------------
-# The MLP peer
+# The MLP peer (the library's edar_rl.policies.MLPChunkPolicy, trained by edar_rl.trainer.train_mlp)
 # ----------------------------------------------------------------------------------------------
-class MLPChunkPolicy(nn.Module):
-    """Plain chunked behaviour cloning: ``[state, flat context, instruction] -> [H, A]`` (normalised).
-
-    Args:
-        state_dim: proprio dimension ``S``.
-        context_shape: ``(N, D)`` of the context tokens (flattened to ``N * D``).
-        instruction_dim: instruction embedding width ``E``.
-        chunk_size: ``H``.
-        action_dim: ``A``.
-        hidden_dim: width of the hidden layers.
-        depth: number of hidden layers.
-
-    Examples:
-        >>> p = MLPChunkPolicy(4, (2, 8), 16, 8, 4)
-        >>> p(torch.zeros(3, 2, 8), torch.zeros(3, 4), torch.zeros(3, 16)).shape
-        torch.Size([3, 8, 4])
-    """
-
-    interface = "raw_chunk"  # what Agent.metadata records: it acts through RawChunkTransform
-
-    def __init__(self, state_dim: int, context_shape: Sequence[int], instruction_dim: int, chunk_size: int,
-                 action_dim: int, hidden_dim: int = 256, depth: int = 3) -> None:
-        super().__init__()
-        self.config = dict(state_dim=int(state_dim), context_shape=[int(c) for c in context_shape],
-                           instruction_dim=int(instruction_dim), chunk_size=int(chunk_size),
-                           action_dim=int(action_dim), hidden_dim=int(hidden_dim), depth=int(depth))
-        n_in = state_dim + math.prod(context_shape) + instruction_dim
-        layers: list[nn.Module] = []
-        for i in range(depth):
-            layers += [nn.Linear(n_in if i == 0 else hidden_dim, hidden_dim), nn.GELU()]
-        layers.append(nn.Linear(hidden_dim if depth else n_in, chunk_size * action_dim))
-        self.net = nn.Sequential(*layers)
-        self.metadata: dict[str, Any] = {}
-
-    def forward(self, context: torch.Tensor, state: torch.Tensor, instruction: torch.Tensor) -> torch.Tensor:
-        batch = state.shape[:-1]
-        x = torch.cat([state, context.flatten(-2), instruction], dim=-1)
-        return self.net(x).reshape(*batch, self.config["chunk_size"], self.config["action_dim"])
-
-_MLP_KIND = "mlp_chunk_policy"
-
-
-def _agent_base():
-    from edar_rl.pipeline import Agent
-
-    return Agent
-
-
-class MLPAgent(_agent_base()):
-    """An :class:`edar_rl.pipeline.Agent` whose policy is an :class:`MLPChunkPolicy` (no EDAR).
-
-    Everything past the policy is the Agent's: ``RawChunkTransform`` with the dataset's action
-    statistics, the same observation transforms, ``make_metaworld_env``.
-    """
-
-    def actor(self):
-        from tensordict.nn import TensorDictModule
-
-        from edar_rl import keys as K
-
-        return TensorDictModule(self.policy, in_keys=[K.VISUAL_TOKENS_KEY, K.STATE_NORM_KEY,
-                                                      K.INSTRUCTION_EMBEDDING_KEY], out_keys=[K.ACTION_CHUNK_KEY])
-
-    def save_pretrained(self, path: str | Path) -> Path:
-        from edar_rl.checkpoint import save_checkpoint
-
-        save_checkpoint(path, self.policy.state_dict(), kind=_MLP_KIND, config=self.policy.config,
-                        metadata=self.metadata())
-        return Path(path)
-
-    @classmethod
-    def from_pretrained(cls, path: str | Path) -> MLPAgent:
-        from edar_rl.checkpoint import load_checkpoint
-        from edar_rl.normalization import NormalizationStats
-        from edar_rl.pipeline import ContextSpec
-
-        ckpt = load_checkpoint(path, kind=_MLP_KIND)
-        policy = MLPChunkPolicy(**ckpt.config)
-        ckpt.load_into(policy)
-        meta = ckpt.metadata
-        return cls(policy, None, context=ContextSpec.from_dict(meta["context"]),
-                   normalization=NormalizationStats.from_dict(meta["normalization"]),
-                   instruction=meta["instruction"], n_exec=meta["n_exec"], chunk_size=meta["chunk_size"],
-                   action_dim=meta["action_dim"])
-
-
 def train_mlp(cfg, *, hidden_dim: int, depth: int) -> dict[str, Any]:
     """Train the MLP peer with the stage-2 data, budget and batch of ``cfg`` (a ``train_policy`` config).
 
     Returns:
         ``{"agent_dir", "steps", "train/..."}``; the agent folder loads with :class:`MLPAgent`.
     """
-    from edar_rl import keys as K
-    from edar_rl.pipeline import make_instruction_encoder
-    from recipes.utils import (context_shape, make_chunk_dataset, make_context_spec, make_instruction_config,
-                               run_training, sample_batch, seed_everything, write_json)
+    from edar_rl.pipeline import make_chunk_dataset
+    from edar_rl.recipes.utils import logger_kwargs, make_context_spec, make_instruction_config
+    from edar_rl.trainer import seed_everything
+    from edar_rl.trainer import train_mlp as _train_mlp
 
     seed_everything(int(cfg.seed))
-    out_dir = Path(cfg.out_dir)
     spec = make_context_spec(cfg.context)
     ds = make_chunk_dataset(cfg.data.dir, spec, chunk_size=int(cfg.data.chunk_size), seed=int(cfg.seed),
                             progress=False)
-    action_dim = ds.normalizer.features["action"].dim
-    instruction = make_instruction_config(cfg.policy)
-    table = make_instruction_encoder(**instruction).encode(list(ds.instructions)).float()
-    policy = MLPChunkPolicy(ds.normalizer.features["state"].dim, context_shape(ds, spec), table.shape[-1],
-                            ds.chunk_size, action_dim, hidden_dim=hidden_dim, depth=depth)
-
-    class Loss(torch.nn.Module):
-        def __init__(self, net):
-            super().__init__()
-            self.net = net
-
-        def forward(self, batch):
-            pred = self.net(batch.get(K.VISUAL_TOKENS_KEY), batch.get(K.STATE_NORM_KEY),
-                            table[batch.get(K.TASK_KEY).long().reshape(-1)])
-            err = (pred - batch.get(K.ACTION_CHUNK_KEY)).pow(2).mean(-1)
-            pad = batch.get(K.ACTION_IS_PAD_KEY, default=None)
-            if pad is None:
-                return {"loss_mse": err.mean()}
-            keep = (~pad).float()
-            return {"loss_mse": (err * keep).sum() / keep.sum().clamp_min(1.0)}
-
     o = cfg.policy_optim
-    optim = torch.optim.AdamW(policy.parameters(), lr=float(o.lr), betas=tuple(o.betas),
-                              weight_decay=float(o.weight_decay))
-    sched = torch.optim.lr_scheduler.CosineAnnealingLR(optim, T_max=int(o.steps), eta_min=float(o.final_lr))
-    gen = torch.Generator().manual_seed(int(cfg.seed) + 1)
-    last = run_training(model=policy, loss_fn=Loss(policy), optimizer=optim, scheduler=sched,
-                        next_batch=lambda: sample_batch(ds, spec, int(o.batch_size), gen), steps=int(o.steps),
-                        out_dir=out_dir, generators={"data": gen}, logger_cfg=cfg.logger, desc="train-mlp",
-                        grad_clip=1.0, seed=int(cfg.seed))
-    agent = MLPAgent(policy, None, context=spec, normalization=ds.normalizer, instruction=instruction,
-                     n_exec=int(cfg.policy.n_exec), chunk_size=ds.chunk_size, action_dim=action_dim)
-    agent.save_pretrained(out_dir / "agent")
-    summary = {"agent_dir": str(out_dir / "agent"), "interface": "mlp", "steps": int(o.steps), **last}
-    write_json(out_dir / "summary.json", summary)
-    return summary
+    return _train_mlp(ds, context=spec, out_dir=cfg.out_dir, hidden_dim=hidden_dim, depth=depth,
+                      instruction=make_instruction_config(cfg.policy), n_exec=int(cfg.policy.n_exec),
+                      steps=int(o.steps), batch_size=int(o.batch_size), lr=float(o.lr), final_lr=float(o.final_lr),
+                      betas=tuple(o.betas), weight_decay=float(o.weight_decay), seed=int(cfg.seed),
+                      **logger_kwargs(cfg.logger))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -345,7 +230,7 @@ def _train_cell(plan: _Plan, variant: str, seed: int) -> dict[str, Any]:
     """Stage 1 (if any) and stage 2 of one cell; each step skipped when its summary exists."""
     torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")))
     from edar_rl.cli import compose_config
-    from recipes import train_edar, train_policy
+    from edar_rl.recipes import train_edar, train_policy
 
     v = VARIANTS[variant]
     cell = plan.cell_dir(variant, seed)
@@ -418,7 +303,8 @@ def _build_feature_cache(plan: _Plan) -> float:
     one builder (``build_feature_cache`` also locks, so a cell started elsewhere stays safe).
     """
     from edar_rl.cli import compose_config
-    from recipes.utils import make_chunk_dataset, make_context_spec
+    from edar_rl.pipeline import make_chunk_dataset
+    from edar_rl.recipes.utils import make_context_spec
 
     t0 = time.perf_counter()
     cfg = compose_config("train_edar", [*SCALES[plan.scale]["edar"], *plan.common(0)])

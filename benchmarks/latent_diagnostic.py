@@ -54,7 +54,7 @@ def sample_chunks(data_dir: str | Path, spec, *, chunk_size: int, num: int, seed
     Returns:
         ``{"actions": [M, H, A], "context": [M, N, D], "task": [M], "scene": [M, *]}`` (normalised).
     """
-    from recipes.utils import make_chunk_dataset, sample_batch
+    from edar_rl.pipeline import make_chunk_dataset, sample_batch
 
     ds = make_chunk_dataset(data_dir, spec, chunk_size=chunk_size, seed=seed, progress=False)
     gen = torch.Generator().manual_seed(seed)

@@ -13,35 +13,55 @@ Usage::
     edar-rl <command> --cfg                        # print the composed config and exit
 
 Arguments after the command are Hydra overrides of the recipe's config
-(``recipes/config/<command>.yaml``).
+(``recipes/config/<command>.yaml``, installed as ``edar_rl/recipes/config``).
 """
 
 from __future__ import annotations
 
 import argparse
-import importlib
 import logging
 import os
 import sys
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
-__all__ = ["main", "compose_config", "COMMANDS"]
+__all__ = ["main", "compose_config", "config_dir", "recipe_main", "COMMANDS"]
 
-#: command -> (recipe module, default config name)
+#: command -> (recipe module in :mod:`edar_rl.recipes`, default config name)
 COMMANDS: dict[str, tuple[str, str]] = {
-    "collect": ("recipes.collect", "collect"),
-    "train-edar": ("recipes.train_edar", "train_edar"),
-    "train-policy": ("recipes.train_policy", "train_policy"),
-    "evaluate": ("recipes.evaluate", "evaluate"),
-    "demo": ("recipes.demo", "demo"),
-    "finetune": ("recipes.finetune", "finetune"),
+    "collect": ("collect", "collect"),
+    "train-edar": ("train_edar", "train_edar"),
+    "train-policy": ("train_policy", "train_policy"),
+    "evaluate": ("evaluate", "evaluate"),
+    "demo": ("demo", "demo"),
+    "finetune": ("finetune", "finetune"),
 }
 
 
 def config_dir() -> Path:
-    import recipes
+    """The recipes' Hydra config folder (``recipes/config`` in the checkout)."""
+    from edar_rl import recipes
 
     return Path(recipes.__file__).resolve().parent / "config"
+
+
+def recipe_main(command: str) -> Callable[[Any], Any]:
+    """The ``main(cfg)`` of ``command``'s recipe (imported on demand: each pulls in torch and its stack)."""
+    module = COMMANDS[command][0]
+    if module == "collect":
+        from edar_rl.recipes.collect import main
+    elif module == "train_edar":
+        from edar_rl.recipes.train_edar import main
+    elif module == "train_policy":
+        from edar_rl.recipes.train_policy import main
+    elif module == "evaluate":
+        from edar_rl.recipes.evaluate import main
+    elif module == "demo":
+        from edar_rl.recipes.demo import main
+    else:
+        from edar_rl.recipes.finetune import main
+    return main
 
 
 def compose_config(config_name: str, overrides: list[str] | None = None):
@@ -60,8 +80,19 @@ def _headless_defaults() -> None:
         os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
 
 
+def _computing_processes(command: str, cfg: Any) -> int:
+    # Processes of this command that compute at once: its workers (collect / evaluate; each pins one
+    # thread, the main process waits), else the torchrun ranks on this node (1 without torchrun).
+    if command in ("collect", "evaluate"):
+        return max(1, int(cfg.get("num_workers", 1) or 1))
+    return max(1, int(os.environ.get("LOCAL_WORLD_SIZE", "1")))
+
+
 def main(argv: list[str] | None = None) -> int:
+    from edar_rl.threads import configure_threads, passive_openmp_defaults
+
     _headless_defaults()
+    passive_openmp_defaults()  # before torch loads its OpenMP runtime (the recipes import it)
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = argparse.ArgumentParser(prog="edar-rl", description=__doc__.split("\n\n")[0])
     parser.add_argument("command", choices=sorted([*COMMANDS, "summary"]))
@@ -76,14 +107,14 @@ def main(argv: list[str] | None = None) -> int:
 
         return int(summary_main(args.overrides) or 0)
 
-    module_name, default_config = COMMANDS[args.command]
-    cfg = compose_config(args.config or default_config, args.overrides)
+    cfg = compose_config(args.config or COMMANDS[args.command][1], args.overrides)
     if args.cfg:
         from omegaconf import OmegaConf
 
         sys.stdout.write(OmegaConf.to_yaml(cfg))
         return 0
-    importlib.import_module(module_name).main(cfg)
+    configure_threads(processes=_computing_processes(args.command, cfg))
+    recipe_main(args.command)(cfg)
     return 0
 
 

@@ -30,7 +30,7 @@ import dataclasses
 import functools
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -40,12 +40,21 @@ from edar_rl import keys as K
 from edar_rl.normalization import NormalizationStats
 from edar_rl.vision import METAWORLD_STATE_SEGMENTS, StateTokens, VisualTokens, make_image_encoder
 
+if TYPE_CHECKING:
+    from edar_rl.data.chunks import ChunkDataset
+    from edar_rl.modules import EDAR
+
 __all__ = [
     "ContextSpec",
     "Agent",
     "AgentEnvFactory",
     "AgentPolicyFactory",
+    "MLPAgent",
     "prepare_context",
+    "make_chunk_dataset",
+    "sample_batch",
+    "context_shape",
+    "TargetBuilder",
     "normalization_transform",
     "make_instruction_encoder",
     "load_agent_cached",
@@ -117,6 +126,90 @@ def prepare_context(batch: TensorDictBase, spec: ContextSpec) -> TensorDictBase:
             flat = batch.get(key).squeeze(-2)  # (B, S)
             batch.set(key, tok(TensorDict({"s": flat}, batch_size=flat.shape[:-1])).get(K.VISUAL_TOKENS_KEY))
     return batch
+
+
+def make_chunk_dataset(
+    data_dir: str | Path,
+    spec: ContextSpec,
+    *,
+    chunk_size: int,
+    seed: int = 0,
+    cache_dir: str | Path | None = None,
+    progress: bool = True,
+) -> ChunkDataset:
+    """A normalising chunk sampler over ``data_dir`` whose context matches ``spec``.
+
+    ``"sim_state"`` reads the privileged state; ``"images"`` encodes every stored frame once
+    with ``spec``'s image encoder into a feature cache (built on first use, reused after) and
+    samples its tokens, so training never re-encodes images.
+
+    Args:
+        data_dir: an edar_rl dataset directory.
+        spec: the context the model will see.
+        chunk_size: ``H``.
+        seed: seed of the dataset's default generator.
+        cache_dir: where the feature cache lives (default ``data_dir/features/<encoder name>``).
+        progress: show the cache build's progress bar.
+
+    Returns:
+        a :class:`~edar_rl.data.ChunkDataset`.
+    """
+    from edar_rl.data.chunks import ChunkDataset
+
+    if spec.kind == "sim_state":
+        return ChunkDataset(data_dir, chunk_size=chunk_size, context="sim_state", seed=seed)
+    from edar_rl.data.format import EdarDataset
+    from edar_rl.vision import build_feature_cache
+
+    dataset = EdarDataset(data_dir)
+    encoder = spec.image_encoder
+    cache_dir = Path(cache_dir) if cache_dir else Path(data_dir) / "features" / encoder.name
+    cache = build_feature_cache(dataset.frames, encoder, cache_dir, progress=progress)
+    return ChunkDataset(dataset, chunk_size=chunk_size, context="tokens", token_cache=cache.tokens, seed=seed)
+
+
+def sample_batch(
+    dataset: ChunkDataset, spec: ContextSpec, batch_size: int, generator: torch.Generator | None = None
+) -> TensorDictBase:
+    """One training batch: ``dataset.sample`` with its context cut into the tokens the env produces.
+
+    The batch holds the raw ``STATE_KEY`` and the normalised ``STATE_NORM_KEY`` (what the
+    policy conditions on), as the agent's env does.
+    """
+    return prepare_context(dataset.sample(batch_size, generator=generator), spec)
+
+
+def context_shape(dataset: ChunkDataset, spec: ContextSpec) -> tuple[int, int]:
+    """``(N, D)`` of the context tokens a batch of ``dataset`` carries after :func:`prepare_context`."""
+    probe = sample_batch(dataset, spec, 2, torch.Generator().manual_seed(0))
+    n, d = probe.get(K.VISUAL_TOKENS_KEY).shape[-2:]
+    return int(n), int(d)
+
+
+class TargetBuilder:
+    """Adds stage 2's regression target and the instruction embedding to a chunk batch.
+
+    Args:
+        interface: the policy's action interface (``"raw_chunk"``: the target is the normalised
+            chunk already in the batch; otherwise EDAR's latents, written at ``LATENT_KEY``).
+        edar: the frozen EDAR encoding the latents (``None`` for ``"raw_chunk"``).
+        instruction_table: ``[num_tasks, E]`` embeddings, indexed by the batch's ``TASK_KEY``.
+
+    Attributes:
+        key: where the target is (``ACTION_CHUNK_KEY`` or ``LATENT_KEY``).
+    """
+
+    def __init__(self, interface: str, edar: EDAR | None, instruction_table: torch.Tensor) -> None:
+        self.interface, self.edar, self.table = interface, edar, instruction_table
+        self.key = K.ACTION_CHUNK_KEY if interface == "raw_chunk" else K.LATENT_KEY
+
+    @torch.no_grad()
+    def __call__(self, batch: TensorDictBase) -> TensorDictBase:
+        batch.set(K.INSTRUCTION_EMBEDDING_KEY, self.table[batch.get(K.TASK_KEY).long().reshape(-1)])
+        if self.edar is not None:
+            ctx = batch.get(K.VISUAL_TOKENS_KEY) if self.edar.config.encoder_context else None
+            batch.set(K.LATENT_KEY, self.edar.encode(batch.get(K.ACTION_CHUNK_KEY), ctx))
+        return batch
 
 
 def normalization_transform(stats: NormalizationStats, name: str, in_key, out_key) -> ObservationNorm:
@@ -294,6 +387,30 @@ class Agent:
             terminate_on_success=terminate_on_success,
         )
         return self.wrap_env(base)
+
+
+class MLPAgent(Agent):
+    """An :class:`Agent` whose policy is an :class:`~edar_rl.policies.MLPChunkPolicy` (no EDAR).
+
+    Everything past the policy is the Agent's: ``RawChunkTransform`` with the dataset's action
+    statistics, the same observation transforms, ``make_metaworld_env``.
+    """
+
+    def actor(self):
+        from edar_rl.policies.mlp import MLPChunkActor
+
+        return MLPChunkActor(self.policy, state_key=K.STATE_NORM_KEY)
+
+    @classmethod
+    def from_pretrained(cls, path: str | Path) -> MLPAgent:
+        from edar_rl.policies.mlp import MLPChunkPolicy
+
+        policy = MLPChunkPolicy.from_pretrained(path)
+        meta = policy.metadata
+        return cls(policy, None, context=ContextSpec.from_dict(meta["context"]),
+                   normalization=NormalizationStats.from_dict(meta["normalization"]),
+                   instruction=meta["instruction"], n_exec=meta["n_exec"], chunk_size=meta["chunk_size"],
+                   action_dim=meta["action_dim"])
 
 
 @functools.lru_cache(maxsize=8)

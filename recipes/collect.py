@@ -17,7 +17,8 @@ from typing import Any
 from omegaconf import DictConfig
 
 from edar_rl.data.collect import collect_metaworld_demos
-from recipes.utils import to_container
+
+from .utils import to_container
 
 
 def main(cfg: DictConfig) -> dict[str, Any]:

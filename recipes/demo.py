@@ -20,13 +20,14 @@ Everything runs offline on CPU; results go to ``out_dir/results.{json,md}``.
 from __future__ import annotations
 
 import logging
+import time
 from pathlib import Path
 from typing import Any
 
 from omegaconf import DictConfig, OmegaConf
 
-from recipes import collect, evaluate, train_edar, train_policy
-from recipes.utils import Timer, read_json, to_container, write_json
+from . import collect, evaluate, train_edar, train_policy
+from .utils import read_json, to_container, write_json
 
 logger = logging.getLogger(__name__)
 
@@ -63,7 +64,11 @@ def results_table(rows: dict[str, dict[str, Any]], tasks: list[str]) -> str:
 def main(cfg: DictConfig) -> dict[str, Any]:
     out = Path(cfg.out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    timer = Timer()
+    t0 = time.perf_counter()
+
+    def timer() -> float:
+        return time.perf_counter() - t0
+
     c = to_container(cfg)
     tasks = list(c["collect"]["tasks"])
     timings: dict[str, float] = {}

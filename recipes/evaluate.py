@@ -21,7 +21,8 @@ from omegaconf import DictConfig
 
 from edar_rl.eval.metaworld import evaluate_metaworld
 from edar_rl.pipeline import AgentEnvFactory, AgentPolicyFactory, load_agent_cached
-from recipes.utils import to_container
+
+from .utils import to_container
 
 logger = logging.getLogger(__name__)
 

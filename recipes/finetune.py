@@ -21,7 +21,7 @@ Steps (each resumable: a rerun on the same ``out_dir`` continues):
      critic trained on TorchRL TD(0) targets (``awr.critic_warmup`` critic-only steps first);
 
 3. write ``out_dir/agent`` (the :meth:`~edar_rl.pipeline.Agent.save_pretrained` format),
-   ``metrics.csv`` and ``summary.json``; with ``eval.enabled`` both the starting and the
+   ``metrics/`` (TorchRL CSV logs) and ``summary.json``; with ``eval.enabled`` both the starting and the
    fine-tuned agent are evaluated on the same episodes (deterministic sampling) and the
    table goes to ``out_dir/results.md``.
 """
@@ -52,10 +52,11 @@ from edar_rl.finetune import (
     successful_transitions,
 )
 from edar_rl.objectives.flow_matching import FlowMatchingLoss
-from edar_rl.pipeline import Agent
+from edar_rl.pipeline import Agent, TargetBuilder, make_chunk_dataset, sample_batch
 from edar_rl.policies.latent_flow import default_out_key
-from recipes.train_policy import TargetBuilder
-from recipes.utils import make_chunk_dataset, run_training, sample_batch, seed_everything, to_container, write_json
+from edar_rl.trainer import Trainer, seed_everything
+
+from .utils import logger_kwargs, to_container, write_json
 
 logger = logging.getLogger(__name__)
 
@@ -80,7 +81,7 @@ def _rollouts(cfg: DictConfig, agent: Agent, out_dir: Path):
 
 
 def _evaluate(cfg: DictConfig, agent_dir: Path, out_dir: Path) -> dict[str, Any]:
-    from recipes import evaluate
+    from . import evaluate
 
     ev = {**to_container(cfg.eval), "agent_dir": str(agent_dir), "out_dir": str(out_dir)}
     ev.pop("enabled", None)
@@ -161,22 +162,22 @@ def main(cfg: DictConfig) -> dict[str, Any]:
         # The advantages of an untrained critic are noise: fit V first, the actor untouched.
         steps = int(cfg.awr.critic_warmup)
         critic_optim = torch.optim.AdamW(value.parameters(), lr=float(o.critic_lr))
-        run_training(
+        Trainer(
             model=value, loss_fn=lambda batch: rollout_loss.value_loss(batch[ROLLOUT_BATCH_KEY]),
             optimizer=critic_optim, scheduler=torch.optim.lr_scheduler.ConstantLR(critic_optim, 1.0, steps),
             next_batch=lambda: next_batch(demos=False), steps=steps, out_dir=out_dir / "critic_warmup",
-            generators=generators, logger_cfg=cfg.logger, desc="finetune[critic warm-up]", grad_clip=1.0,
-        )
+            generators=generators, desc="finetune[critic warm-up]", grad_clip=1.0, **logger_kwargs(cfg.logger),
+        ).train()
     groups = [{"params": list(policy.parameters()), "lr": float(o.lr)}]
     if value is not None:
         groups.append({"params": list(value.parameters()), "lr": float(o.critic_lr)})
     optim = torch.optim.AdamW(groups, betas=tuple(o.betas), weight_decay=float(o.weight_decay))
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(optim, T_max=max(int(o.steps), 1), eta_min=float(o.final_lr))
-    last = run_training(
+    last = Trainer(
         model=model, loss_fn=loss_fn, optimizer=optim, scheduler=sched, next_batch=next_batch,
-        steps=int(o.steps), out_dir=out_dir, generators=generators, logger_cfg=cfg.logger,
-        desc=f"finetune[{method}]", grad_clip=1.0,
-    )
+        steps=int(o.steps), out_dir=out_dir, generators=generators, desc=f"finetune[{method}]", grad_clip=1.0,
+        **logger_kwargs(cfg.logger),
+    ).train()
     policy.eval()
 
     # 3. the new agent

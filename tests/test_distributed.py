@@ -187,8 +187,9 @@ class TestTorchrun:
         assert _hash(edar.state_dict()) == r0["params"]
         state = ddp_edar / TRAINING_STATE_DIR
         assert (state / "rank1_rng.safetensors").exists() and not (state / "rank0_rng.safetensors").exists()
-        rows = (ddp_edar / "metrics.csv").read_text().splitlines()
-        assert len([r for r in rows if ",train/loss," in r]) == STEPS // 3  # one writer
+        from edar_rl.trainer import read_scalars
+
+        assert len(read_scalars(ddp_edar)["train/loss"]) == STEPS // 3  # one writer
 
     @pytest.mark.slow
     def test_fsdp_matches_ddp_and_resumes(self, data, ddp_edar):

@@ -49,7 +49,9 @@ from edar_rl.keys import (
     IMAGE_KEY,
     INDEX_KEY,
     SIM_STATE_KEY,
+    SIM_STATE_NORM_KEY,
     STATE_KEY,
+    STATE_NORM_KEY,
     STEP_KEY,
     TASK_KEY,
     VISUAL_TOKENS_KEY,
@@ -88,9 +90,11 @@ class ChunkDataset:
             (its ``tokens``), aligned with the dataset's frame rows.
         views: names of the views to keep (default: all, in stored order).
         image_size: resize images to ``image_size x image_size`` on the fly (default: stored size).
-        normalize: when ``True`` (default) ``ACTION_CHUNK_KEY``, ``STATE_KEY`` and
-            ``SIM_STATE_KEY`` are normalised with the dataset's statistics (what EDAR consumes);
-            ``False`` returns raw values.
+        normalize: when ``True`` (default) ``ACTION_CHUNK_KEY`` is normalised with the dataset's
+            statistics (what EDAR consumes) and the normalised states are added under
+            ``STATE_NORM_KEY`` / ``SIM_STATE_NORM_KEY`` (what the policy and the ``"sim_state"``
+            context read, as the agent's env writes them); ``STATE_KEY`` / ``SIM_STATE_KEY`` stay
+            raw either way. ``False`` returns raw values only.
         episodes: restrict sampling to these episode indices (e.g. a train/validation split).
         seed: seed of the default generator; ``sample`` without a generator is reproducible.
         device: where batches are moved.
@@ -249,8 +253,9 @@ class ChunkDataset:
 
         Returns:
             a TensorDict of batch size ``[B]`` with ``ACTION_CHUNK_KEY`` ``[B, H, A]``
-            (normalised iff ``normalize``), ``ACTION_IS_PAD_KEY`` ``[B, H]``, ``STATE_KEY``,
-            ``SIM_STATE_KEY`` (when stored), ``TASK_KEY``, ``EPISODE_KEY``, ``STEP_KEY`` and
+            (normalised iff ``normalize``), ``ACTION_IS_PAD_KEY`` ``[B, H]``, the raw ``STATE_KEY``
+            and ``SIM_STATE_KEY`` (when stored), with ``normalize`` also ``STATE_NORM_KEY`` and
+            ``SIM_STATE_NORM_KEY``, then ``TASK_KEY``, ``EPISODE_KEY``, ``STEP_KEY`` and
             ``INDEX_KEY`` (the dataset row of frame ``t``), plus the context pair.
         """
         H = self.chunk_size
@@ -263,7 +268,6 @@ class ChunkDataset:
         state = self._state.index_select(0, start)
         if self.normalize:
             chunk = self.normalizer.normalize_action(chunk)
-            state = self.normalizer.normalize_state(state) if self.normalizer.has("state") else state
         out = TensorDict(
             {
                 ACTION_CHUNK_KEY: chunk,
@@ -276,11 +280,16 @@ class ChunkDataset:
             },
             batch_size=[batch_size],
         )
+        if self.normalize:
+            # a dataset without statistics for the state passes it through unchanged
+            out.set(STATE_NORM_KEY, self.normalizer.normalize_state(state) if self.normalizer.has("state") else state)
         if self._sim_state is not None:
             sim = self._sim_state.index_select(0, torch.cat([start, future]))
+            out.set(SIM_STATE_KEY, sim[:batch_size])
             if self.normalize and self.normalizer.has("sim_state"):
                 sim = self.normalizer.normalize("sim_state", sim)
-            out.set(SIM_STATE_KEY, sim[:batch_size])
+            if self.normalize:
+                out.set(SIM_STATE_NORM_KEY, sim[:batch_size])
             if self.context == "sim_state":
                 out.set(VISUAL_TOKENS_KEY, sim[:batch_size].unsqueeze(1))
                 out.set(FUTURE_VISUAL_TOKENS_KEY, sim[batch_size:].unsqueeze(1))

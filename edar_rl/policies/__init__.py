@@ -1,4 +1,4 @@
-"""Downstream policies: the latent flow-matching actor and the baselines sharing its backbone."""
+"""Downstream policies: the latent flow-matching actor, the baselines sharing its backbone, and the MLP peer."""
 
 from __future__ import annotations
 
@@ -12,6 +12,7 @@ from edar_rl.policies.instruction import (
     minilm_instruction_encoder,
 )
 from edar_rl.policies.latent_flow import ActionInterface, FlowPolicyActor, LatentFlowPolicy, default_out_key
+from edar_rl.policies.mlp import MLPChunkActor, MLPChunkPolicy
 
 __all__ = [
     "ActionInterface",
@@ -20,6 +21,8 @@ __all__ = [
     "FlowPolicyActor",
     "LatentFlowPolicy",
     "default_out_key",
+    "MLPChunkPolicy",
+    "MLPChunkActor",
     "sample_time",
     "interpolate",
     "target_velocity",

@@ -18,7 +18,9 @@ from edar_rl.keys import (
     IMAGE_KEY,
     INDEX_KEY,
     SIM_STATE_KEY,
+    SIM_STATE_NORM_KEY,
     STATE_KEY,
+    STATE_NORM_KEY,
     STEP_KEY,
     TASK_KEY,
     VISUAL_TOKENS_KEY,
@@ -94,8 +96,15 @@ class TestChunkDataset:
         bn = norm.sample(64, torch.Generator().manual_seed(1))
         stats = norm.normalizer
         torch.testing.assert_close(stats.unnormalize_action(bn[ACTION_CHUNK_KEY]), br[ACTION_CHUNK_KEY])
-        torch.testing.assert_close(stats.unnormalize_state(bn[STATE_KEY]), br[STATE_KEY])
-        torch.testing.assert_close(stats.unnormalize("sim_state", bn[SIM_STATE_KEY]), br[SIM_STATE_KEY])
+        # the normalised states have keys of their own: STATE_KEY / SIM_STATE_KEY stay raw
+        torch.testing.assert_close(bn[STATE_KEY], br[STATE_KEY])
+        torch.testing.assert_close(bn[SIM_STATE_KEY], br[SIM_STATE_KEY])
+        torch.testing.assert_close(stats.unnormalize_state(bn[STATE_NORM_KEY]), br[STATE_KEY])
+        torch.testing.assert_close(stats.unnormalize("sim_state", bn[SIM_STATE_NORM_KEY]), br[SIM_STATE_KEY])
+        assert not torch.allclose(bn[STATE_NORM_KEY], br[STATE_KEY])
+        # the "sim_state" context token is the normalised state
+        torch.testing.assert_close(bn[VISUAL_TOKENS_KEY].squeeze(1), bn[SIM_STATE_NORM_KEY])
+        assert STATE_NORM_KEY not in br.keys(True) and SIM_STATE_NORM_KEY not in br.keys(True)
 
     def test_tokens_context(self, dataset_dir):
         T = sum(LENGTHS)

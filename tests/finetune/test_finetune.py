@@ -368,7 +368,9 @@ class TestFinetuneRecipe:
         assert summary["rollout_per_batch"] == 12 and summary["train_transitions"] == len(rollouts[1])
         for key in ("train/loss_rollout_actor", "train/loss_critic", "train/loss_demo", "train/rollout_weight_mean"):
             assert math.isfinite(summary[key]), key
-        assert (tmp_path / "awr" / "critic_warmup" / "metrics.csv").exists()
+        from edar_rl.trainer import read_scalars
+
+        assert "train/loss_critic" in read_scalars(tmp_path / "awr" / "critic_warmup")
         assert _changed(toy_agent / "policy" / "agent", tmp_path / "awr" / "agent")
 
     def test_bad_method(self, toy_agent, rollouts, tmp_path):

@@ -68,10 +68,14 @@ class TestToyRecipes:
     def test_outputs(self, toy_runs):
         assert (toy_runs / "data" / "meta.json").exists()
         assert (toy_runs / "edar" / "edar" / "model.safetensors").exists()
-        assert (toy_runs / "edar" / "metrics.csv").read_text().startswith("step,key,value")
+        from edar_rl.trainer import read_scalars
+
+        edar_metrics = read_scalars(toy_runs / "edar")  # TorchRL CSVLogger files under edar/metrics/
+        assert [s for s, _ in edar_metrics["train/loss"]] == [5, 10, 15, 20]  # log_every=5, 20 steps
+        assert {"train/loss_act", "train/loss_eff", "train/lr", "time/seconds"} <= set(edar_metrics)
         agent = toy_runs / "policy" / "agent"
         assert (agent / "model.safetensors").exists() and (agent / "edar" / "config.json").exists()
-        assert "eval/success_rate" in (toy_runs / "policy" / "metrics.csv").read_text()  # periodic evaluation
+        assert [s for s, _ in read_scalars(toy_runs / "policy")["eval/success_rate"]] == [10, 20]  # periodic eval
         results = json.loads((toy_runs / "eval" / "results.json").read_text())
         assert len(results["episodes"]) == 2
         assert (toy_runs / "eval" / "results.md").read_text().strip()

@@ -1,0 +1,244 @@
+"""edar_rl.pipeline: ContextSpec, the dataset glue of training, TargetBuilder, Agent save/load/wrap_env."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded, Composite, NonTensor, Unbounded
+from torchrl.envs import EnvBase, check_env_specs
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from edar_rl import keys as K
+from edar_rl.data.synthetic import write_synthetic_dataset
+from edar_rl.modules import EDAR, EDARConfig
+from edar_rl.checkpoint import CheckpointError
+from edar_rl.pipeline import (
+    Agent,
+    ContextSpec,
+    MLPAgent,
+    TargetBuilder,
+    context_shape,
+    make_chunk_dataset,
+    prepare_context,
+    sample_batch,
+)
+from edar_rl.policies import FlowBackboneConfig, HashedInstructionEncoder, LatentFlowPolicy, MLPChunkPolicy
+
+H, A, N_EXEC = 8, 4, 3
+
+
+@pytest.fixture(scope="module")
+def data_dir(tmp_path_factory):
+    return write_synthetic_dataset(tmp_path_factory.mktemp("pipeline") / "ds", image_size=16)
+
+
+class TestContextSpec:
+    def test_round_trip_through_json(self):
+        import json
+
+        spec = ContextSpec(kind="images", camera_names=["a", "b"], image_size=32, encoder="offline",
+                           encoder_kwargs={"token_grid": 2}, segments=[[0, 4], [4, 11]])
+        again = ContextSpec.from_dict(json.loads(json.dumps(spec.to_dict())))
+        assert again == spec
+        assert again.camera_names == ("a", "b") and again.segments == ((0, 4), (4, 11))
+
+    def test_unknown_kind(self):
+        with pytest.raises(ValueError, match="'sim_state' or 'images'"):
+            ContextSpec(kind="pixels")
+
+    def test_sim_state_has_no_image_encoder(self):
+        assert ContextSpec(kind="sim_state").image_encoder is None
+
+
+class TestDatasetGlue:
+    def test_sim_state_batch_matches_the_env_side_tokens(self, data_dir):
+        spec = ContextSpec(kind="sim_state")
+        ds = make_chunk_dataset(data_dir, spec, chunk_size=H, seed=0)
+        batch = sample_batch(ds, spec, 16, torch.Generator().manual_seed(0))
+        # the same cut StateTokens makes on the env's normalised sim state
+        expected = spec.state_tokens()(TensorDict({K.SIM_STATE_NORM_KEY: batch.get(K.SIM_STATE_NORM_KEY)}, [16]))
+        torch.testing.assert_close(batch.get(K.VISUAL_TOKENS_KEY), expected.get(K.VISUAL_TOKENS_KEY))
+        assert context_shape(ds, spec) == tuple(batch.get(K.VISUAL_TOKENS_KEY).shape[-2:])
+        # raw state under STATE_KEY, normalised under STATE_NORM_KEY (what the policy reads)
+        stats = ds.normalizer
+        torch.testing.assert_close(batch.get(K.STATE_NORM_KEY), stats.normalize_state(batch.get(K.STATE_KEY)))
+
+    def test_same_generator_same_batch(self, data_dir):
+        spec = ContextSpec(kind="sim_state")
+        ds = make_chunk_dataset(data_dir, spec, chunk_size=H, seed=0)
+        a = sample_batch(ds, spec, 8, torch.Generator().manual_seed(3))
+        b = sample_batch(ds, spec, 8, torch.Generator().manual_seed(3))
+        assert (a == b).all()
+
+    def test_images_use_the_feature_cache(self, data_dir, tmp_path):
+        spec = ContextSpec(kind="images", camera_names=("view0", "view1"), image_size=16,
+                           encoder_kwargs={"token_grid": 2})
+        ds = make_chunk_dataset(data_dir, spec, chunk_size=H, seed=0, cache_dir=tmp_path / "cache", progress=False)
+        assert ds.context == "tokens" and any((tmp_path / "cache").iterdir())
+        batch = sample_batch(ds, spec, 4, torch.Generator().manual_seed(0))
+        # a cached token equals encoding the stored frame now
+        frames = ds.dataset.frames.get(K.IMAGE_KEY)[batch.get(K.INDEX_KEY)]
+        with torch.no_grad():
+            direct = spec.image_encoder(frames)
+        torch.testing.assert_close(batch.get(K.VISUAL_TOKENS_KEY), direct, atol=1e-5, rtol=1e-4)
+        assert context_shape(ds, spec) == tuple(direct.shape[-2:])
+
+    def test_prepare_context_leaves_image_tokens(self):
+        td = TensorDict({K.VISUAL_TOKENS_KEY: torch.ones(2, 3, 5), K.FUTURE_VISUAL_TOKENS_KEY: torch.ones(2, 3, 5)}, [2])
+        out = prepare_context(td.clone(), ContextSpec(kind="images"))
+        assert (out == td).all()
+
+
+def _edar(context_tokens: tuple[int, int]) -> EDAR:
+    torch.manual_seed(0)
+    cfg = EDARConfig.from_preset("cpu_tiny", action_dim=A, chunk_size=H, context_dim=context_tokens[1],
+                                 num_context_tokens=context_tokens[0])
+    return EDAR(cfg).eval()
+
+
+class TestTargetBuilder:
+    def test_latent_and_raw_targets(self, data_dir):
+        spec = ContextSpec(kind="sim_state")
+        ds = make_chunk_dataset(data_dir, spec, chunk_size=H, seed=0)
+        edar = _edar(context_shape(ds, spec))
+        table = torch.randn(len(ds.instructions), 6)
+        batch = sample_batch(ds, spec, 5, torch.Generator().manual_seed(1))
+        latent = TargetBuilder("latent", edar, table)(batch.clone())
+        assert latent.get(K.LATENT_KEY).shape == (5, edar.config.num_latent_tokens, edar.config.latent_dim)
+        with torch.no_grad():
+            ctx = batch.get(K.VISUAL_TOKENS_KEY) if edar.config.encoder_context else None
+            torch.testing.assert_close(latent.get(K.LATENT_KEY), edar.encode(batch.get(K.ACTION_CHUNK_KEY), ctx))
+        torch.testing.assert_close(latent.get(K.INSTRUCTION_EMBEDDING_KEY), table[batch.get(K.TASK_KEY).long()])
+        raw = TargetBuilder("raw_chunk", None, table)
+        assert raw.key == K.ACTION_CHUNK_KEY and K.LATENT_KEY not in raw(batch.clone()).keys(True)
+
+
+class _ReachStandIn(EnvBase):
+    """A 4-d point that moves by the action, with Meta-World's observation layout (state, 39-d sim state)."""
+
+    def __init__(self):
+        super().__init__(batch_size=())
+        self.observation_spec = Composite({
+            K.STATE_KEY: Unbounded(shape=(4,)), K.SIM_STATE_KEY: Unbounded(shape=(39,)),
+            K.INSTRUCTION_KEY: NonTensor(shape=()),
+        })
+        self.action_spec = Bounded(-1.0, 1.0, shape=(A,))
+        self.reward_spec = Unbounded(shape=(1,))
+        self.full_done_spec = Composite(
+            {k: Bounded(0, 1, shape=(1,), dtype=torch.bool) for k in (K.DONE_KEY, K.TERMINATED_KEY, K.TRUNCATED_KEY)}
+        )
+        self.actions: list[torch.Tensor] = []
+
+    def _obs(self):
+        sim = torch.cat([self.pos, torch.arange(35.0) / 35])
+        td = TensorDict({K.STATE_KEY: self.pos.clone(), K.SIM_STATE_KEY: sim, K.INSTRUCTION_KEY: "synthetic task 0",
+                         K.TERMINATED_KEY: torch.tensor([False]), K.TRUNCATED_KEY: torch.tensor([False])})
+        td.set(K.DONE_KEY, td.get(K.TERMINATED_KEY) | td.get(K.TRUNCATED_KEY))
+        return td
+
+    def _reset(self, tensordict=None, **kwargs):
+        self.pos = torch.zeros(4)
+        return self._obs()
+
+    def _step(self, tensordict: TensorDictBase):
+        action = tensordict.get(K.ACTION_KEY)
+        self.actions.append(action.clone())
+        self.pos = self.pos + 0.1 * action
+        td = self._obs()
+        td.set(K.REWARD_KEY, -self.pos.norm().reshape(1))
+        return td
+
+    def _set_seed(self, seed):
+        pass
+
+
+def _agent(data_dir, interface: str) -> Agent:
+    spec = ContextSpec(kind="sim_state")
+    ds = make_chunk_dataset(data_dir, spec, chunk_size=H, seed=0)
+    n, d = context_shape(ds, spec)
+    edar = _edar((n, d)) if interface == "latent" else None
+    tokens = (edar.config.num_latent_tokens, edar.config.latent_dim) if edar is not None else (H, A)
+    cfg = FlowBackboneConfig.from_preset("cpu_tiny", num_tokens=tokens[0], token_dim=tokens[1], context_dim=d,
+                                         num_context_tokens=n, state_dim=4, instruction_dim=16)
+    policy = LatentFlowPolicy(cfg, interface=interface, num_inference_steps=2)
+    policy.fit_target_statistics(torch.randn(64, *tokens) * 0.5 + 0.1)
+    return Agent(policy, edar, context=spec, normalization=ds.normalizer, instruction={"kind": "hashed", "dim": 16},
+                 n_exec=N_EXEC, chunk_size=H, action_dim=A)
+
+
+def _executed(agent: Agent, steps: int = 2) -> torch.Tensor:
+    base = _ReachStandIn()
+    env = agent.wrap_env(base)
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        env.rollout(steps, agent.actor(), break_when_any_done=False)
+    return torch.stack(base.actions)
+
+
+class TestAgent:
+    @pytest.mark.parametrize("interface", ["latent", "raw_chunk"])
+    def test_save_load_round_trip_acts_identically(self, data_dir, tmp_path, interface):
+        agent = _agent(data_dir, interface)
+        agent.save_pretrained(tmp_path / "agent")
+        again = Agent.from_pretrained(tmp_path / "agent")
+        assert again.context == agent.context and again.n_exec == N_EXEC and again.action_dim == A
+        assert again.normalization.to_dict() == agent.normalization.to_dict()
+        assert (again.edar is None) == (interface == "raw_chunk")
+        for k, v in agent.policy.state_dict().items():
+            assert torch.equal(v, again.policy.state_dict()[k]), k
+        torch.testing.assert_close(_executed(again), _executed(agent))
+
+    def test_wrap_env_runs_chunks_through_the_decoder(self, data_dir):
+        agent = _agent(data_dir, "latent")
+        env = agent.wrap_env(_ReachStandIn())
+        check_env_specs(env)
+        assert env.full_action_spec[K.LATENT_KEY].shape == (agent.edar.config.num_latent_tokens,
+                                                            agent.edar.config.latent_dim)
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            td = env.rollout(2, agent.actor(), break_when_any_done=False)
+        # what the stand-in executed: the decoded latent, un-normalised and clipped, n_exec steps per chunk
+        with torch.no_grad():
+            chunk = agent.edar.decode_actions(td.get(K.LATENT_KEY))[:, :N_EXEC]
+        expected = agent.normalization.unnormalize_action(chunk).clamp(-1, 1)
+        torch.testing.assert_close(td.get(("next", K.EXECUTED_CHUNK_KEY)), expected, atol=1e-5, rtol=1e-4)
+        # the policy saw the normalised state the ObservationNorm wrote, not the raw one
+        raw = td.get(K.STATE_KEY)
+        torch.testing.assert_close(td.get(K.STATE_NORM_KEY), agent.normalization.normalize_state(raw))
+
+    def test_wrap_env_refuses_other_action_dim(self, data_dir):
+        agent = _agent(data_dir, "raw_chunk")
+        agent.action_dim = 7
+        with pytest.raises(ValueError, match="acts with 7-d actions.*env takes 4-d"):
+            agent.wrap_env(_ReachStandIn())
+
+    def test_latent_agent_without_edar_folder_is_refused(self, data_dir, tmp_path):
+        import shutil
+
+        agent = _agent(data_dir, "latent")
+        agent.save_pretrained(tmp_path / "agent")
+        shutil.rmtree(tmp_path / "agent" / "edar")
+        with pytest.raises(FileNotFoundError, match="no frozen EDAR"):
+            Agent.from_pretrained(tmp_path / "agent")
+
+
+class TestMLPAgent:
+    def test_round_trip_and_acting(self, data_dir, tmp_path):
+        spec = ContextSpec(kind="sim_state")
+        ds = make_chunk_dataset(data_dir, spec, chunk_size=H, seed=0)
+        torch.manual_seed(0)
+        policy = MLPChunkPolicy(4, context_shape(ds, spec), 16, H, A, hidden_dim=8, depth=1)
+        agent = MLPAgent(policy, None, context=spec, normalization=ds.normalizer,
+                         instruction={"kind": "hashed", "dim": 16}, n_exec=N_EXEC, chunk_size=H, action_dim=A)
+        agent.save_pretrained(tmp_path / "mlp")
+        again = MLPAgent.from_pretrained(tmp_path / "mlp")
+        assert type(again.action_transform()).__name__ == "RawChunkTransform"
+        executed = _executed(again, steps=1)
+        # the first chunk the MLP predicts from the reset observation, un-normalised and clipped
+        env = again.wrap_env(_ReachStandIn())
+        obs = env.reset()
+        with torch.no_grad():
+            chunk = policy(obs.get(K.VISUAL_TOKENS_KEY), obs.get(K.STATE_NORM_KEY),
+                           HashedInstructionEncoder(16).encode(["synthetic task 0"])[0])
+        torch.testing.assert_close(executed, again.normalization.unnormalize_action(chunk[:N_EXEC]).clamp(-1, 1))
+        with pytest.raises(CheckpointError, match="'mlp_chunk_policy' checkpoint, but a 'latent_flow_policy'"):
+            Agent.from_pretrained(tmp_path / "mlp")  # an MLP folder is not a flow-policy folder

@@ -1,0 +1,158 @@
+"""edar_rl.trainer: the loop resumes identically, logs through TorchRL's loggers, and the stage functions."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from safetensors.torch import load_file
+from torch import nn
+from torchrl.record.loggers import CSVLogger
+
+import edar_rl.pipeline
+from edar_rl.data.synthetic import write_synthetic_dataset
+from edar_rl.trainer import METRICS_DIR, Trainer, read_scalars, seed_everything, train_edar
+
+
+class _Killed(Exception):
+    """Stands for SIGKILL: the loop stops between two steps, nothing after it runs."""
+
+
+def _run(out_dir, *, steps: int = 12, kill_at: int | None = None, **kwargs) -> nn.Module:
+    """A noisy regression whose every step uses the data generator and torch's global RNG (dropout)."""
+    torch.manual_seed(0)
+    model = nn.Sequential(nn.Linear(3, 16), nn.Dropout(0.3), nn.Linear(16, 1))
+    optim = torch.optim.Adam(model.parameters(), lr=1e-2)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(optim, T_max=steps, eta_min=1e-4)
+    gen = torch.Generator().manual_seed(1)
+    calls = [0]
+
+    def next_batch() -> torch.Tensor:
+        calls[0] += 1
+        if kill_at is not None and calls[0] == kill_at:
+            raise _Killed
+        return torch.randn(8, 3, generator=gen)
+
+    def loss_fn(x: torch.Tensor) -> dict[str, torch.Tensor]:
+        return {"loss_mse": (model(x).squeeze(-1) - x.sum(-1)).pow(2).mean(), "x_mean": x.mean()}
+
+    Trainer(model=model, loss_fn=loss_fn, optimizer=optim, scheduler=sched, next_batch=next_batch, steps=steps,
+            out_dir=out_dir, generators={"data": gen}, grad_clip=1.0, progress=False, **kwargs).train()
+    return model
+
+
+class TestTrainer:
+    def test_killed_and_resumed_equals_uninterrupted(self, tmp_path):
+        straight = _run(tmp_path / "straight", log_every=2, checkpoint_every=4)
+        with pytest.raises(_Killed):
+            _run(tmp_path / "killed", log_every=2, checkpoint_every=4, kill_at=7)  # after the step-4 state
+        resumed = _run(tmp_path / "killed", log_every=2, checkpoint_every=4)
+        for (k, a), b in zip(straight.state_dict().items(), resumed.state_dict().values()):
+            assert torch.equal(a, b), k
+        # the resumed run appends to the killed run's metrics; from the resume point the rows equal the straight run's
+        a, b = read_scalars(tmp_path / "straight"), read_scalars(tmp_path / "killed")
+        assert [s for s, _ in a["train/loss"]] == [2, 4, 6, 8, 10, 12]
+        assert [s for s, _ in b["train/loss"]] == [2, 4, 6, 6, 8, 10, 12]  # step 6 logged before the kill too
+        assert b["train/loss"][3:] == a["train/loss"][2:] and b["train/lr"][3:] == a["train/lr"][2:]
+        assert a["train/loss_mse"] == a["train/loss"] and len(a["train/x_mean"]) == 6
+
+    def test_state_without_generator_state_would_diverge(self, tmp_path):
+        # the check above is not vacuous: a resume that did not restore the generators ends elsewhere
+        straight = _run(tmp_path / "straight", checkpoint_every=4)
+        with pytest.raises(_Killed):
+            _run(tmp_path / "killed", checkpoint_every=4, kill_at=7)
+        state = load_file(tmp_path / "killed" / "training_state" / "state.safetensors")
+        assert {"rng/torch", "rng/data"} <= set(state)
+        from safetensors.torch import save_file
+
+        state["rng/data"] = torch.Generator().manual_seed(99).get_state()
+        save_file(state, str(tmp_path / "killed" / "training_state" / "state.safetensors"))
+        resumed = _run(tmp_path / "killed", checkpoint_every=4)
+        assert any(not torch.equal(a, b) for a, b in zip(straight.state_dict().values(), resumed.state_dict().values()))
+
+    def test_fresh_run_replaces_old_metrics(self, tmp_path):
+        _run(tmp_path / "run", steps=4, log_every=1)
+        import shutil
+
+        shutil.rmtree(tmp_path / "run" / "training_state")  # a new run in the same folder, not a resume
+        _run(tmp_path / "run", steps=2, log_every=1)
+        assert [s for s, _ in read_scalars(tmp_path / "run")["train/loss"]] == [1, 2]
+
+    def test_tensorboard_and_custom_loggers(self, tmp_path):
+        _run(tmp_path / "tb", steps=2, log_every=1, tensorboard=True)
+        assert any((tmp_path / "tb" / "tensorboard").glob("events.out.tfevents.*"))
+        custom = CSVLogger(exp_name="mine", log_dir=str(tmp_path / "elsewhere"))
+        _run(tmp_path / "custom", steps=3, log_every=3, loggers=[custom])
+        assert not (tmp_path / "custom" / METRICS_DIR).exists()
+        rows = (tmp_path / "elsewhere" / "mine" / "scalars" / "train" / "loss.csv").read_text().splitlines()
+        assert len(rows) == 1 and rows[0].startswith("3,")
+
+    def test_periodic_eval_in_eval_mode(self, tmp_path):
+        modes = []
+
+        def probe(step: int) -> dict[str, float]:
+            modes.append((step, model_ref[0].training))
+            return {"score": float(step)}
+
+        model_ref: list[nn.Module] = []
+        torch.manual_seed(0)
+        model = nn.Linear(2, 1)
+        model_ref.append(model)
+        optim = torch.optim.SGD(model.parameters(), lr=0.1)
+        last = Trainer(model=model, loss_fn=lambda x: {"loss_l2": model(x).pow(2).mean()}, optimizer=optim,
+                       next_batch=lambda: torch.ones(4, 2), steps=4, out_dir=tmp_path, progress=False,
+                       periodic_eval=probe, eval_every=2).train()
+        assert modes == [(2, False), (4, False)] and last["eval/score"] == 4.0
+        assert read_scalars(tmp_path)["eval/score"] == [(2, 2.0), (4, 4.0)]
+        assert last["train/lr"] == 0.1  # no scheduler: the optimiser's rate
+
+    def test_bad_arguments(self, tmp_path):
+        with pytest.raises(ValueError, match="log_every and checkpoint_every must be >= 1"):
+            Trainer(model=nn.Linear(1, 1), loss_fn=dict, optimizer=None, next_batch=list, steps=1, out_dir=tmp_path,
+                    log_every=0)
+        with pytest.raises(FileNotFoundError, match="No metrics in"):
+            read_scalars(tmp_path / "nothing")
+
+
+def _edar_run(data, out, monkeypatch=None, kill_at=None):
+    from edar_rl.modules import EDAR, EDARConfig
+    from edar_rl.pipeline import ContextSpec, context_shape, make_chunk_dataset
+
+    if kill_at is not None:
+        real = edar_rl.pipeline.sample_batch
+        calls = [0]
+
+        def sample(*args, **kwargs):
+            calls[0] += 1
+            if calls[0] == kill_at:
+                raise _Killed
+            return real(*args, **kwargs)
+
+        monkeypatch.setattr(edar_rl.pipeline, "sample_batch", sample)
+    seed_everything(0)
+    spec = ContextSpec(kind="sim_state")
+    ds = make_chunk_dataset(data, spec, chunk_size=4, seed=0)
+    n, d = context_shape(ds, spec)
+    edar = EDAR(EDARConfig.from_preset("cpu_tiny", action_dim=4, chunk_size=4, context_dim=d, num_context_tokens=n))
+    try:
+        return train_edar(edar, ds, context=spec, out_dir=out, steps=6, batch_size=8, log_every=3,
+                          checkpoint_every=3, progress=False)
+    finally:
+        if monkeypatch is not None:
+            monkeypatch.undo()
+
+
+def test_train_edar_resumes_identically(tmp_path, monkeypatch):
+    """Stage 1 through the library: killed after its step-3 state and rerun, it ends on the uninterrupted weights."""
+    data = write_synthetic_dataset(tmp_path / "data", with_images=False)
+    summary = _edar_run(data, tmp_path / "straight")
+    assert summary["steps"] == 6 and (tmp_path / "straight" / "summary.json").exists()
+    with pytest.raises(_Killed):
+        _edar_run(data, tmp_path / "killed", monkeypatch, kill_at=6)  # the probe batch is call 1
+    _edar_run(data, tmp_path / "killed")
+    a = load_file(tmp_path / "straight" / "edar" / "model.safetensors")
+    b = load_file(tmp_path / "killed" / "edar" / "model.safetensors")
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    from edar_rl.modules import EDAR
+
+    meta = EDAR.from_pretrained(tmp_path / "straight" / "edar").metadata
+    assert meta["context"]["kind"] == "sim_state" and "normalization" in meta and meta["steps"] == 6
