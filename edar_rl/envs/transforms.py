@@ -72,6 +72,7 @@ from torchrl.envs.transforms import Compose, MultiAction, Transform, Transformed
 
 from edar_rl._errors import keys_present, missing_key_error
 from edar_rl.normalization import NormalizationStats
+from edar_rl.compilation import CompiledFunction
 from edar_rl.precision import Precision, autocast, check_precision
 from edar_rl.keys import (
     ACTION_CHUNK_KEY,
@@ -377,12 +378,29 @@ class _ChunkHead(Transform):
         return input_spec
 
 
+def _decode_actions(edar: torch.nn.Module, z: torch.Tensor, context: torch.Tensor | None) -> torch.Tensor:
+    return edar.decode_actions(z, context)
+
+
+_COMPILED: dict[str, CompiledFunction] = {}
+
+
+def _compiled_decode() -> CompiledFunction:
+    # One compiled function for every decoder (Dynamo guards on the module and the shapes), kept off
+    # the transform so that its clones stay plain objects.
+    if "decode" not in _COMPILED:
+        _COMPILED["decode"] = CompiledFunction(_decode_actions)
+    return _COMPILED["decode"]
+
+
 class _LatentDecodeHead(_ChunkHead):
-    def __init__(self, edar: torch.nn.Module, *, context_key: NestedKey, precision: Precision, **kwargs: Any) -> None:
+    def __init__(self, edar: torch.nn.Module, *, context_key: NestedKey, precision: Precision, compile: bool,
+                 **kwargs: Any) -> None:
         super().__init__(**kwargs)
         self.edar = edar
         self.context_key = unravel_key(context_key)
         self.precision = precision
+        self.compile = compile
 
     def policy_spec_shape(self) -> tuple[int, ...]:
         cfg = self.edar.config
@@ -410,8 +428,9 @@ class _LatentDecodeHead(_ChunkHead):
         context = self._context(tensordict, n, device) if edar.decode_actions_needs_context else None
         # inference_mode is ~40% faster than no_grad for this small decoder on CPU; the clone
         # turns the result back into a normal tensor (later in-place ops on it stay legal).
+        decode = _compiled_decode() if self.compile else _decode_actions
         with torch.inference_mode(), autocast(self.precision, device=device):
-            a_hat = edar.decode_actions(z, context)  # (n, H, A), normalised
+            a_hat = decode(edar, z, context)  # (n, H, A), normalised
         # float() of a bf16 decode is already a copy; fp32 actions reach the env either way
         a_hat = a_hat.float() if a_hat.dtype != torch.float32 else a_hat.clone()
         return a_hat.reshape(*lead, *a_hat.shape[-2:])
@@ -508,6 +527,8 @@ class LatentActionTransform(_ChunkInterfaceTransform):
             module docstring; only effective for a base env with ``set_render_images``).
         precision: ``"fp32"`` (default) or ``"bf16"``: the autocast the decoder (and
             :meth:`encode`) run under (:mod:`edar_rl.precision`); decoded actions are fp32 either way.
+        compile: decode through ``torch.compile`` (:mod:`edar_rl.compilation`; eager where the
+            compiler is unavailable): one graph per batch size, paying after ~a thousand chunks.
 
     Examples:
         >>> from edar_rl.modules import EDAR, EDARConfig
@@ -538,6 +559,7 @@ class LatentActionTransform(_ChunkInterfaceTransform):
         clip_actions: bool = True,
         render_inner_steps: bool = False,
         precision: Precision = "fp32",
+        compile: bool = False,
     ) -> None:
         init_kwargs = {k: v for k, v in locals().items() if k not in ("self", "__class__")}
         check_precision(precision)
@@ -551,6 +573,7 @@ class LatentActionTransform(_ChunkInterfaceTransform):
             edar,
             context_key=context_key,
             precision=precision,
+            compile=bool(compile),
             input_key=latent_key,
             chunk_key=executed_chunk_key,
             n_exec=n_exec,

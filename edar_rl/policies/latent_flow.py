@@ -45,6 +45,7 @@ from torch import nn
 from torchrl.envs.utils import ExplorationType, exploration_type
 
 from edar_rl.checkpoint import load_checkpoint, save_checkpoint
+from edar_rl.compilation import CompiledFunction
 from edar_rl.keys import (
     ACTION_CHUNK_KEY,
     INSTRUCTION_EMBEDDING_KEY,
@@ -66,6 +67,32 @@ _DETERMINISTIC = (ExplorationType.DETERMINISTIC, ExplorationType.MODE, Explorati
 _KIND = "latent_flow_policy"
 
 
+def _integrate(
+    policy: LatentFlowPolicy,
+    z0: torch.Tensor,
+    steps: int,
+    context: torch.Tensor | None,
+    state: torch.Tensor | None,
+    instruction: torch.Tensor | None,
+) -> torch.Tensor:
+    # The conditioning does not change across Euler steps: encoded once (with the "prefix"
+    # attention layout that is the whole condition stack, see FlowTransformer).
+    condition = policy.net.encode_condition(context, state, instruction)
+    # z stays fp32 under bf16 autocast: fp32 z0 plus a bf16 velocity promotes
+    return euler_integrate(lambda z, tau: policy.net.velocity_from(condition, z, tau), z0, steps=steps)
+
+
+_COMPILED: dict[str, CompiledFunction] = {}
+
+
+def _compiled_integrate() -> CompiledFunction:
+    # One compiled function for every policy (Dynamo guards on the module it is given, so each policy
+    # and input shape gets its own graph); kept out of the module so copies of a policy stay plain.
+    if "integrate" not in _COMPILED:
+        _COMPILED["integrate"] = CompiledFunction(_integrate)
+    return _COMPILED["integrate"]
+
+
 def default_out_key(interface: ActionInterface) -> NestedKey:
     """Where an actor of ``interface`` writes its prediction by default."""
     return ACTION_CHUNK_KEY if interface == "raw_chunk" else LATENT_KEY
@@ -85,6 +112,9 @@ class LatentFlowPolicy(nn.Module):
         precision: ``"fp32"`` (default) or ``"bf16"``: the autocast :meth:`sample` runs the
             network under (:mod:`edar_rl.precision`; the Euler state and the weights stay fp32).
             A runtime choice, not saved in checkpoints; settable as an attribute.
+        compile: run :meth:`sample`'s integration (condition encoding and every Euler step, one
+            graph) through ``torch.compile`` (:mod:`edar_rl.compilation`: eager if the compiler is
+            unavailable). Pays after ~a thousand calls of one shape; a runtime choice like ``precision``.
 
     Shape:
         - context: ``(*B, N, D)`` or ``None``; state: ``(*B, S)`` or ``None``;
@@ -105,6 +135,7 @@ class LatentFlowPolicy(nn.Module):
         interface: ActionInterface = "latent",
         num_inference_steps: int = 10,
         precision: Precision = "fp32",
+        compile: bool = False,
     ) -> None:
         super().__init__()
         if interface not in _INTERFACES:
@@ -115,6 +146,7 @@ class LatentFlowPolicy(nn.Module):
         self.interface: ActionInterface = interface
         self.num_inference_steps = int(num_inference_steps)
         self.precision: Precision = check_precision(precision)
+        self.compile = bool(compile)
         self.net = FlowTransformer(backbone)
         shape = (backbone.num_tokens, backbone.token_dim)
         self.register_buffer("target_loc", torch.zeros(shape))
@@ -242,15 +274,9 @@ class LatentFlowPolicy(nn.Module):
             "state": None if state is None else state.reshape(n, state.shape[-1]),
             "instruction": None if instruction is None else instruction.reshape(n, instruction.shape[-1]),
         }
-        # The conditioning does not change across Euler steps: encoded once (with the "prefix"
-        # attention layout that is the whole condition stack, see FlowTransformer).
+        integrate = _compiled_integrate() if self.compile else _integrate
         with autocast(self.precision, device=ref.device):
-            condition = self.net.encode_condition(**flat)
-            z = euler_integrate(  # z stays fp32: fp32 z0 plus a bf16 velocity promotes
-                lambda z, tau: self.net.velocity_from(condition, z, tau),
-                z0.reshape(n, *self.target_shape),
-                steps=steps or self.num_inference_steps,
-            )
+            z = integrate(self, z0.reshape(n, *self.target_shape), steps or self.num_inference_steps, **flat)
         return self.denormalize_target(z).reshape(*shape, *self.target_shape)
 
     def forward(
@@ -288,7 +314,12 @@ class LatentFlowPolicy(nn.Module):
 
     @classmethod
     def from_pretrained(
-        cls, path: str | Path, *, map_location: str | torch.device = "cpu", precision: Precision = "fp32"
+        cls,
+        path: str | Path,
+        *,
+        map_location: str | torch.device = "cpu",
+        precision: Precision = "fp32",
+        compile: bool = False,
     ) -> LatentFlowPolicy:
         """Loads a checkpoint written by :meth:`save_pretrained`.
 
@@ -296,6 +327,7 @@ class LatentFlowPolicy(nn.Module):
             path: the checkpoint directory.
             map_location: device of the loaded weights.
             precision: sampling precision of the loaded policy (not part of the checkpoint).
+            compile: compile its sampling (not part of the checkpoint either).
 
         Raises:
             edar_rl.checkpoint.CheckpointError: missing/damaged files or another kind of checkpoint.
@@ -307,6 +339,7 @@ class LatentFlowPolicy(nn.Module):
             interface=cfg["interface"],
             num_inference_steps=cfg["num_inference_steps"],
             precision=precision,
+            compile=compile,
         )
         ckpt.load_into(policy)
         policy.metadata = dict(ckpt.metadata)
