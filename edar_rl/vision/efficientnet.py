@@ -81,9 +81,13 @@ class _SameConv2d(nn.Conv2d):
     """A bias-free ``Conv2d`` with TensorFlow ``"SAME"`` padding (keeps ``weight`` as its only key)."""
 
     def __init__(self, in_channels: int, out_channels: int, kernel: int, *, stride: int = 1, groups: int = 1) -> None:
-        super().__init__(in_channels, out_channels, kernel, stride=stride, padding=0, groups=groups, bias=False)
+        # stride 1, odd kernel: "SAME" is symmetric, so the convolution pads itself (no extra copy)
+        padding = (kernel - 1) // 2 if stride == 1 else 0
+        super().__init__(in_channels, out_channels, kernel, stride=stride, padding=padding, groups=groups, bias=False)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if self.stride[0] == 1:
+            return super().forward(x)
         return super().forward(_same_pad(x, self.kernel_size[0], self.stride[0]))
 
 
