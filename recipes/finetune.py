@@ -4,6 +4,7 @@ Command::
 
     edar-rl finetune agent_dir=runs/policy/agent data.dir=data/metaworld out_dir=runs/finetune
     edar-rl finetune agent_dir=... data.dir=... out_dir=... method=awr          # the RL option
+    edar-rl finetune agent_dir=... out_dir=... method=latent_sac                # online SAC in latent space
     edar-rl finetune --config finetune_toy agent_dir=... data.dir=... out_dir=...
 
 Steps (each resumable: a rerun on the same ``out_dir`` continues):
@@ -24,6 +25,9 @@ Steps (each resumable: a rerun on the same ``out_dir`` continues):
    ``metrics/`` (TorchRL CSV logs) and ``summary.json``; with ``eval.enabled`` both the starting and the
    fine-tuned agent are evaluated on the same episodes (deterministic sampling) and the
    table goes to ``out_dir/results.md``.
+
+``method=latent_sac`` is online RL instead (:mod:`edar_rl.recipes.latent_sac`): SAC steers the frozen
+flow policy through its initial noise (DSRL), the policy's weights untouched; see ``latent_sac:``.
 """
 
 from __future__ import annotations
@@ -60,7 +64,7 @@ from .utils import logger_kwargs, to_container, write_json
 
 logger = logging.getLogger(__name__)
 
-_METHODS = ("self_imitation", "awr")
+_METHODS = ("self_imitation", "awr", "latent_sac")
 
 
 def _rollouts(cfg: DictConfig, agent: Agent, out_dir: Path):
@@ -94,6 +98,10 @@ def main(cfg: DictConfig) -> dict[str, Any]:
     method = str(cfg.method)
     if method not in _METHODS:
         raise ValueError(f"method must be one of {_METHODS}, got {method!r}.")
+    if method == "latent_sac":
+        from .latent_sac import main as latent_sac_main
+
+        return latent_sac_main(cfg)
     out_dir = Path(cfg.out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     agent_dir = Path(cfg.agent_dir)

@@ -16,7 +16,7 @@ rollouts:
   episode_offset: 100            # goals 100, 101, ...: apart from the evaluation goals 0, 1, ...
   exploration: random            # random: Z_0 ~ N(0, I) in the flow policy | deterministic
   seed: 0
-method: self_imitation           # self_imitation | awr
+method: self_imitation           # self_imitation | awr | latent_sac (online SAC, see latent_sac:)
 demo_ratio: 0.5                  # share of each batch drawn from the demonstrations
 optim:
   steps: 500
@@ -35,6 +35,30 @@ awr:
   value_hidden: 128
   value_estimator: td0           # td0 works on shuffled transitions (td1 / td_lambda / gae need trajectories)
   critic_warmup: 200             # critic-only steps before the actor is weighted
+latent_sac:                      # method=latent_sac: SAC steering the frozen flow policy (DSRL), one actor per task
+  tasks: ${rollouts.tasks}       # trained in turn, each in out_dir/<task>/ (data.dir and rollouts are not used)
+  action_space: noise            # noise: SAC picks the flow's z_0 (DSRL) | latent: a residual on Z | raw: SAC on env actions
+  env_steps: 50000               # simulator steps per task (a chunk of n executed actions counts n)
+  noise_bound: 1.5               # DSRL's action_magnitude: z_0 in [-1.5, 1.5]
+  residual_scale: 0.5            # latent: Z = Z_det + 0.5 * sigma_Z * a, a in [-1, 1]
+  episode_offset: ${rollouts.episode_offset}  # training goals; evaluation on goals 0.. (eval:)
+  eval_every: 5000               # env steps between evaluations (and at 0: the starting policy)
+  checkpoint_every: 5000         # env steps between checkpoints (at episode ends: exact resume)
+  gamma_env: 0.99                # per env step; per chunk 0.99 ** n_exec (DSRL's convention)
+  reward_scale: 1.0              # Meta-World rewards (<= 10 per env step) summed over the chunk
+  success_bonus: null            # null: absorbing, max_step_reward * n / (1 - gamma_env ** n) (success ends episodes)
+  max_step_reward: 10.0          # Meta-World v3's largest reward per env step
+  hidden: 256                    # actor and critics: 3 x (Linear, LayerNorm, Tanh), DSRL's layout
+  depth: 3
+  num_qvalue_nets: 2
+  lr: 3.0e-4
+  batch_size: 256
+  utd_ratio: 4                   # SAC updates per collected chunk
+  tau: 0.005
+  alpha_init: 1.0
+  target_entropy: auto           # -(K * d_latent)
+  buffer_size: 100000
+  learning_starts: 256           # chunks collected before the first update
 eval:
   enabled: true                  # evaluate the starting and the fine-tuned agent on the same episodes
   tasks: ${rollouts.tasks}

@@ -373,6 +373,25 @@ class TestFinetuneRecipe:
         assert "train/loss_critic" in read_scalars(tmp_path / "awr" / "critic_warmup")
         assert _changed(toy_agent / "policy" / "agent", tmp_path / "awr" / "agent")
 
+    def test_latent_sac(self, toy_agent, tmp_path):
+        # online SAC in the noise space of the toy agent's flow policy, on the toy config's two episodes
+        args = ["finetune", "--config", "finetune_toy", "method=latent_sac",
+                f"agent_dir={toy_agent / 'policy' / 'agent'}", f"out_dir={tmp_path / 'lsac'}"]
+        assert main(args) == 0
+        summary = json.loads((tmp_path / "lsac" / "summary.json").read_text())
+        run = summary["per_task"]["reach-v3"]
+        assert run["env_steps"] == 48 and run["episodes"] == 2 and run["updates"] > 0
+        assert [e["env_steps"] for e in run["evals"]] == [0, 24, 48]
+        task_dir = tmp_path / "lsac" / "reach-v3"
+        curve = (task_dir / "eval_curve.csv").read_text().splitlines()
+        assert curve[0].split(",")[:2] == ["env_steps", "env_steps_mean"] and len(curve) == 4
+        assert (task_dir / "actor" / "model.safetensors").exists() and (task_dir / "checkpoint").exists()
+        assert "| reach-v3 |" in (tmp_path / "lsac" / "results.md").read_text()
+        # a rerun finds the finished checkpoint and trains nothing more
+        assert main(args) == 0
+        assert json.loads((tmp_path / "lsac" / "summary.json").read_text())["per_task"]["reach-v3"]["updates"] == \
+            run["updates"]
+
     def test_bad_method(self, toy_agent, rollouts, tmp_path):
         with pytest.raises(ValueError, match="method must be one of"):
             _finetune(toy_agent, tmp_path / "x", rollouts[3], "method=ppo")
