@@ -43,7 +43,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from edar_rl.eval.calvin_chains import CHAIN_LEN, NUM_SEQUENCES, get_sequences, initial_condition_to_obs
 from edar_rl.eval.episode import EpisodeSpec, rollout_frames, rollout_with_stats, save_video, seed_everything
-from edar_rl.eval.runner import run_protocol
+from edar_rl.eval.runner import count_note, run_protocol
 from edar_rl.keys import IMAGE_KEY, SUCCESS_KEY
 
 if TYPE_CHECKING:
@@ -212,9 +212,7 @@ def calvin_markdown(summary: Mapping[str, Any], *, title: str = "CALVIN") -> str
         "|---|---|---|---|---|---|",
         "| " + " | ".join(f"{100 * sr[str(k)]:.1f}" for k in range(1, 6)) + f" | {summary['avg_len']:.2f} |",
         "",
-        f"{summary['num_chains']} chains of 5 instructions"
-        + (f", {summary['errors']} ended in an env error (counted as failures)" if summary["errors"] else "")
-        + ".",
+        count_note(summary["num_chains"], "chains of 5 instructions", summary["errors"]),
         "",
         "| subtask | success | attempts | rate (%) |",
         "|---|---|---|---|",

@@ -31,7 +31,7 @@ from edar_rl.envs.libs.libero import (
     LIBERO_SUITES,
 )
 from edar_rl.eval.episode import EpisodeSpec
-from edar_rl.eval.runner import run_protocol
+from edar_rl.eval.runner import count_note, run_protocol
 
 if TYPE_CHECKING:
     from typing_extensions import Unpack
@@ -161,9 +161,7 @@ def libero_markdown(summary: Mapping[str, Any], *, title: str = "LIBERO") -> str
         + " | ".join([f"{100 * summary['per_suite'][s]:.1f}" for s in suites] + [f"{100 * summary['suites_mean']:.1f}"])
         + " |",
         "",
-        f"Success rates (%); {summary['num_episodes']} episodes"
-        + (f", {summary['errors']} ended in an env error (counted as failures)" if summary["errors"] else "")
-        + ".",
+        "Success rates (%); " + count_note(summary["num_episodes"], "episodes", summary["errors"]),
         "",
         "| task | success (%) | episodes |",
         "|---|---|---|",

@@ -32,7 +32,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from edar_rl.eval.episode import specs_from
-from edar_rl.eval.runner import run_protocol
+from edar_rl.eval.runner import count_note, run_protocol
 
 if TYPE_CHECKING:
     from typing_extensions import Unpack
@@ -178,9 +178,7 @@ def metaworld_markdown(summary: Mapping[str, Any], *, title: str = "Meta-World")
         "| " + " | ".join([_pct(summary["per_group"][g]) for g in groups] + [_pct(summary["groups_mean"])]) + " |",
         "",
         "Success rates (%); Avg. is the unweighted mean of the evaluated difficulty groups. "
-        f"{summary['num_episodes']} episodes"
-        + (f", {summary['errors']} ended in an env error (counted as failures)" if summary["errors"] else "")
-        + ".",
+        + count_note(summary["num_episodes"], "episodes", summary["errors"]),
         "",
         "| task | group | success (%) | episodes |",
         "|---|---|---|---|",

@@ -82,6 +82,7 @@ __all__ = [
     "DETERMINISTIC_FIELDS",
     "specs_from",
     "write_results",
+    "count_note",
 ]
 
 logger = logging.getLogger(__name__)
@@ -568,6 +569,12 @@ def write_results(out_dir: str | Path, protocol: Mapping[str, Any], summary: Map
     payload = {"protocol": dict(protocol), **summary, "episodes": list(records)}
     atomic_write_bytes(out / "results.json", json.dumps(payload, indent=2).encode())
     atomic_write_bytes(out / "results.md", markdown.encode())
+
+
+def count_note(count: int, what: str, errors: int) -> str:
+    """``"<count> <what>[, <errors> ended in an env error (counted as failures)]."``, for results.md."""
+    note = f", {errors} ended in an env error (counted as failures)" if errors else ""
+    return f"{count} {what}{note}."
 
 
 class RunOptions(TypedDict, total=False):
