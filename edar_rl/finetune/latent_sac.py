@@ -60,11 +60,12 @@ from pathlib import Path
 from typing import Any, Literal
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import NormalParamExtractor, TensorDictModule, TensorDictSequential
 from tensordict.utils import NestedKey, unravel_key
 from torch import nn
 from torchrl.collectors import Collector
+from torchrl.data import TensorDictReplayBuffer
 from torchrl.data.tensor_specs import Bounded, Composite
 from torchrl.envs import EnvBase, Transform, TransformedEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
@@ -74,7 +75,7 @@ from torchrl.objectives import SACLoss, SoftUpdate, ValueEstimators
 from edar_rl import keys as K
 from edar_rl._errors import missing_key_error
 from edar_rl.checkpoint import CheckpointError, atomic_write_json, load_checkpoint, save_checkpoint
-from edar_rl.finetune.rollouts import load_rollout_buffer, make_rollout_buffer, save_rollout_buffer
+from edar_rl.finetune.rollouts import make_rollout_buffer
 from edar_rl.training import load_training_state, save_training_state
 
 __all__ = [
@@ -89,6 +90,8 @@ __all__ = [
     "LatentSACTrainer",
     "save_sac_actor",
     "load_sac_actor",
+    "save_replay",
+    "load_replay",
     "AgentSteeringEnvFactory",
     "MetaWorldRawEnvFactory",
     "agent_observation_keys",
@@ -474,6 +477,55 @@ class EpisodeEvaluator:
 # ---------------------------------------------------------------------------------------------
 # The trainer
 # ---------------------------------------------------------------------------------------------
+_REPLAY_FORMAT = "latent_sac_replay/1"
+
+
+def save_replay(buffer: TensorDictReplayBuffer, path: str | Path, *, max_size: int) -> Path:
+    """The filled rows of ``buffer`` (a tensordict memmap) and its writer's state (JSON, written last).
+
+    ``ReplayBuffer.dumps`` would copy the whole memory-mapped storage, its capacity included
+    (130 MB for a 100k-transition buffer holding 250); this writes only what was stored.
+
+    Args:
+        buffer: a replay buffer with a round-robin writer (:func:`~edar_rl.finetune.make_rollout_buffer`).
+        path: folder to write.
+        max_size: the buffer's capacity (stored, checked on load).
+    """
+    path = Path(path)
+    path.mkdir(parents=True, exist_ok=True)
+    n = len(buffer)
+    if n:
+        # "index" is written by the buffer on extend: it comes back when the rows are re-extended
+        buffer[:].exclude("index").to_tensordict().memmap(path / "data")
+    atomic_write_json(path / "replay.json", {"format": _REPLAY_FORMAT, "len": n, "max_size": int(max_size),
+                                             "writer": {k: int(v) for k, v in buffer.writer.state_dict().items()}})
+    return path
+
+
+def load_replay(path: str | Path, *, scratch_dir: str | Path, max_size: int) -> TensorDictReplayBuffer:
+    """Rebuilds a buffer written by :func:`save_replay` in ``scratch_dir``: same rows, same writer cursor.
+
+    Raises:
+        CheckpointError: no complete replay in ``path`` or another capacity.
+    """
+    path = Path(path)
+    import json
+
+    try:
+        info = json.loads((path / "replay.json").read_text())
+    except (OSError, json.JSONDecodeError) as err:
+        raise CheckpointError(f"No complete replay buffer in {path} ({err}); delete the checkpoint to restart.") from err
+    if info.get("format") != _REPLAY_FORMAT or int(info["max_size"]) != int(max_size):
+        raise CheckpointError(f"{path} holds a {info.get('format')!r} replay of capacity {info.get('max_size')}, "
+                              f"not a {_REPLAY_FORMAT!r} one of {max_size}.")
+    buffer = make_rollout_buffer(scratch_dir, max_size=max_size)
+    if info["len"]:
+        # rows go back to the indices they had (0..len-1), then the cursor to where the writer was
+        buffer.extend(TensorDict.load_memmap(path / "data").to_tensordict())
+    buffer.writer.load_state_dict(info["writer"])
+    return buffer
+
+
 class LatentSACTrainer:
     """SAC with a TorchRL ``Collector``, an on-disk replay buffer and exact resume (see the module docstring).
 
@@ -631,8 +683,7 @@ class LatentSACTrainer:
         old = self.out_dir / f".{_CHECKPOINT}.old"
         if tmp.exists():
             shutil.rmtree(tmp)
-        save_rollout_buffer(self.buffer, tmp / "replay",
-                            {"kind": "latent_sac_replay", "max_size": self.buffer_size})
+        save_replay(self.buffer, tmp / "replay", max_size=self.buffer_size)
         save_training_state(tmp / "training_state", model=self._state_module(), optimizer=self.optimizer,
                             scheduler=None, step=int(self.progress["updates"]), generators=self.generators,
                             extra={"progress": self.progress, "config": self.config})
@@ -666,8 +717,7 @@ class LatentSACTrainer:
                     if not saved or saved.get(k) != json.loads(json.dumps(v))}
             raise ValueError(f"{path} was written with other settings (saved, now): {diff}; use another out_dir or "
                              "the same settings to resume.")
-        buffer, _ = load_rollout_buffer(path / "replay", scratch_dir=self.out_dir / "replay_live")
-        self.buffer = buffer
+        self.buffer = load_replay(path / "replay", scratch_dir=self.out_dir / "replay_live", max_size=self.buffer_size)
         self.buffer.set_rng(self.generators["replay"])
         state = load_training_state(path / "training_state", model=self._state_module(), optimizer=self.optimizer,
                                     scheduler=None, generators=self.generators)

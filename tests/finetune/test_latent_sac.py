@@ -210,6 +210,22 @@ class TestLatentSACTrainer:
         again = _trainer(parts, tmp_path / "run", **kwargs).train(80)
         assert again["updates"] == summary["updates"]
 
+    def test_replay_round_trip_keeps_rows_and_cursor(self, tmp_path):
+        from edar_rl.finetune.latent_sac import load_replay, save_replay
+        from edar_rl.finetune.rollouts import make_rollout_buffer
+
+        rb = make_rollout_buffer(tmp_path / "a", max_size=5)
+        rb.extend(TensorDict({"x": torch.arange(7.0).unsqueeze(-1)}, [7]))  # wrapped: cursor at 2
+        save_replay(rb, tmp_path / "saved", max_size=5)
+        assert sum(f.stat().st_size for f in (tmp_path / "saved").rglob("*") if f.is_file()) < 10_000
+        back = load_replay(tmp_path / "saved", scratch_dir=tmp_path / "b", max_size=5)
+        assert len(back) == 5 and torch.equal(back[:].get("x"), rb[:].get("x"))
+        for buffer in (rb, back):  # the next write lands on the same slot
+            buffer.extend(TensorDict({"x": torch.tensor([[9.0]])}, [1]))
+        assert torch.equal(back[:].get("x"), rb[:].get("x"))
+        with pytest.raises(CheckpointError, match="capacity"):
+            load_replay(tmp_path / "saved", scratch_dir=tmp_path / "c", max_size=6)
+
     def test_resume_refuses_other_settings(self, parts, tmp_path):
         _trainer(parts, tmp_path, learning_starts=4, batch_size=8, utd_ratio=1).train(10, checkpoint_every=4)
         with pytest.raises(ValueError, match="other settings.*lr"):
