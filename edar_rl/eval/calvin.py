@@ -42,7 +42,7 @@ from torchrl.envs import TransformedEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from edar_rl.eval.calvin_chains import CHAIN_LEN, NUM_SEQUENCES, get_sequences, initial_condition_to_obs
-from edar_rl.eval.episode import EpisodeSpec, rollout_frames, rollout_with_stats, save_video, seed_everything
+from edar_rl.eval.episode import EpisodeSpec, record_video, rollout_frames, rollout_with_stats, seed_everything
 from edar_rl.eval.runner import count_note, run_protocol
 from edar_rl.keys import IMAGE_KEY, SUCCESS_KEY
 
@@ -137,7 +137,7 @@ def run_chain(
     robot_obs, scene_obs = initial_condition_to_obs(spec.payload["initial_state"])
     seed_everything(spec.seed)
     env = env_factory(spec.task, spec.episode_index, spec.seed)
-    subtasks, frames = [], []
+    subtasks, rollouts = [], []
     try:
         with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
             for i, subtask in enumerate(sequence):
@@ -153,7 +153,7 @@ def run_chain(
                      "env_steps": stats["env_steps"]}
                 )
                 if video_path is not None:
-                    frames.append(rollout_frames(rollout, image_key))
+                    rollouts.append(rollout)
                 if not stats["success"]:
                     break  # the official protocol stops the chain at the first failure
         completed = sum(1 for s in subtasks if s["success"])
@@ -167,7 +167,9 @@ def run_chain(
             "sequence": sequence,
         }
         if video_path is not None:
-            rec["video"] = str(save_video(np.concatenate(frames, 0), video_path))
+            record_video(
+                rec, lambda: np.concatenate([rollout_frames(r, image_key) for r in rollouts], 0), video_path, spec=spec
+            )
     finally:
         env.close()
     return rec

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import importlib.util
+import logging
 import random
 from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
@@ -29,6 +30,8 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from edar_rl._errors import missing_key_error
 from edar_rl.keys import EXECUTED_STEPS_KEY, IMAGE_KEY, REWARD_KEY, SUCCESS_KEY
 
+logger = logging.getLogger(__name__)
+
 __all__ = [
     "EpisodeSpec",
     "EpisodeFn",
@@ -37,6 +40,7 @@ __all__ = [
     "rollout_stats",
     "rollout_frames",
     "save_video",
+    "record_video",
     "seed_everything",
     "reset_policy",
     "specs_from",
@@ -121,12 +125,9 @@ def rollout_stats(rollout: TensorDictBase, *, success_key=SUCCESS_KEY) -> dict:
     success = nxt.get(success_key).reshape(rollout.shape[0], -1).any(-1)  # (T,)
     success_steps = success.nonzero()
     length = int(rollout.shape[0])
-    if EXECUTED_STEPS_KEY in rollout.keys(True, True):
-        env_steps = int(rollout.get(EXECUTED_STEPS_KEY).sum())
-    elif EXECUTED_STEPS_KEY in keys:
-        env_steps = int(nxt.get(EXECUTED_STEPS_KEY).sum())
-    else:
-        env_steps = length
+    # ("next", ...) holds what each policy step executed; the root copy is the previous step's
+    # (zero after reset), so summing it would drop the last chunk.
+    env_steps = int(nxt.get(EXECUTED_STEPS_KEY).sum()) if EXECUTED_STEPS_KEY in keys else length
     ret = float(nxt.get(REWARD_KEY).sum()) if REWARD_KEY in keys else float("nan")
     return {
         "success": bool(success.any()),
@@ -197,7 +198,12 @@ def save_video(frames: np.ndarray, path: str | Path, fps: int = 20) -> Path:
     Returns:
         The written path.
     """
-    import imageio.v2 as imageio
+    try:
+        import imageio.v2 as imageio
+    except ImportError as err:
+        raise ImportError(
+            f"Writing evaluation videos needs imageio ({err}): pip install imageio (and imageio-ffmpeg for mp4)."
+        ) from err
 
     path = Path(path)
     if importlib.util.find_spec("imageio_ffmpeg") is not None:
@@ -231,14 +237,37 @@ def rollout_episode(
     Returns:
         The record fields ``success``, ``length`` (policy steps), ``env_steps``
         (simulator steps; differs from ``length`` under chunked execution),
-        ``success_step`` and ``return`` (plus ``video``).
+        ``success_step`` and ``return`` (plus ``video``, or ``video_error`` when writing it failed).
     """
     seed_everything(spec.seed)
     env = env_factory(spec.task, spec.episode_index, spec.seed)
     try:
         rollout, rec = rollout_with_stats(env, policy, spec.max_steps, success_key=success_key)
         if video_path is not None:
-            rec["video"] = str(save_video(rollout_frames(rollout, image_key), video_path))
+            record_video(rec, lambda: rollout_frames(rollout, image_key), video_path, spec=spec)
     finally:
         env.close()
+    return rec
+
+
+def record_video(rec: dict, frames: Callable[[], np.ndarray], path: str | Path, *, spec: EpisodeSpec) -> dict:
+    """Write the episode's video into ``rec["video"]``; a failure goes to ``rec["video_error"]``.
+
+    The episode already ran: a missing image entry or video writer must not turn its result
+    into an env error (and a rerun of the episode).
+
+    Args:
+        rec: the episode record, updated in place.
+        frames: returns the ``(T, H, W, 3)`` frames (called here, so that its errors are caught too).
+        path: the video path without extension.
+        spec: the episode, named in the warning.
+
+    Returns:
+        ``rec``.
+    """
+    try:
+        rec["video"] = str(save_video(frames(), path))
+    except Exception as err:  # noqa: BLE001 - any video failure is reported, never fatal
+        rec["video_error"] = f"{type(err).__name__}: {err}"
+        logger.warning("No video for episode %s: %s", spec.describe(), rec["video_error"])
     return rec

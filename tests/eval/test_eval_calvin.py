@@ -218,6 +218,16 @@ class TestChainBookkeeping:
         saved = json.loads((tmp_path / "results.json").read_text())
         assert saved["avg_len"] == pytest.approx(summary["avg_len"]) and len(saved["episodes"]) == n
 
+    def test_video_failure_keeps_the_chain(self, tmp_path):
+        # the fake renders no images: the chain's record is complete, the video failure beside it
+        plain = evaluate_calvin(fake_factory, policy=zero_policy, num_chains=2, num_workers=0)
+        filmed = evaluate_calvin(fake_factory, policy=zero_policy, num_chains=2, num_workers=0, out_dir=tmp_path,
+                                 video_episodes=[1], max_retries=0)
+        rec = filmed["episodes"][1]
+        assert "Video requested" in rec["video_error"] and "error" not in rec and rec["attempts"] == 1
+        assert [r["completed"] for r in filmed["episodes"]] == [r["completed"] for r in plain["episodes"]]
+        assert rec["subtasks"] == plain["episodes"][1]["subtasks"]
+
     def test_aggregate_counts(self):
         recs = [{"completed": c, "subtasks": []} for c in (0, 1, 5, 3)]
         s = aggregate_calvin(recs)

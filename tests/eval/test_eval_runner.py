@@ -130,9 +130,11 @@ class TestRunEpisodes:
         frames = imageio.mimread(recs[1]["video"])
         assert len(frames) == recs[1]["length"] + 1  # every observation, the final one included
         assert frames[0].shape[:2] == (8, 16)  # two 8x8 views side by side
-        with pytest.raises(EpisodeFailedError, match="(?s)Video requested.*rendering on"):
-            run_episodes(SPECS[:1], StandInFactory(), policy=GoalSeeker(), num_workers=0, out_dir=tmp_path / "b",
-                         video_episodes=[SPECS[0].key], max_retries=0)
+        # an env without images: the episode's result is kept, the video failure is recorded beside it
+        (rec,) = run_episodes(SPECS[:1], StandInFactory(), policy=GoalSeeker(), num_workers=0, out_dir=tmp_path / "b",
+                              video_episodes=[SPECS[0].key], max_retries=0)
+        assert "error" not in rec and rec["attempts"] == 1 and "video" not in rec
+        assert "Video requested" in rec["video_error"] and "rendering on" in rec["video_error"]
         with pytest.raises(ValueError, match="needs out_dir"):
             run_episodes(SPECS[:1], StandInFactory(), policy=GoalSeeker(), video_episodes=[SPECS[0].key])
 
