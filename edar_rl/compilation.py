@@ -42,18 +42,19 @@ class CompiledFunction:
 
     Keyword Args:
         dynamic: passed to :func:`torch.compile` (``False``: one graph per input shape).
+        options: TorchInductor options (e.g. ``{"freezing": True}`` for frozen inference weights).
         compile_fn: the compiler, :func:`torch.compile` by default (a parameter for tests).
 
     Attributes:
         compiled: whether calls currently go through the compiled function.
     """
 
-    def __init__(self, fn: Callable[..., Any], *, dynamic: bool = False,
+    def __init__(self, fn: Callable[..., Any], *, dynamic: bool = False, options: dict[str, Any] | None = None,
                  compile_fn: Callable[..., Callable[..., Any]] | None = None) -> None:
         self.fn = fn
         self._compiled: Callable[..., Any] | None = None
         try:
-            self._compiled = (compile_fn or torch.compile)(fn, dynamic=dynamic)
+            self._compiled = (compile_fn or torch.compile)(fn, dynamic=dynamic, options=options)
         except Exception as err:  # noqa: BLE001 - any failure to set up the compiler means eager
             self._fallback(err)
 

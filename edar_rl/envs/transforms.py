@@ -341,7 +341,7 @@ class _ChunkHead(Transform):
         raise NotImplementedError
 
     def normalized_chunk(self, value: torch.Tensor, tensordict: TensorDictBase) -> torch.Tensor:
-        """``(*B, ...)`` policy output -> ``(*B, H, A)`` normalised chunk."""
+        """``(*B, ...)`` policy output -> ``(*B, >= n_exec, A)`` normalised chunk (at least the executed steps)."""
         raise NotImplementedError
 
     def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
@@ -378,8 +378,9 @@ class _ChunkHead(Transform):
         return input_spec
 
 
-def _decode_actions(edar: torch.nn.Module, z: torch.Tensor, context: torch.Tensor | None) -> torch.Tensor:
-    return edar.decode_actions(z, context)
+def _decode_actions(edar: torch.nn.Module, z: torch.Tensor, context: torch.Tensor | None, n_exec: int) -> torch.Tensor:
+    # only the executed actions: under the Appendix-A mask that skips the later queries (EDAR.decode_actions)
+    return edar.decode_actions(z, context, num_actions=n_exec)
 
 
 _COMPILED: dict[str, CompiledFunction] = {}
@@ -389,7 +390,9 @@ def _compiled_decode() -> CompiledFunction:
     # One compiled function for every decoder (Dynamo guards on the module and the shapes), kept off
     # the transform so that its clones stay plain objects.
     if "decode" not in _COMPILED:
-        _COMPILED["decode"] = CompiledFunction(_decode_actions)
+        # freezing: the decoder is frozen (eval, no grad), so Inductor may fold its weights into the
+        # graph and pre-pack them for oneDNN/MKL (3-5x faster small linears than eager addmm on CPU).
+        _COMPILED["decode"] = CompiledFunction(_decode_actions, options={"freezing": True})
     return _COMPILED["decode"]
 
 
@@ -430,7 +433,7 @@ class _LatentDecodeHead(_ChunkHead):
         # turns the result back into a normal tensor (later in-place ops on it stay legal).
         decode = _compiled_decode() if self.compile else _decode_actions
         with torch.inference_mode(), autocast(self.precision, device=device):
-            a_hat = decode(edar, z, context)  # (n, H, A), normalised
+            a_hat = decode(edar, z, context, self.n_exec)  # (n, n_exec, A), normalised
         # float() of a bf16 decode is already a copy; fp32 actions reach the env either way
         a_hat = a_hat.float() if a_hat.dtype != torch.float32 else a_hat.clone()
         return a_hat.reshape(*lead, *a_hat.shape[-2:])
@@ -529,6 +532,8 @@ class LatentActionTransform(_ChunkInterfaceTransform):
             :meth:`encode`) run under (:mod:`edar_rl.precision`); decoded actions are fp32 either way.
         compile: decode through ``torch.compile`` (:mod:`edar_rl.compilation`; eager where the
             compiler is unavailable): one graph per batch size, paying after ~a thousand chunks.
+            The graph folds in the decoder's weights (frozen by this transform): weights changed
+            in place afterwards are not seen by it.
 
     Examples:
         >>> from edar_rl.modules import EDAR, EDARConfig

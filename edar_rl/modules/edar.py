@@ -423,22 +423,43 @@ class EDAR(nn.Module):
             _, future = self.visual_decoder(z, context)
         return actions, future
 
-    def decode_actions(self, z: torch.Tensor, context: torch.Tensor | None = None) -> torch.Tensor:
-        """The action path only: ``Â_t`` ``(B, H, A)``, skipping the visual branch when the mask allows."""
-        self._check_latent(z)
-        if not self.decode_actions_needs_context:
-            return self._decode_actions_only(z)
-        self._check_context(context, z.shape[0])
-        return self.decoder(z, context)[0]
+    def decode_actions(
+        self, z: torch.Tensor, context: torch.Tensor | None = None, *, num_actions: int | None = None
+    ) -> torch.Tensor:
+        """The action path only: ``Â_t`` ``(B, H, A)``, skipping the visual branch when the mask allows.
 
-    def _decode_actions_only(self, z: torch.Tensor) -> torch.Tensor:
+        Args:
+            z: latent tokens ``(B, K, d_latent)``.
+            context: current context tokens, read only under the main-text mask.
+            num_actions: return only the first ``num_actions`` actions ``(B, num_actions, A)`` (what a
+                chunk executor runs). Under the Appendix-A mask the action queries are causal, so
+                those rows are computed from the first ``num_actions`` queries alone (the same values
+                as the full chunk's first rows, at a fraction of the cost); otherwise the full chunk
+                is decoded and sliced.
+        """
+        self._check_latent(z)
+        H = self.config.chunk_size
+        if num_actions is not None and not 1 <= num_actions <= H:
+            raise ValueError(f"num_actions must be in [1, chunk_size={H}], got {num_actions}.")
+        if not self.decode_actions_needs_context:
+            causal = self.config.decoder_mask == "appendix_a"
+            actions = self._decode_actions_only(z, num_actions if causal else None)
+        else:
+            self._check_context(context, z.shape[0])
+            actions = self.decoder(z, context)[0]
+        return actions if num_actions is None else actions[:, :num_actions]
+
+    def _decode_actions_only(self, z: torch.Tensor, num_actions: int | None = None) -> torch.Tensor:
         # With the Appendix-A mask, latent and query rows never attend to visual
         # positions, and FFNs are position-wise, so dropping the visual tokens
-        # gives exactly the same action outputs at a fraction of the cost.
+        # gives exactly the same action outputs at a fraction of the cost; and
+        # query i attends only to queries <= i, so the first num_actions queries
+        # alone give the first num_actions actions.
         dec = self.decoder
         B = z.shape[0]
-        y = torch.cat([dec.latent_in(z) + dec.latent_pos, dec.action_queries.expand(B, -1, -1)], dim=1)
-        n = dec.K + dec.H
+        h = dec.H if num_actions is None else num_actions
+        y = torch.cat([dec.latent_in(z) + dec.latent_pos, dec.action_queries[:h].expand(B, -1, -1)], dim=1)
+        n = dec.K + h
         mask = dec.mask[:n, :n]
         for block in dec.blocks:
             if isinstance(block, DualBranchBlock):

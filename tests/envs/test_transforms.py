@@ -143,6 +143,14 @@ class TestLatentActionTransform:
         finally:
             env.close()
 
+    def test_a_batched_env_decodes_all_its_chunks_in_one_call(self, edar, monkeypatch):
+        calls = []
+        decode = edar.decode_actions
+        monkeypatch.setattr(edar, "decode_actions", lambda z, *a, **kw: calls.append(z.shape[0]) or decode(z, *a, **kw))
+        env = TransformedEnv(SerialEnv(3, ChunkStandInEnv), LatentActionTransform(edar))
+        env.rollout(2, break_when_any_done=False)
+        assert calls == [3, 3]
+
     def test_transform_no_env(self, edar):
         t = LatentActionTransform(edar)
         z = torch.randn(3, 4, A)

@@ -47,6 +47,20 @@ class TestEDAR:
             assert x_hat is None
         torch.testing.assert_close(a_only, a_hat, rtol=1e-5, atol=1e-5)
 
+    @pytest.mark.parametrize("mask", ["appendix_a", "main_text"])
+    @pytest.mark.parametrize("variant", sorted(VARIANTS))
+    def test_decoding_only_the_executed_actions(self, variant, mask):
+        # what LatentActionTransform asks for: the first n_exec actions, from the first n_exec queries alone
+        edar = make("cpu_tiny", variant, decoder_mask=mask)
+        z, ctx = torch.randn(3, 4, A), torch.randn(3, N, D)
+        with torch.no_grad():
+            full = edar.decode(z, ctx)[0]
+            for n in (1, 8, H):
+                torch.testing.assert_close(edar.decode_actions(z, ctx, num_actions=n), full[:, :n],
+                                           rtol=1e-5, atol=1e-5)
+        with pytest.raises(ValueError, match="num_actions must be in"):
+            edar.decode_actions(z, ctx, num_actions=H + 1)
+
     def test_paper_parameter_count(self):
         edar = make("paper")
         cfg = edar.config
