@@ -47,6 +47,8 @@ from torch import nn
 from torchrl.record.loggers import CSVLogger, Logger, TensorboardLogger
 
 from edar_rl import keys as K
+from edar_rl.compilation import maybe_compile
+from edar_rl.precision import Precision, autocast, check_precision, module_device
 
 if TYPE_CHECKING:  # typing only: the stage functions import their pieces when called
     from edar_rl.data.chunks import ChunkDataset
@@ -171,6 +173,11 @@ class Trainer:
         periodic_eval: ``step -> {name: value}``, run every ``eval_every`` steps on the main rank
             with ``model`` in eval mode (restored to train mode after), logged under ``eval/``.
         eval_every: steps between periodic evaluations (0: none).
+        precision: ``"fp32"`` (default) or ``"bf16"``: the loss's forward runs under bf16 autocast
+            (:mod:`edar_rl.precision`); weights, gradients, optimiser state and the summed loss stay fp32.
+        compile: compile the loss's forward and backward with ``torch.compile`` on the first step
+            (:mod:`edar_rl.compilation`; eager if the compiler is unavailable). Costs one compilation
+            per batch shape (about 20 s to 2 min on 2 cores) before it pays.
 
     Examples:
         >>> model = torch.nn.Linear(3, 1)
@@ -205,6 +212,8 @@ class Trainer:
         seed: int = 0,
         periodic_eval: Callable[[int], Mapping[str, float]] | None = None,
         eval_every: int = 0,
+        precision: Precision = "fp32",
+        compile: bool = False,
     ) -> None:
         if steps < 0:
             raise ValueError(f"steps must be >= 0, got {steps}.")
@@ -218,6 +227,9 @@ class Trainer:
         self.loggers, self.tensorboard, self.progress, self.desc = loggers, bool(tensorboard), bool(progress), desc
         self.distributed, self.seed = distributed, int(seed)
         self.periodic_eval, self.eval_every = periodic_eval, int(eval_every)
+        self.precision: Precision = check_precision(precision)
+        self.compile = bool(compile)
+        self._forward = maybe_compile(self.loss_fn, enabled=self.compile)
 
     def _lr(self) -> float:
         if self.scheduler is not None:
@@ -225,8 +237,10 @@ class Trainer:
         return float(self.optimizer.param_groups[0]["lr"])
 
     def _update(self, batch: Any) -> dict[str, torch.Tensor]:
-        out = self.loss_fn(batch)
-        total = sum(v for k, v in out.items() if k.startswith("loss_"))
+        with autocast(self.precision, device=module_device(self.model)):
+            out = self._forward(batch)
+        # the loss terms are fp32 under autocast (reductions of fp32-promoted differences); float() makes it so
+        total = sum(v.float() for k, v in out.items() if k.startswith("loss_"))
         self.optimizer.zero_grad(set_to_none=True)
         total.backward()
         if self.grad_clip is not None:
@@ -376,6 +390,8 @@ def train_edar(
     tensorboard: bool = False,
     progress: bool = True,
     metadata: dict[str, Any] | None = None,
+    precision: Precision = "fp32",
+    compile: bool = False,
 ) -> dict[str, Any]:
     """Stage 1: train ``edar`` on ``dataset`` with :class:`~edar_rl.objectives.EDARLoss`, save it to ``out_dir/edar``.
 
@@ -397,6 +413,7 @@ def train_edar(
         distributed: the torchrun job's context (default: one process).
         log_every / checkpoint_every / tensorboard / progress: see :class:`Trainer`.
         metadata: extra checkpoint metadata (e.g. the recipe's config as ``train_config``).
+        precision / compile: bf16 autocast and ``torch.compile`` of the step, see :class:`Trainer`.
 
     Returns:
         ``{"edar_dir", "steps", "train/...", "time/seconds"}`` (also ``out_dir/summary.json``).
@@ -426,6 +443,7 @@ def train_edar(
         model=edar, loss_fn=train_loss, optimizer=optim, scheduler=sched, next_batch=next_batch, steps=int(steps),
         out_dir=out_dir, generators={"data": gen}, log_every=log_every, checkpoint_every=checkpoint_every,
         tensorboard=tensorboard, progress=progress, desc="train-edar", distributed=dctx, seed=int(seed),
+        precision=precision, compile=compile,
     ).train()
     final = D.export_module(edar, dctx, lambda: EDAR(edar.config))
     summary = {"edar_dir": str(out_dir / "edar"), "steps": int(steps), **last}
@@ -474,6 +492,8 @@ def train_policy(
     checkpoint_every: int = 500,
     tensorboard: bool = False,
     progress: bool = True,
+    precision: Precision = "fp32",
+    compile: bool = False,
 ) -> dict[str, Any]:
     """Stage 2: train the flow-matching policy (EDAR frozen) or a baseline interface; save the agent.
 
@@ -503,6 +523,7 @@ def train_policy(
         periodic_eval: ``(agent snapshot, step) -> {name: value}`` every ``eval_every`` steps
             (e.g. :class:`MetaWorldPeriodicEval`), logged under ``eval/``.
         log_every / checkpoint_every / tensorboard / progress: see :class:`Trainer`.
+        precision / compile: bf16 autocast and ``torch.compile`` of the step, see :class:`Trainer`.
 
     Returns:
         ``{"agent_dir", "interface", "steps", "train/...", "time/seconds"}`` (also
@@ -582,6 +603,7 @@ def train_policy(
         checkpoint_every=checkpoint_every, tensorboard=tensorboard, progress=progress,
         desc=f"train-policy[{interface}]", distributed=dctx, seed=int(seed),
         periodic_eval=evaluate if periodic_eval is not None and eval_every > 0 else None, eval_every=eval_every,
+        precision=precision, compile=compile,
     ).train()
     policy = D.export_module(policy, dctx, build)
     summary = {"agent_dir": str(out_dir / "agent"), "interface": interface, "steps": int(steps), **last}

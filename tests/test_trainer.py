@@ -156,3 +156,31 @@ def test_train_edar_resumes_identically(tmp_path, monkeypatch):
 
     meta = EDAR.from_pretrained(tmp_path / "straight" / "edar").metadata
     assert meta["context"]["kind"] == "sim_state" and "normalization" in meta and meta["steps"] == 6
+
+
+def _regression(out_dir, **kwargs) -> tuple[nn.Module, dict[str, float]]:
+    """A deterministic regression (no dropout: a compiled graph draws other random numbers) for precision/compile."""
+    torch.manual_seed(0)
+    model = nn.Sequential(nn.Linear(8, 64), nn.GELU(), nn.Linear(64, 1))
+    optim = torch.optim.SGD(model.parameters(), lr=0.05)
+    gen = torch.Generator().manual_seed(1)
+
+    def loss_fn(x: torch.Tensor) -> dict[str, torch.Tensor]:
+        return {"loss_mse": (model(x).squeeze(-1) - x.sum(-1)).pow(2).mean()}
+
+    last = Trainer(model=model, loss_fn=loss_fn, optimizer=optim, next_batch=lambda: torch.randn(32, 8, generator=gen),
+                   steps=10, out_dir=out_dir, log_every=10, progress=False, **kwargs).train()
+    return model, last
+
+
+@pytest.mark.parametrize("compile", [False, pytest.param(True, marks=pytest.mark.slow)])
+def test_bf16_and_compiled_steps_stay_near_fp32(tmp_path, compile):
+    ref, ref_last = _regression(tmp_path / "fp32")
+    model, last = _regression(tmp_path / "other", precision="bf16", compile=compile)
+    assert all(p.dtype == torch.float32 for p in model.parameters())
+    assert not all(torch.equal(a, b) for a, b in zip(ref.parameters(), model.parameters()))  # bf16 really ran
+    for a, b in zip(ref.parameters(), model.parameters(), strict=True):
+        torch.testing.assert_close(b, a, atol=2e-2, rtol=2e-2)
+    assert abs(last["train/loss"] - ref_last["train/loss"]) < 0.05 * ref_last["train/loss"]
+    with pytest.raises(ValueError, match="precision must be one of"):
+        _regression(tmp_path / "bad", precision="fp8")
