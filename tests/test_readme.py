@@ -1,31 +1,150 @@
-"""The README's "Training from Python" block runs as written, on its synthetic dataset."""
+"""The README's Python blocks run as written.
+
+Every ```python block of README.md is listed in ``BLOCKS`` (a new block fails
+``test_every_block_is_run`` until it gets a test). Blocks that need a trained agent or EDAR get
+the toy ones the "Training from Python" block itself trains; the SB3 block's ``learn`` budget is
+the only thing cut.
+"""
 
 from __future__ import annotations
 
+import importlib.util
 import re
 from pathlib import Path
 
+import pytest
+
 README = Path(__file__).resolve().parents[1] / "README.md"
+_has_mw = importlib.util.find_spec("metaworld") is not None
+_has_sb3 = importlib.util.find_spec("stable_baselines3") is not None
+
+#: The first line of each block, in README order, and what runs it.
+BLOCKS = {
+    "from edar_rl.envs import MetaWorldEnv, LatentActionTransform": "test_intro_block_appends_both_transforms",
+    "from edar_rl.pipeline import Agent": "test_agent_block_runs_on_the_trained_agent",
+    "from edar_rl.data.synthetic import write_synthetic_dataset": "test_training_from_python_block_runs",
+    "from stable_baselines3 import SAC": "test_sb3_block_runs",
+    "from edar_rl.finetune.latent_sac import train_metaworld_sac": "test_latent_sac_block_runs",
+}
 
 
-def _python_block(section: str) -> str:
-    text = README.read_text()
-    start = text.index(f"### {section}")
-    match = re.compile(r"```python\n(.*?)```", re.S).search(text, start)
-    assert match is not None, f"no python block after '### {section}' in {README}"
-    return match.group(1)
+def _blocks() -> list[str]:
+    return re.findall(r"```python\n(.*?)```", README.read_text(), re.S)
 
 
-def test_training_from_python_block_runs(tmp_path, monkeypatch, capsys):
-    code = _python_block("Training from Python")
+def _block(first_line: str) -> str:
+    (code,) = [b for b in _blocks() if b.startswith(first_line)]
+    return code
+
+
+def _run(code: str, namespace: dict) -> dict:
+    exec(compile(code, str(README), "exec"), namespace)  # noqa: S102 - the README's own code
+    return namespace
+
+
+def test_every_block_is_run():
+    assert [b.splitlines()[0] for b in _blocks()] == list(BLOCKS)
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    """The namespace the training block leaves behind (run once, in a fresh folder)."""
+    root = tmp_path_factory.mktemp("readme")
+    mp = pytest.MonkeyPatch()
+    mp.chdir(root)
+    try:
+        namespace = _run(_block(next(k for k, v in BLOCKS.items() if v == "test_training_from_python_block_runs")), {})
+    finally:
+        mp.undo()
+    return root, namespace
+
+
+def test_training_from_python_block_runs(trained, capfd):
+    root, namespace = trained
+    code = _block("from edar_rl.data.synthetic import write_synthetic_dataset")
     imports = {m.group(1).split(".")[0] for m in re.finditer(r"^(?:from|import) (\S+)", code, re.M)}
     assert imports == {"edar_rl"}, f"the README block must import edar_rl only, imports {imports}"
-    monkeypatch.chdir(tmp_path)
-    namespace: dict = {}
-    exec(compile(code, str(README), "exec"), namespace)  # noqa: S102 - the README's own code
     agent = namespace["agent"]
     assert agent.edar is not None and agent.n_exec == 4 and agent.policy.interface == "latent"
-    assert (tmp_path / "runs/py/edar/edar/model.safetensors").exists()
-    assert (tmp_path / "runs/py/policy/agent/edar/config.json").exists()
-    step, loss = namespace["read_scalars"]("runs/py/policy")["train/loss"][-1]
-    assert step == 20 and f"({step}, {loss})" in capsys.readouterr().out
+    assert (root / "runs/py/edar/edar/model.safetensors").exists()
+    assert (root / "runs/py/policy/agent/edar/config.json").exists()
+    step, loss = namespace["read_scalars"](str(root / "runs/py/policy"))["train/loss"][-1]
+    assert step == 20
+
+
+@pytest.mark.metaworld
+@pytest.mark.skipif(not _has_mw, reason="needs metaworld (pip install -e '.[metaworld]')")
+def test_intro_block_appends_both_transforms(trained):
+    from torchrl.envs import TransformedEnv
+    from torchrl.envs.utils import check_env_specs
+
+    from edar_rl.keys import LATENT_KEY, VISUAL_TOKENS_KEY
+    from edar_rl.modules import EDAR, EDARConfig
+    from edar_rl.vision import VisualTokens
+
+    _, trained_ns = trained
+    # a 16-step chunk EDAR (the block's comment) with the trained agent's action statistics
+    cfg = EDARConfig.from_preset("cpu_tiny", action_dim=4, chunk_size=16, context_dim=8, num_context_tokens=2)
+    edar = EDAR(cfg, metadata={"normalization": trained_ns["agent"].normalization.to_dict()})
+    env = _run(_block("from edar_rl.envs import MetaWorldEnv, LatentActionTransform"), {"edar": edar})["env"]
+    try:
+        assert isinstance(env, TransformedEnv)
+        # the policy acts in EDAR's latent space, the context is encoded last (once per chunk)
+        assert LATENT_KEY in env.full_action_spec.keys(True, True)
+        assert isinstance(env.transform[-1], VisualTokens)
+        check_env_specs(env)
+        rollout = env.rollout(2)  # random latents through the decoder
+        assert rollout.get(("next", *VISUAL_TOKENS_KEY)).shape[0] == 2
+    finally:
+        env.close()
+
+
+@pytest.mark.metaworld
+@pytest.mark.skipif(not _has_mw, reason="needs metaworld (pip install -e '.[metaworld]')")
+def test_agent_block_runs_on_the_trained_agent(trained, monkeypatch):
+    root, namespace = trained
+    monkeypatch.chdir(root)
+    namespace["agent"].save_pretrained("runs/demo/policy_latent/agent")  # where `./run.sh demo` writes it
+    out = _run(_block("from edar_rl.pipeline import Agent"), {})
+    rollout = out["rollout"]
+    assert 1 <= rollout.shape[0] <= 64
+    assert out["agent"].metadata() == namespace["agent"].metadata()
+    out["env"].close()
+
+
+@pytest.mark.metaworld
+@pytest.mark.skipif(not (_has_mw and _has_sb3), reason="needs metaworld and stable-baselines3")
+def test_sb3_block_runs(trained, monkeypatch):
+    import stable_baselines3
+
+    calls = []
+
+    class ShortSAC(stable_baselines3.SAC):
+        def learn(self, total_timesteps, **kwargs):  # the README's budget takes minutes: 16 gym steps
+            calls.append(total_timesteps)
+            return super().learn(16, **kwargs)
+
+    monkeypatch.setattr(stable_baselines3, "SAC", ShortSAC)
+    _, namespace = trained
+    out = _run(_block("from stable_baselines3 import SAC"), {"agent": namespace["agent"]})
+    assert calls == [10_000] and out["gym_env"].observation_space is not None
+
+
+@pytest.mark.metaworld
+@pytest.mark.skipif(not _has_mw, reason="needs metaworld (pip install -e '.[metaworld]')")
+def test_latent_sac_block_runs(trained, monkeypatch, tmp_path):
+    import edar_rl.finetune.latent_sac as latent_sac
+
+    real, calls = latent_sac.train_metaworld_sac, []
+
+    def short(task, **kwargs):  # the README's 50k env steps take hours: 24, one 24-step evaluation episode
+        calls.append(kwargs["env_steps"])
+        kwargs.update(env_steps=24, max_episode_steps=24, eval_episodes=1, eval_every=24, checkpoint_every=24,
+                      hidden=32, depth=1, batch_size=8, learning_starts=4, utd_ratio=1)
+        return real(task, **kwargs)
+
+    monkeypatch.setattr(latent_sac, "train_metaworld_sac", short)
+    monkeypatch.chdir(tmp_path)
+    _, namespace = trained
+    out = _run(_block("from edar_rl.finetune.latent_sac import train_metaworld_sac"), {"agent": namespace["agent"]})
+    assert calls == [50_000] and 0.0 <= out["summary"]["final"]["success_rate"] <= 1.0

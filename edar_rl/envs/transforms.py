@@ -1,6 +1,6 @@
 """Acting through an action representation: :class:`LatentActionTransform` and :class:`RawChunkTransform`.
 
-``env.append_transform(LatentActionTransform(edar))`` is all a user writes: the
+``env = env.append_transform(LatentActionTransform(edar))`` is all a user writes: the
 env's policy-facing action becomes EDAR's latent ``Z_t`` ``[K, d_latent]``; on
 ``env.step`` the transform
 
@@ -39,9 +39,10 @@ spec. Nothing needs to be placed by hand.
 chunk. So append observation encoders after it::
 
     env = MetaWorldEnv("reach-v3", camera_names=("corner",))
-    env.append_transform(LatentActionTransform(edar, n_exec=8))
-    env.append_transform(VisualTokens(image_encoder))          # once per executed chunk
-    env.append_transform(InstructionEmbedding(encoder))
+    # append_transform returns the TransformedEnv (a bare env is left untouched): keep it
+    env = env.append_transform(LatentActionTransform(edar, n_exec=8))
+    env = env.append_transform(VisualTokens(image_encoder))    # once per executed chunk
+    env = env.append_transform(InstructionEmbedding(encoder))
 
 When the base env exposes ``set_render_images(bool)`` (Meta-World's wrapper does),
 ``render_inner_steps=False`` (the default) switches pixels off for the inner steps
@@ -545,7 +546,7 @@ class LatentActionTransform(_ChunkInterfaceTransform):
         >>> td = t.inv(TensorDict({("edar", "latent"): torch.zeros(2, 4, 4)}, batch_size=[2]))
         >>> td["edar", "executed_chunk"].shape
         torch.Size([2, 8, 4])
-        >>> # in an env: env.append_transform(LatentActionTransform(edar)); check_env_specs(env)
+        >>> # in an env: env = env.append_transform(LatentActionTransform(edar)); check_env_specs(env)
     """
 
     def __init__(

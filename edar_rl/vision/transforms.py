@@ -7,7 +7,7 @@
   Meta-World's 39-d observation) into segment tokens ``[*B, N, D]``: the
   "privileged-state" environment context.
 
-Both work in an env (``env.append_transform(...)``, after the transform that
+Both work in an env (``env = env.append_transform(...)``, after the transform that
 renders pixels), inside ``SerialEnv``/``ParallelEnv`` and on replay-buffer
 samples (``ReplayBuffer(transform=...)``), where they also encode the ``"next"``
 entry of a transition when it is present.
