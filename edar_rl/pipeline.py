@@ -38,6 +38,7 @@ from torchrl.envs import EnvBase, ObservationNorm, Transform, TransformedEnv
 
 from edar_rl import keys as K
 from edar_rl.normalization import NormalizationStats
+from edar_rl.precision import Precision, check_precision
 from edar_rl.vision import METAWORLD_STATE_SEGMENTS, StateTokens, VisualTokens, make_image_encoder
 
 if TYPE_CHECKING:
@@ -254,6 +255,10 @@ class Agent:
         normalization: the dataset's statistics (actions, state, sim state).
         instruction: how instructions are embedded (``{"kind": "hashed", "dim": 64}``).
         n_exec: actions executed per chunk.
+        precision: inference precision of the policy's sampling and the decoder
+            (``"fp32"`` | ``"bf16"``, :mod:`edar_rl.precision`); not saved with the agent.
+        compile: compile the policy's sampling and the decoder (:mod:`edar_rl.compilation`);
+            not saved with the agent.
     """
 
     def __init__(
@@ -267,11 +272,15 @@ class Agent:
         n_exec: int,
         chunk_size: int,
         action_dim: int,
+        precision: Precision = "fp32",
+        compile: bool = False,
     ) -> None:
         self.policy, self.edar = policy.eval(), edar
         self.context, self.normalization = context, normalization
         self.instruction, self.n_exec = dict(instruction), int(n_exec)
         self.chunk_size, self.action_dim = int(chunk_size), int(action_dim)
+        self.precision: Precision = check_precision(precision)
+        self.compile = bool(compile)
 
     # -- persistence ------------------------------------------------------------------
     def metadata(self) -> dict[str, Any]:
@@ -294,12 +303,13 @@ class Agent:
         return path
 
     @classmethod
-    def from_pretrained(cls, path: str | Path) -> Agent:
+    def from_pretrained(cls, path: str | Path, *, precision: Precision = "fp32", compile: bool = False) -> Agent:
+        """Loads an agent folder; ``precision`` and ``compile`` are the run's inference options (see the class)."""
         from edar_rl.modules import EDAR
         from edar_rl.policies import LatentFlowPolicy
 
         path = Path(path)
-        policy = LatentFlowPolicy.from_pretrained(path)
+        policy = LatentFlowPolicy.from_pretrained(path, precision=precision, compile=compile)
         meta = policy.metadata
         edar = EDAR.from_pretrained(path / "edar") if (path / "edar").exists() else None
         if meta.get("interface") != "raw_chunk" and edar is None:
@@ -313,6 +323,8 @@ class Agent:
             n_exec=meta["n_exec"],
             chunk_size=meta["chunk_size"],
             action_dim=meta["action_dim"],
+            precision=precision,
+            compile=compile,
         )
 
     # -- acting -------------------------------------------------------------------------
@@ -322,6 +334,7 @@ class Agent:
     def actor(self):
         from edar_rl.policies import FlowPolicyActor
 
+        self.policy.precision, self.policy.compile = self.precision, self.compile
         return FlowPolicyActor(self.policy, state_key=K.STATE_NORM_KEY)
 
     def action_transform(self) -> Transform:
@@ -331,7 +344,8 @@ class Agent:
             return RawChunkTransform(
                 self.chunk_size, self.action_dim, n_exec=self.n_exec, normalization=self.normalization
             )
-        return LatentActionTransform(self.edar, n_exec=self.n_exec, normalization=self.normalization)
+        return LatentActionTransform(self.edar, n_exec=self.n_exec, normalization=self.normalization,
+                                     precision=self.precision, compile=self.compile)
 
     def observation_transforms(self) -> list[Transform]:
         from edar_rl.policies.instruction import InstructionEmbedding
@@ -402,7 +416,8 @@ class MLPAgent(Agent):
         return MLPChunkActor(self.policy, state_key=K.STATE_NORM_KEY)
 
     @classmethod
-    def from_pretrained(cls, path: str | Path) -> MLPAgent:
+    def from_pretrained(cls, path: str | Path, *, precision: Precision = "fp32", compile: bool = False) -> MLPAgent:
+        """Loads an MLP agent folder (``precision`` / ``compile``: accepted for the common signature, unused)."""
         from edar_rl.policies.mlp import MLPChunkPolicy
 
         policy = MLPChunkPolicy.from_pretrained(path)
@@ -414,14 +429,16 @@ class MLPAgent(Agent):
 
 
 @functools.lru_cache(maxsize=8)
-def load_agent_cached(path: str, agent_cls: type[Agent] | None = None) -> Agent:
-    """``agent_cls.from_pretrained(path)`` (default :class:`Agent`), once per process, folder and class.
+def load_agent_cached(path: str, agent_cls: type[Agent] | None = None, precision: Precision = "fp32",
+                      compile: bool = False) -> Agent:
+    """``agent_cls.from_pretrained(path)`` (default :class:`Agent`), once per process, folder, class and options.
 
     Workers ask for the agent per task and episode. ``agent_cls`` is for :class:`Agent` subclasses
     with their own checkpoint kind (the comparison's MLP peer); it must be importable by name so
-    that spawned workers can unpickle the factories below.
+    that spawned workers can unpickle the factories below. ``precision`` / ``compile``: the
+    inference options of :class:`Agent`.
     """
-    return (agent_cls or Agent).from_pretrained(path)
+    return (agent_cls or Agent).from_pretrained(path, precision=precision, compile=compile)
 
 
 @dataclass(frozen=True)
@@ -431,9 +448,11 @@ class AgentEnvFactory:
     agent_dir: str
     max_episode_steps: int = 500
     agent_cls: type[Agent] | None = None
+    precision: Precision = "fp32"
+    compile: bool = False
 
     def __call__(self, task: str, episode_index: int, seed: int) -> TransformedEnv:
-        return load_agent_cached(self.agent_dir, self.agent_cls).make_metaworld_env(
+        return load_agent_cached(self.agent_dir, self.agent_cls, self.precision, self.compile).make_metaworld_env(
             task, episode_index=episode_index, seed=seed, max_episode_steps=self.max_episode_steps
         )
 
@@ -444,6 +463,8 @@ class AgentPolicyFactory:
 
     agent_dir: str
     agent_cls: type[Agent] | None = None
+    precision: Precision = "fp32"
+    compile: bool = False
 
     def __call__(self, task: str):
-        return load_agent_cached(self.agent_dir, self.agent_cls).actor()
+        return load_agent_cached(self.agent_dir, self.agent_cls, self.precision, self.compile).actor()

@@ -29,12 +29,14 @@ logger = logging.getLogger(__name__)
 
 def main(cfg: DictConfig) -> dict[str, Any]:
     agent_dir = str(Path(cfg.agent_dir).resolve())
-    agent = load_agent_cached(agent_dir)  # fail here, not in a worker, if the folder is wrong
+    # inference options of the run (not of the agent): bf16 autocast and torch.compile of sampling and decoding
+    options = {"precision": str(cfg.get("precision", "fp32")), "compile": bool(cfg.get("compile", False))}
+    agent = load_agent_cached(agent_dir, None, **options)  # fail here, not in a worker, if the folder is wrong
     tasks = to_container(cfg)["tasks"]
     horizon = int(cfg.max_episode_steps)
     summary = evaluate_metaworld(
-        AgentEnvFactory(agent_dir, max_episode_steps=horizon),
-        policy_factory=AgentPolicyFactory(agent_dir),
+        AgentEnvFactory(agent_dir, max_episode_steps=horizon, **options),
+        policy_factory=AgentPolicyFactory(agent_dir, **options),
         tasks=tasks,
         episodes_per_task=int(cfg.episodes_per_task),
         seed=int(cfg.seed),

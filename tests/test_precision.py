@@ -114,3 +114,24 @@ def test_cpu_autocast_keeps_attention_in_fp32(monkeypatch):
         out = attn(x)
     assert seen == [torch.float32, torch.float32]
     assert out.dtype == torch.bfloat16 and _rel(out.float(), ref) < 3e-2
+
+
+def test_agent_inference_options_reach_the_policy_and_the_decoder(tmp_path):
+    from edar_rl.pipeline import Agent, ContextSpec, load_agent_cached
+
+    edar = _edar()
+    cfg = FlowBackboneConfig.from_preset("cpu_tiny", num_tokens=edar.config.num_latent_tokens,
+                                         token_dim=edar.config.latent_dim, state_dim=2)
+    agent = Agent(LatentFlowPolicy(cfg), edar, context=ContextSpec(kind="sim_state"),
+                  normalization=NormalizationStats.from_dict(edar.metadata["normalization"]),
+                  instruction={"kind": "hashed", "dim": 8}, n_exec=4, chunk_size=H, action_dim=A)
+    agent.save_pretrained(tmp_path / "agent")
+    loaded = load_agent_cached(str(tmp_path / "agent"), None, "bf16", True)
+    actor, transform = loaded.actor(), loaded.action_transform()
+    assert loaded.policy.precision == "bf16" and loaded.policy.compile
+    assert transform.precision == "bf16" and transform.head.compile
+    assert actor.module is loaded.policy
+    plain = load_agent_cached(str(tmp_path / "agent"))
+    assert plain is not loaded and plain.action_transform().precision == "fp32"
+    with pytest.raises(ValueError, match="precision must be one of"):
+        Agent.from_pretrained(tmp_path / "agent", precision="int8")

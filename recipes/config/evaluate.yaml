@@ -5,6 +5,8 @@ episodes_per_task: 10
 seed: 1000
 max_episode_steps: 500
 num_workers: 2
+precision: fp32     # fp32 | bf16: autocast of the policy's sampling and the decoder (edar_rl.precision)
+compile: false      # torch.compile them (edar_rl.compilation; pays after ~a thousand calls)
 out_dir: runs/eval
 overwrite: false
 video_episodes: []
