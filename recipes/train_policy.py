@@ -70,4 +70,5 @@ def main(cfg: DictConfig) -> dict[str, Any]:
         final_lr=float(o.final_lr), betas=tuple(o.betas), weight_decay=float(o.weight_decay),
         stats_samples=int(p.get("stats_samples", 4096)), seed=int(cfg.seed), distributed=dctx,
         periodic_eval=periodic, eval_every=int(ev.get("every", 0)), **logger_kwargs(cfg.logger),
+        precision=str(o.get("precision", "fp32")), compile=bool(o.get("compile", False)),
     )
