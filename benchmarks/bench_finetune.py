@@ -14,6 +14,14 @@ Run::
         --data-dir runs/demo/data --work-dir /tmp/bench_ft     # an existing agent and its demos
     MUJOCO_GL=egl .venv/bin/python benchmarks/bench_finetune.py --quick   # smoke run (toy sizes)
 
+``--rl`` runs the online-RL comparison of issue 17 instead, per task and seed at the same budget of
+env steps: latent SAC on the flow policy's noise (DSRL) and on Z, self-imitation and AWR on rollouts
+worth that budget, and SAC from scratch on raw actions; success against env steps on the same
+evaluation episodes; writes ``bench_finetune_rl.{json,md,png}``::
+
+    OMP_NUM_THREADS=1 MUJOCO_GL=egl .venv/bin/python benchmarks/bench_finetune.py --rl --work-dir /tmp/bench_ft_rl \
+        --seeds 0 1 2 --env-steps 50000       # the full run: 3 tasks x 3 seeds x 5 methods
+
 Every stage reuses its output in ``--work-dir`` (a rerun resumes); the numbers are the
 evaluation's, nothing is timed except the wall clock of each stage.
 """
@@ -113,13 +121,215 @@ def markdown(result: dict) -> str:
     return "\n".join(lines)
 
 
+# ----------------------------------------------------------------------------------------------
+# --rl: online RL against the rollout-buffer methods, success against env steps (issue 17)
+# ----------------------------------------------------------------------------------------------
+#: The rows of the --rl comparison, in table order.
+RL_METHODS = {
+    "latent_sac_noise": "latent SAC on the noise z0 (DSRL)",
+    "latent_sac_latent": "latent SAC on Z (residual)",
+    "self_imitation": "self-imitation (rollouts + demos)",
+    "awr": "AWR (rollouts + demos)",
+    "sac_raw": "SAC from scratch, raw actions",
+}
+#: Why these tasks (the comparison's EDAR agent at the reduced budget, 2 seeds x 5 episodes each):
+#: reach-v3 60/60%, shelf-place-v3 20/40%, push-v3 0/40% -- the three of the ten whose mean lies in 10-60%.
+RL_TASKS = ("reach-v3", "shelf-place-v3", "push-v3")
+RL_TASK_RATIONALE = (
+    "Starting agent: the comparison's EDAR cell at the reduced budget (benchmarks/results/compare/sim_state_reduced: "
+    "10 MT50 tasks x 20 scripted demos, privileged-state context, EDAR 600 steps, policy 1000 steps). Its measured "
+    "per-task success (2 seeds x 5 episodes) puts three tasks in the 10-60% band the issue asks for: reach-v3 "
+    "60/60%, shelf-place-v3 20/40%, push-v3 0/40%. At the default budget (1500/2500 steps) only reach-v3 (30%) and "
+    "shelf-place-v3 (57%) are in the band (every other task >= 90%), so the reduced agent is the one with three."
+)
+
+
+def comparison_agent(a: argparse.Namespace, work: Path) -> tuple[Path, Path, dict]:
+    """The comparison's EDAR cell (``--agent-scale``) trained with the comparison's own code, and its evaluation."""
+    from benchmarks.compare_metaworld import run_comparison
+
+    over = {"reduced": (["optim.steps=600"], ["policy_optim.steps=1000"]), "default": ([], [])}[a.agent_scale]
+    data = work / "start" / "data"
+    res = run_comparison(out=work / "start", setting="sim_state", seeds=[a.agent_seed], variants=["edar"],
+                         scale="default", episodes_per_task=a.eval_episodes, eval_workers=a.workers, jobs=1,
+                         floor=None, edar_overrides=over[0], policy_overrides=over[1],
+                         data_dir=data if (data / "meta.json").exists() else None)  # a rerun keeps its demos
+    cell = work / "start" / "cells" / "edar" / f"seed{a.agent_seed}"
+    return cell / "policy" / "agent", work / "start" / "data", res["cells"][0]["per_task"]
+
+
+def _sac_run(a: argparse.Namespace, agent, task: str, method: str, seed: int, run: Path) -> dict:
+    from edar_rl.finetune.latent_sac import train_metaworld_sac
+
+    space = {"latent_sac_noise": "noise", "latent_sac_latent": "latent", "sac_raw": "raw"}[method]
+    # SAC from scratch gets the usual one update per env step; the latent runs utd_ratio per chunk (fewer per env step)
+    utd = a.raw_utd if space == "raw" else a.utd
+    return train_metaworld_sac(task, out_dir=run, agent=None if space == "raw" else agent, action_space=space,
+                               env_steps=a.env_steps, eval_episodes=a.eval_episodes, eval_every=a.eval_every,
+                               checkpoint_every=a.eval_every, max_episode_steps=a.max_steps,
+                               episode_offset=a.episode_offset, utd_ratio=utd, batch_size=a.sac_batch,
+                               hidden=a.sac_hidden, seed=seed, learning_starts=a.learning_starts)
+
+
+def _rollout_run(a: argparse.Namespace, agent_dir: Path, data_dir: Path, task: str, method: str, seed: int,
+                 run: Path, start: float) -> dict:
+    """Self-imitation / AWR on rollouts worth ``--env-steps`` env steps (whole failing episodes), one point."""
+    import math
+
+    from edar_rl.finetune import load_rollout_buffer
+
+    episodes = max(1, math.ceil(a.env_steps / a.max_steps))
+    # self-imitation and AWR of one seed share its rollouts
+    rollouts = run.parent.parent / f"rollouts_seed{seed}"
+    t0 = time.perf_counter()
+    _run(["finetune", f"agent_dir={agent_dir}", f"data.dir={data_dir}", f"out_dir={run}", f"method={method}",
+          f"seed={seed}", f"rollouts.dir={rollouts}", f"rollouts.tasks=[{task}]", f"rollouts.seed={seed}",
+          f"rollouts.episodes_per_task={episodes}", f"rollouts.max_episode_steps={a.max_steps}",
+          f"rollouts.episode_offset={a.episode_offset}", f"optim.steps={a.finetune_steps}",
+          f"optim.batch_size={a.batch_size}", f"optim.lr={a.lr}", f"demo_ratio={a.demo_ratio}", "eval.enabled=false",
+          "logger.progress=false", f"logger.log_every={max(a.finetune_steps // 10, 1)}",
+          f"logger.checkpoint_every={max(a.finetune_steps // 2, 1)}"])
+    buffer, _ = load_rollout_buffer(rollouts)
+    env_steps = int(buffer[:].get(("next", "edar", "executed_steps")).sum())
+    b = argparse.Namespace(**{**vars(a), "tasks": [task]})
+    final = evaluate(run / "agent", run / "eval", b)[task]["success_rate"]
+    return {"env_steps": env_steps, "rollout_episodes": episodes,
+            "evals": [{"env_steps": 0, "success_rate": start}, {"env_steps": env_steps, "success_rate": final}],
+            "wall_s": time.perf_counter() - t0}
+
+
+def rl_comparison(a: argparse.Namespace, work: Path) -> dict:
+    import statistics
+
+    from edar_rl.pipeline import Agent
+
+    t0 = time.perf_counter()
+    if a.agent_dir:
+        agent_dir, data_dir, start_eval = Path(a.agent_dir), Path(a.data_dir), {}
+    else:
+        agent_dir, data_dir, start_eval = comparison_agent(a, work)
+    seconds = {"starting agent": time.perf_counter() - t0}
+    agent = Agent.from_pretrained(agent_dir)
+    runs: dict[str, dict[str, dict[str, dict]]] = {}
+    for task in a.tasks:
+        for method in a.rl_methods:
+            for seed in a.seeds:
+                run = work / "rl" / task / method / f"seed{seed}"
+                done = run / "bench_run.json"
+                if done.exists():
+                    record = json.loads(done.read_text())
+                else:
+                    if method in ("self_imitation", "awr"):
+                        start = runs.get(task, {}).get("latent_sac_noise", {}).get(str(seed), {})
+                        start = start.get("evals", [{}])[0].get("success_rate")
+                        if start is None:
+                            b = argparse.Namespace(**{**vars(a), "tasks": [task]})
+                            start = evaluate(agent_dir, work / "rl" / task / "eval_start", b)[task]["success_rate"]
+                        record = _rollout_run(a, agent_dir, data_dir, task, method, seed, run, start)
+                    else:
+                        s = _sac_run(a, agent, task, method, seed, run)
+                        record = {"env_steps": s["env_steps"], "updates": s["updates"], "evals": s["evals"],
+                                  "wall_s": s["wall_s"]}
+                    record["load_after"] = _load()
+                    done.parent.mkdir(parents=True, exist_ok=True)
+                    done.write_text(json.dumps(record, indent=2))
+                runs.setdefault(task, {}).setdefault(method, {})[str(seed)] = record
+                logger.info("%s %s seed %d: %s -> %s (%d env steps)", task, method, seed,
+                            record["evals"][0]["success_rate"], record["evals"][-1]["success_rate"],
+                            record["env_steps"])
+    table: dict[str, dict[str, dict]] = {}
+    for task, per_method in runs.items():
+        for method, per_seed in per_method.items():
+            starts = [r["evals"][0]["success_rate"] for r in per_seed.values()]
+            finals = [r["evals"][-1]["success_rate"] for r in per_seed.values()]
+            table.setdefault(task, {})[method] = {
+                "start": statistics.fmean(starts), "final": statistics.fmean(finals),
+                "final_std": statistics.stdev(finals) if len(finals) > 1 else 0.0, "seeds": len(finals),
+                "env_steps": statistics.fmean(r["env_steps"] for r in per_seed.values()),
+                "wall_s": statistics.fmean(r["wall_s"] for r in per_seed.values()),
+            }
+    seconds["total"] = time.perf_counter() - t0
+    return {"runs": runs, "table": table, "start_eval_500_steps": start_eval, "seconds": seconds}
+
+
+def rl_markdown(result: dict) -> str:
+    s = result["settings"]
+    lines = [
+        "# Online RL in EDAR's latent space vs rollout fine-tuning vs SAC from scratch (issue 17)", "",
+        f"Machine: {result['machine']}; 1-min load average {result['load_before']:.1f} before, "
+        f"{result['load_after']:.1f} after (shared machine: wall times are not idle-machine numbers). "
+        f"Command: `{result['command']}`.", "",
+        result["task_rationale"], "",
+        f"Budget: {s['env_steps']} env steps per run, seeds {s['seeds']}. Evaluation: {s['eval_episodes']} episodes "
+        f"(goals 0..{s['eval_episodes'] - 1}, seeds 1000+i, deterministic), success at any step within "
+        f"{s['max_steps']} env steps (success ends an episode); training on goals {s['episode_offset']}+. "
+        f"SAC: batch {s['sac_batch']}, hidden {s['sac_hidden']}x3, {s['utd']} updates per chunk (latent), "
+        f"{s['raw_utd']} per env step (raw). Self-imitation / AWR: rollouts of whole episodes worth the budget, "
+        f"{s['finetune_steps']} fine-tuning steps, demo_ratio {s['demo_ratio']} (one point at the rollouts' env "
+        "steps).", "",
+        "| task | method | start | final | env steps | wall (s) |", "|---|---|---:|---:|---:|---:|",
+    ]
+    means: dict[str, list[tuple[float, float]]] = {}
+    for task, per_method in result["table"].items():
+        for method, r in per_method.items():
+            pm = f" ± {100 * r['final_std']:.0f}" if r["seeds"] > 1 else ""
+            lines.append(f"| {task} | {RL_METHODS.get(method, method)} | {100 * r['start']:.0f}% | "
+                         f"{100 * r['final']:.0f}%{pm} | {r['env_steps']:.0f} | {r['wall_s']:.0f} |")
+            means.setdefault(method, []).append((r["start"], r["final"]))
+    lines += ["", "| method | mean start | mean final | change (points) |", "|---|---:|---:|---:|"]
+    for method, pairs in means.items():
+        st, fi = sum(p[0] for p in pairs) / len(pairs), sum(p[1] for p in pairs) / len(pairs)
+        lines.append(f"| {RL_METHODS.get(method, method)} | {100 * st:.1f}% | {100 * fi:.1f}% | {100 * (fi - st):+.1f} |")
+    lines += ["", "Curves: `" + result["png"] + "`.", ""]
+    if result.get("notes"):
+        lines += [f"- {n}" for n in result["notes"]] + [""]
+    return "\n".join(lines)
+
+
+def rl_plot(result: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tasks = list(result["runs"])
+    fig, axes = plt.subplots(1, len(tasks), figsize=(5 * len(tasks), 3.8), squeeze=False)
+    for ax, task in zip(axes[0], tasks):
+        for method, per_seed in result["runs"][task].items():
+            label = RL_METHODS.get(method, method)
+            curves = [r["evals"] for r in per_seed.values()]
+            if method in ("self_imitation", "awr"):
+                xs = [c[-1]["env_steps"] for c in curves]
+                ys = [100 * c[-1]["success_rate"] for c in curves]
+                ax.scatter(xs, ys, label=label, marker="s" if method == "awr" else "D", zorder=3)
+                continue
+            n = min(len(c) for c in curves)
+            xs = [sum(c[i]["env_steps"] for c in curves) / len(curves) for i in range(n)]
+            ys = [[100 * c[i]["success_rate"] for c in curves] for i in range(n)]
+            mean = [sum(y) / len(y) for y in ys]
+            line, = ax.plot(xs, mean, label=label, marker=".")
+            if len(curves) > 1:
+                ax.fill_between(xs, [min(y) for y in ys], [max(y) for y in ys], alpha=0.15, color=line.get_color())
+        ax.set_title(task)
+        ax.set_xlabel("env steps")
+        ax.set_ylabel("success (%)")
+        ax.set_ylim(-5, 105)
+        ax.grid(alpha=0.3)
+    handles, labels = axes[0][0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=min(len(labels), 5), fontsize=8)
+    fig.tight_layout(rect=(0, 0.1, 1, 1))
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--work-dir", default="/tmp/bench_finetune")
     p.add_argument("--out", default=str(Path(__file__).resolve().parent / "results" / "finetune"))
     p.add_argument("--agent-dir", default=None)
     p.add_argument("--data-dir", default=None)
-    p.add_argument("--tasks", nargs="+", default=["reach-v3", "button-press-topdown-v3"])
+    p.add_argument("--tasks", nargs="+", default=None,
+                   help="default: reach-v3 button-press-topdown-v3 (RL_TASKS with --rl)")
     p.add_argument("--demos", type=int, default=10, help="scripted demos per task (own agent only)")
     p.add_argument("--edar-steps", type=int, default=600)
     p.add_argument("--policy-steps", type=int, default=800)
@@ -139,11 +349,29 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--name", default="bench_finetune", help="stem of the result files")
     p.add_argument("--quick", action="store_true", help="toy sizes (a smoke run: the numbers mean nothing)")
     p.add_argument("--render", default=None, help="only rewrite the .md of an existing result .json")
+    rl = p.add_argument_group("--rl: online RL against the rollout methods (issue 17)")
+    rl.add_argument("--rl", action="store_true", help="run the online-RL comparison (default tasks: RL_TASKS)")
+    rl.add_argument("--rl-methods", nargs="+", default=list(RL_METHODS), choices=list(RL_METHODS))
+    rl.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    rl.add_argument("--env-steps", type=int, default=50_000, help="env steps per run (rollouts worth as much)")
+    rl.add_argument("--eval-every", type=int, default=5_000)
+    rl.add_argument("--agent-scale", choices=("reduced", "default"), default="reduced",
+                    help="the comparison's EDAR cell the runs start from (without --agent-dir)")
+    rl.add_argument("--agent-seed", type=int, default=0)
+    rl.add_argument("--utd", type=int, default=4, help="SAC updates per chunk (latent runs)")
+    rl.add_argument("--raw-utd", type=int, default=1, help="SAC updates per env step (raw-action run)")
+    rl.add_argument("--sac-batch", type=int, default=256)
+    rl.add_argument("--sac-hidden", type=int, default=256)
+    rl.add_argument("--learning-starts", type=int, default=256, help="transitions before the first SAC update")
     a = p.parse_args(argv)
     if a.render:
         src = Path(a.render)
-        src.with_suffix(".md").write_text(markdown(json.loads(src.read_text())))
+        data = json.loads(src.read_text())
+        src.with_suffix(".md").write_text(rl_markdown(data) if "runs" in data else markdown(data))
         return 0
+    if a.rl:
+        return _main_rl(a, argv)
+    a.tasks = a.tasks or ["reach-v3", "button-press-topdown-v3"]
     if a.quick:
         a.tasks, a.demos, a.edar_steps, a.policy_steps = ["reach-v3"], 2, 10, 10
         a.preset, a.chunk_size, a.n_exec = "cpu_tiny", 8, 4
@@ -215,6 +443,38 @@ def main(argv: list[str] | None = None) -> int:
     (out / f"{name}.json").write_text(json.dumps(result, indent=2))
     (out / f"{name}.md").write_text(markdown(result))
     print(markdown(result))
+    return 0
+
+
+def _main_rl(a: argparse.Namespace, argv: list[str] | None) -> int:
+    import torch
+
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+    if a.agent_dir and not a.data_dir:
+        raise SystemExit("--agent-dir needs --data-dir (the demonstrations it was trained on: SI/AWR mix them in).")
+    a.tasks = a.tasks or list(RL_TASKS)
+    work, out = Path(a.work_dir), Path(a.out)
+    work.mkdir(parents=True, exist_ok=True)
+    out.mkdir(parents=True, exist_ok=True)
+    load_before = _load()
+    result = rl_comparison(a, work)
+    name = a.name if a.name != "bench_finetune" else "bench_finetune_rl"
+    result.update({
+        "machine": f"{platform.machine()}, {os.cpu_count()} CPUs; torch {torch.__version__}; "
+                   f"{torch.get_num_threads()} torch threads",
+        "command": "OMP_NUM_THREADS=1 MUJOCO_GL=egl .venv/bin/python benchmarks/bench_finetune.py "
+                   + " ".join(argv or sys.argv[1:]),
+        "task_rationale": RL_TASK_RATIONALE if not a.agent_dir else f"Starting agent: {a.agent_dir} (given).",
+        "settings": {k: getattr(a, k) for k in ("tasks", "seeds", "env_steps", "eval_every", "eval_episodes",
+                                                 "max_steps", "episode_offset", "utd", "raw_utd", "sac_batch",
+                                                 "sac_hidden", "learning_starts", "finetune_steps", "batch_size",
+                                                 "lr", "demo_ratio", "rl_methods", "agent_scale", "agent_seed")},
+        "load_before": load_before, "load_after": _load(), "png": f"{name}.png",
+    })
+    (out / f"{name}.json").write_text(json.dumps(result, indent=2))
+    rl_plot(result, out / f"{name}.png")
+    (out / f"{name}.md").write_text(rl_markdown(result))
+    print(rl_markdown(result))
     return 0
 
 
