@@ -36,3 +36,15 @@ def test_wheel_has_no_top_level_recipes(tmp_path):
     assert {n.split("/")[0] for n in names if not n.split("/")[0].endswith(".dist-info")} == {"edar_rl"}
     assert "edar_rl/recipes/train_edar.py" in names and "edar_rl/recipes/config/train_edar_toy.yaml" in names
     assert "edar_rl/recipes/config/paper/metaworld.yaml" in names
+
+
+def test_simulator_extras_carry_what_their_features_import():
+    extras = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["optional-dependencies"]
+
+    def names(extra):
+        return {req.split(";")[0].split("[")[0].split("=")[0].split("<")[0].split(">")[0].strip() for req in extras[extra]}
+
+    # evaluation videos (video_episodes, CALVIN's chains) write through imageio in every simulator's venv
+    for extra in ("metaworld", "libero", "calvin"):
+        assert "imageio" in names(extra) or (extra == "metaworld" and "metaworld" in names(extra)), extra
+    assert "h5py" in names("libero")  # LIBERO's original HDF5 demonstrations

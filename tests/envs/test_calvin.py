@@ -259,7 +259,10 @@ class TestCalvinWrapper:
 def test_missing_calvin_env_gives_install_line():
     with pytest.raises(ImportError, match="git clone --recursive https://github.com/mees/calvin_env"):
         CalvinEnv("open_drawer")
-    assert "pip install --no-deps -e calvin_env" in CALVIN_INSTALL
+    # the package is not on the registry: an editable install from the checkout, torch pinned beside it
+    assert 'pip install "torch==2.13.0" -e ".[calvin]"' in CALVIN_INSTALL
+    assert "--no-deps --config-settings editable_mode=compat -e calvin_env" in CALVIN_INSTALL
+    assert "edar-rl[" not in CALVIN_INSTALL
 
 
 @pytest.mark.calvin

@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import importlib.util
 import os
+from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np
 import pytest
 import torch
+import yaml
 
 from edar_rl.envs.libs.libero import (
     LIBERO_INSTALL,
@@ -19,6 +21,7 @@ from edar_rl.envs.libs.libero import (
     LIBERO_SUITES,
     LiberoEnv,
     quat_to_axis_angle,
+    refresh_libero_config,
 )
 from edar_rl.keys import EPISODE_INDEX_KEY, IMAGE_KEY, INSTRUCTION_KEY, SIM_STATE_KEY, STATE_KEY, SUCCESS_KEY
 
@@ -51,9 +54,54 @@ class TestProtocol:
 
 @pytest.mark.skipif(_has_libero, reason="LIBERO is installed")
 def test_missing_libero_gives_install_line():
-    with pytest.raises(ImportError, match=r"edar-rl\[libero\].*numpy<2"):
+    with pytest.raises(ImportError, match=r"numpy<2.*pip install \"torch==2\.13\.0\" -e \"\.\[libero\]\""):
         LiberoEnv("libero_spatial", 0)
-    assert "mujoco==3.3.7" in LIBERO_INSTALL
+    # the package is not on the registry: an editable install from the checkout, torch pinned beside it
+    assert "mujoco==3.3.7" in LIBERO_INSTALL and "edar-rl[" not in LIBERO_INSTALL
+
+
+class TestConfigRefresh:
+    """LIBERO's config file lives in the user's home and outlives the venv that wrote it."""
+
+    def _defaults(self, root):
+        paths = {k: root / k for k in ("benchmark_root", "bddl_files", "init_states", "assets")}
+        for path in paths.values():
+            path.mkdir(parents=True)
+        return {**{k: str(v) for k, v in paths.items()}, "datasets": str(root / "datasets")}  # not downloaded
+
+    def test_missing_file_is_written(self, tmp_path):
+        defaults = self._defaults(tmp_path / "venv")
+        target = tmp_path / "home" / "config.yaml"
+        assert refresh_libero_config(target, defaults) == list(defaults)
+        assert yaml.safe_load(target.read_text()) == defaults
+        assert refresh_libero_config(target, defaults) == []  # valid now, left alone
+
+    def test_stale_paths_of_a_removed_venv_are_refreshed(self, tmp_path):
+        defaults = self._defaults(tmp_path / "new-venv")
+        custom = tmp_path / "my_datasets"
+        custom.mkdir()
+        old = {k: str(tmp_path / "removed-venv" / k) for k in defaults} | {"datasets": str(custom)}
+        target = tmp_path / "config.yaml"
+        target.write_text(yaml.safe_dump(old))
+        refreshed = refresh_libero_config(target, defaults)
+        assert refreshed == ["benchmark_root", "bddl_files", "init_states", "assets"]
+        # stale entries take this installation's paths; the existing custom folder is kept
+        assert yaml.safe_load(target.read_text()) == defaults | {"datasets": str(custom)}
+
+    @pytest.mark.libero
+    @pytest.mark.skipif(not _has_libero, reason=f"needs LIBERO: {LIBERO_INSTALL}")
+    def test_real_libero_reads_the_refreshed_file(self, tmp_path, monkeypatch):
+        from libero.libero import get_default_path_dict, get_libero_path
+
+        from edar_rl.envs.libs.libero import _ensure_libero_config
+
+        stale = {k: str(tmp_path / "gone" / k) for k in get_default_path_dict()}
+        (tmp_path / "config.yaml").write_text(yaml.safe_dump(stale))
+        monkeypatch.setenv("LIBERO_CONFIG_PATH", str(tmp_path))
+        assert get_libero_path("init_states") == stale["init_states"]  # what failed before
+        _ensure_libero_config()
+        assert get_libero_path("init_states") == get_default_path_dict()["init_states"]
+        assert Path(get_libero_path("bddl_files")).is_dir()
 
 
 @pytest.mark.libero

@@ -5,11 +5,16 @@ GitHub: https://github.com/mees/calvin_env (simulator), https://github.com/mees/
 Long-Horizon Robot Manipulation Tasks* (https://arxiv.org/abs/2112.03227).
 
 Installation. ``calvin_env`` is not on PyPI; install it from its repository, without its
-(unpinned, tactile-sensor) dependencies, after the extra that carries the PyPI ones::
+(unpinned, tactile-sensor) dependencies, after the extra that carries the PyPI ones (from the
+edar_rl checkout, torch pinned on the same line: a looser torch pulls a CUDA build)::
 
-    pip install "edar-rl[calvin]"
+    pip install "torch==2.13.0" -e ".[calvin,test]"
     git clone --recursive https://github.com/mees/calvin_env.git
-    pip install --no-deps -e calvin_env   # keep the clone: its constructor reads the git commit
+    pip install --no-deps --config-settings editable_mode=compat -e calvin_env
+
+Keep the clone (its constructor reads the git commit). ``editable_mode=compat``: with the default
+editable mode, running Python from the folder that holds the clone imports the clone's
+``calvin_env`` folder as a namespace package instead of the install.
 
 Layout (keys from :mod:`edar_rl.keys`)::
 
@@ -70,8 +75,9 @@ __all__ = [
 
 #: How to install the simulator (used in every "missing calvin_env" error).
 CALVIN_INSTALL = (
-    'pip install "edar-rl[calvin]" && git clone --recursive https://github.com/mees/calvin_env.git '
-    "&& pip install --no-deps -e calvin_env"
+    'from the edar_rl checkout: pip install "torch==2.13.0" -e ".[calvin]" && git clone --recursive '
+    "https://github.com/mees/calvin_env.git && pip install --no-deps --config-settings editable_mode=compat "
+    "-e calvin_env (compat mode: otherwise the clone's folder shadows the install when Python runs beside it)"
 )
 #: Steps per subtask in the official evaluation (``EP_LEN`` in calvin_models' evaluate_policy.py).
 CALVIN_MAX_SUBTASK_STEPS = 360
