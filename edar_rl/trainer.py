@@ -39,7 +39,7 @@ import shutil
 import time
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 import torch
@@ -77,6 +77,10 @@ METRICS_DIR = "metrics"
 TENSORBOARD_DIR = "tensorboard"
 
 _DEFAULT_INSTRUCTION = {"kind": "hashed", "dim": 64}
+
+#: How stage 2 fits its target statistics (``train_policy(target_statistics=)``).
+TargetStatistics = Literal["per_dimension", "per_coordinate"]
+_TARGET_STATISTICS = ("per_dimension", "per_coordinate")
 
 
 def seed_everything(seed: int) -> None:
@@ -484,6 +488,7 @@ def train_policy(
     betas: tuple[float, float] = (0.9, 0.99),
     weight_decay: float = 0.0,
     stats_samples: int = 4096,
+    target_statistics: TargetStatistics = "per_dimension",
     seed: int = 0,
     distributed: DistributedContext | None = None,
     periodic_eval: Callable[[Agent, int], Mapping[str, float]] | None = None,
@@ -518,6 +523,10 @@ def train_policy(
         n_exec: actions executed per chunk by the agent.
         steps / batch_size / lr / final_lr / betas / weight_decay: the optimisation recipe.
         stats_samples: chunks the target statistics are fitted on.
+        target_statistics: ``"per_dimension"`` (default: one mean/std per target dimension, pooled
+            over the ``T`` tokens) or ``"per_coordinate"`` (one per ``(token, dimension)``: EDAR's
+            ``K`` register tokens are not exchangeable, so pooling leaves them off unit scale and
+            off centre). See :meth:`~edar_rl.policies.LatentFlowPolicy.fit_target_statistics`.
         seed: seed of the batch generator (``seed + 1``).
         distributed: the torchrun job's context (default: one process).
         periodic_eval: ``(agent snapshot, step) -> {name: value}`` every ``eval_every`` steps
@@ -533,6 +542,8 @@ def train_policy(
     Raises:
         ValueError: a latent interface without ``edar``, or an EDAR trained on other chunks.
     """
+    if target_statistics not in _TARGET_STATISTICS:
+        raise ValueError(f"target_statistics must be one of {_TARGET_STATISTICS}, got {target_statistics!r}.")
     from edar_rl import distributed as D
     from edar_rl.objectives.flow_matching import FlowMatchingLoss
     from edar_rl.pipeline import Agent, TargetBuilder, context_shape, make_instruction_encoder, sample_batch
@@ -570,7 +581,7 @@ def train_policy(
     policy = build()
     gen = torch.Generator().manual_seed(int(seed) + 1)
     fit = targets(sample_batch(dataset, context, int(stats_samples), gen))
-    policy.fit_target_statistics(fit.get(targets.key))
+    policy.fit_target_statistics(fit.get(targets.key), per_token=target_statistics == "per_coordinate")
 
     loss_fn = FlowMatchingLoss(policy)
     loss_fn.set_keys(target=targets.key, state=K.STATE_NORM_KEY)

@@ -68,7 +68,8 @@ def main(cfg: DictConfig) -> dict[str, Any]:
         backbone=backbone, num_inference_steps=int(p.num_inference_steps), instruction=make_instruction_config(p),
         n_exec=int(p.n_exec), steps=int(o.steps), batch_size=int(o.batch_size), lr=float(o.lr),
         final_lr=float(o.final_lr), betas=tuple(o.betas), weight_decay=float(o.weight_decay),
-        stats_samples=int(p.get("stats_samples", 4096)), seed=int(cfg.seed), distributed=dctx,
+        stats_samples=int(p.get("stats_samples", 4096)),
+        target_statistics=str(p.get("target_statistics", "per_dimension")), seed=int(cfg.seed), distributed=dctx,
         periodic_eval=periodic, eval_every=int(ev.get("every", 0)), **logger_kwargs(cfg.logger),
         precision=str(o.get("precision", "fp32")), compile=bool(o.get("compile", False)),
     )

@@ -184,3 +184,47 @@ def test_bf16_and_compiled_steps_stay_near_fp32(tmp_path, compile):
     assert abs(last["train/loss"] - ref_last["train/loss"]) < 0.05 * ref_last["train/loss"]
     with pytest.raises(ValueError, match="precision must be one of"):
         _regression(tmp_path / "bad", precision="fp8")
+
+
+@pytest.mark.parametrize("mode", ["per_dimension", "per_coordinate"])
+def test_train_policy_target_statistics(tmp_path, mode):
+    """Stage 2's target normalisation: pooled over the latent tokens, or one mean/std per (token, dim)."""
+    from edar_rl import keys as K
+    from edar_rl.modules import EDAR, EDARConfig
+    from edar_rl.pipeline import Agent, ContextSpec, context_shape, make_chunk_dataset, sample_batch
+    from edar_rl.trainer import train_policy
+
+    data = write_synthetic_dataset(tmp_path / "data", with_images=False)
+    spec = ContextSpec(kind="sim_state")
+    ds = make_chunk_dataset(data, spec, chunk_size=4, seed=0)
+    n, d = context_shape(ds, spec)
+    seed_everything(0)
+    edar = EDAR(EDARConfig.from_preset("cpu_tiny", action_dim=4, chunk_size=4, context_dim=d, num_context_tokens=n))
+    with torch.no_grad():  # distinct token offsets, as trained register tokens have
+        edar.encoder.registers.add_(torch.arange(4.0)[:, None] * 3.0)
+    summary = train_policy(ds, context=spec, out_dir=tmp_path / mode, edar=edar, preset="cpu_tiny", steps=1,
+                           batch_size=8, stats_samples=256, target_statistics=mode, progress=False)
+    policy = Agent.from_pretrained(summary["agent_dir"]).policy
+    # the same sample the trainer fitted on (its generator: seed + 1)
+    batch = sample_batch(ds, spec, 256, torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        z = edar.encode(batch.get(K.ACTION_CHUNK_KEY), batch.get(K.VISUAL_TOKENS_KEY))
+    zn = policy.normalize_target(z)
+    if mode == "per_coordinate":
+        torch.testing.assert_close(zn.mean(0), torch.zeros(4, 4), atol=1e-4, rtol=0)
+        torch.testing.assert_close(zn.std(0, correction=0), torch.ones(4, 4), atol=1e-4, rtol=0)
+    else:
+        assert torch.equal(policy.target_scale, policy.target_scale[:1].expand(4, 4))  # one scale per dim
+        torch.testing.assert_close(zn.mean((0, 1)), torch.zeros(4), atol=1e-4, rtol=0)
+        assert zn.mean(0).abs().max() > 0.1  # the token offsets survive the pooled statistics
+
+
+def test_train_policy_rejects_unknown_target_statistics(tmp_path):
+    from edar_rl.pipeline import ContextSpec, make_chunk_dataset
+    from edar_rl.trainer import train_policy
+
+    data = write_synthetic_dataset(tmp_path / "data", with_images=False)
+    ds = make_chunk_dataset(data, ContextSpec(kind="sim_state"), chunk_size=4, seed=0)
+    with pytest.raises(ValueError, match="target_statistics must be one of"):
+        train_policy(ds, context=ContextSpec(kind="sim_state"), out_dir=tmp_path / "x", interface="raw_chunk",
+                     target_statistics="whitened")
