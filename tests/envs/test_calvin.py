@@ -9,7 +9,9 @@ They are test doubles, not CALVIN. The real simulator is exercised by ``TestReal
 
 from __future__ import annotations
 
+import hashlib
 import importlib.util
+import json
 
 import numpy as np
 import pytest
@@ -253,6 +255,15 @@ class TestCalvinWrapper:
         a.set_seed(3)
         b.set_seed(3)
         torch.testing.assert_close(a.reset()[SIM_STATE_KEY], b.reset()[SIM_STATE_KEY])
+
+
+def test_instructions_are_the_official_validation_sentences():
+    # sha256 of json.dumps({task: sentence}, sort_keys=True) of mees/calvin's
+    # calvin_models/conf/annotations/new_playtable_validation.yaml at c7051d2 (its head)
+    digest = hashlib.sha256(json.dumps(CALVIN_INSTRUCTIONS, sort_keys=True).encode()).hexdigest()
+    assert digest == "7f9a671d68ab58d2c99730650d6d9efdb7b5413c501f05e81e53d1df1f1d4949"
+    assert CALVIN_INSTRUCTIONS["stack_block"] == "stack the grasped block"
+    assert CALVIN_INSTRUCTIONS["lift_red_block_drawer"] == "Take the red block from the drawer"  # case as there
 
 
 @pytest.mark.skipif(_has_calvin, reason="calvin_env is installed")

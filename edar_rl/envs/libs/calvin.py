@@ -82,8 +82,9 @@ CALVIN_INSTALL = (
 #: Steps per subtask in the official evaluation (``EP_LEN`` in calvin_models' evaluate_policy.py).
 CALVIN_MAX_SUBTASK_STEPS = 360
 
-#: The validation instruction of each of the 34 evaluation subtasks
-#: (calvin_models/conf/annotations/new_playtable_validation.yaml).
+#: The validation instruction of each of the 34 evaluation subtasks, verbatim (case included: the
+#: instruction encoders are case-sensitive) from calvin_models/conf/annotations/new_playtable_validation.yaml
+#: at the repository's head (commit c7051d2; older commits held other sentences).
 CALVIN_INSTRUCTIONS: dict[str, str] = {
     "rotate_red_block_right": "take the red block and rotate it to the right",
     "rotate_red_block_left": "take the red block and rotate it to the left",
@@ -107,13 +108,13 @@ CALVIN_INSTRUCTIONS: dict[str, str] = {
     "lift_red_block_slider": "lift the red block from the sliding cabinet",
     "lift_blue_block_slider": "lift the blue block from the sliding cabinet",
     "lift_pink_block_slider": "lift the pink block from the sliding cabinet",
-    "lift_red_block_drawer": "take the red block from the drawer",
-    "lift_blue_block_drawer": "take the blue block from the drawer",
-    "lift_pink_block_drawer": "take the pink block from the drawer",
+    "lift_red_block_drawer": "Take the red block from the drawer",
+    "lift_blue_block_drawer": "Take the blue block from the drawer",
+    "lift_pink_block_drawer": "Take the pink block from the drawer",
     "place_in_slider": "store the grasped block in the sliding cabinet",
     "place_in_drawer": "store the grasped block in the drawer",
     "push_into_drawer": "slide the block that it falls into the drawer",
-    "stack_block": "stack the blocks",
+    "stack_block": "stack the grasped block",
     "unstack_block": "remove the stacked block",
     "turn_on_lightbulb": "use the switch to turn on the light bulb",
     "turn_off_lightbulb": "use the switch to turn off the light bulb",
