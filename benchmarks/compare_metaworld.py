@@ -27,7 +27,8 @@ Commands::
     # the default comparison (privileged state, 10 tasks, 3 seeds, all variants)
     OMP_NUM_THREADS=1 MUJOCO_GL=egl .venv/bin/python benchmarks/compare_metaworld.py \\
         --setting sim_state --seeds 0 1 2 --out benchmarks/results/compare/sim_state
-    # the paper's observation setting (two 64-px corner views through the offline encoder + proprio)
+    # the paper's observation setting (two corner views through the frozen ImageNet EfficientNet-Lite0 + proprio;
+    # --context-override context=images_random_conv for the untrained random-conv encoder on 64-px renders)
     OMP_NUM_THREADS=1 MUJOCO_GL=egl .venv/bin/python benchmarks/compare_metaworld.py \\
         --setting images --seeds 0 1 2 --out benchmarks/results/compare/images
     # toy scale (minutes; what tests/benchmarks/test_compare_smoke.py runs)
@@ -35,7 +36,8 @@ Commands::
     # scale-up on a GPU machine: all of MT50, the paper recipe, DINOv3 features
     MUJOCO_GL=egl python benchmarks/compare_metaworld.py --setting images --scale paper --tasks MT50 \\
         --seeds 0 1 2 --episodes-per-task 10 --jobs 1 --eval-workers 16 \\
-        --context-override context.encoder=dinov3 +context.encoder_kwargs.pretrained_path=/models/dinov3-vitb16 \\
+        --context-override context.encoder=dinov3 '~context.encoder_kwargs' \\
+            +context.encoder_kwargs.pretrained_path=/models/dinov3-vitb16 \\
         --out runs/compare/mt50_paper
 
 Resumable: every (variant, seed) cell writes ``cells/<variant>/seed<k>/cell.json`` when done and is
@@ -525,10 +527,14 @@ def run_comparison(
     elif data_dir is None:
         data_dir = out / "data"
         t0 = time.perf_counter()
-        # images: render the two views at the size the context uses; sim_state: no rendering at all
-        collect_metaworld_demos(list(task_list), demos, data_dir, render=setting == "images", image_size=64,
-                                camera_names=("corner", "corner2"), num_workers=max(1, eval_workers), seed=0,
-                                progress=False)
+        # images: render the views the context uses, at its size; sim_state: no rendering at all
+        from edar_rl.cli import compose_config
+
+        ctx = compose_config("train_edar", [f"context={setting}", *context_overrides]).context
+        collect_metaworld_demos(list(task_list), demos, data_dir, render=setting == "images",
+                                image_size=int(ctx.get("image_size", 64)),
+                                camera_names=tuple(ctx.get("camera_names", ("corner", "corner2"))),
+                                num_workers=max(1, eval_workers), seed=0, progress=False)
         timings["collect_s"] = time.perf_counter() - t0
     plan = _Plan(out=str(out), setting=setting, scale=scale, data_dir=str(Path(data_dir).resolve()),
                  tasks=tuple(task_list), episodes_per_task=int(episodes_per_task or sc["episodes_per_task"]),

@@ -249,12 +249,21 @@ class EfficientNetLite0Encoder(ImageEncoder):
     Feature maps by stage at 64 px (``C``, grid): block 4: 40, 8x8; block 7: 80, 4x4; block 10:
     112, 4x4; block 14: 192, 2x2; block 15: 320, 2x2; ``"head"``: 1280, 2x2.
 
+    The defaults (block 10 at 64 px, 2x2 tokens per view) are what
+    ``benchmarks/probe_image_features.py`` measured best at 8 tokens for two views: the object
+    positions of held-out Meta-World episodes are read off the tokens linearly with within-task
+    R² 0.92 (0.47 for the random-conv encoder), provided the frames are rendered at 128 px and
+    resized here (a 64-px render without MSAA is aliased: 0.81). The ImageNet head (class
+    semantics, position-invariant) and the last blocks localise worse; block 4 needs 4x4 tokens.
+
     Args:
         stage: the block to cut after (``0 ... 15``) or ``"head"``.
         image_size: resolution every view is resized to (a multiple of the stage's stride).
         token_grid: pool each view's feature map to this ``(rows, cols)`` grid; ``None`` keeps it.
-        token_norm: ``"layer"`` applies a parameter-free LayerNorm to every token (as the offline
-            encoder does), ``"none"`` keeps the raw BatchNorm-scaled features.
+        token_norm: ``"layer"`` (default) applies a parameter-free LayerNorm to every token, as the
+            offline encoder does: every token then has zero mean and unit variance, which keeps
+            EDAR's cosine future target and the policy's context input on one scale (the probe
+            measured no loss from it); ``"none"`` keeps the raw BatchNorm-scaled features.
         weights_path: a ``.pth`` state dict to use instead of the installed package's.
 
     Shape:
@@ -275,7 +284,7 @@ class EfficientNetLite0Encoder(ImageEncoder):
         stage: Stage = 10,
         image_size: int | Sequence[int] = 64,
         token_grid: int | Sequence[int] | None = 2,
-        token_norm: Literal["layer", "none"] = "none",
+        token_norm: Literal["layer", "none"] = "layer",
         weights_path: str | os.PathLike | None = None,
     ) -> None:
         stage = EfficientNetLite0.check_stage(stage)
@@ -301,7 +310,22 @@ class EfficientNetLite0Encoder(ImageEncoder):
 
     def _extra_identity(self) -> dict[str, Any]:
         return {"stage": self.stage, "token_norm": self.token_norm, "weights_file_sha256": self.weights_file_sha256,
-                "pretrained": True}
+                "resize": "uint8-antialiased-bilinear", "pretrained": True}
+
+    def preprocess(self, images: torch.Tensor) -> torch.Tensor:
+        """uint8 ``(N, 3, H, W)`` -> ``[-1, 1]`` float ``(N, 3, h, w)`` at ``image_size``.
+
+        On CPU the antialiased bilinear resize runs on the uint8 images (torch's channels-last
+        uint8 kernel, ~40x faster than the float one: 0.5 ms instead of 23 ms for 32 views from
+        128 to 64 px); rounding back to uint8 moves a pixel by at most one grey level. Other
+        devices resize in float, as :meth:`ImageEncoder.preprocess` does.
+        """
+        if images.device.type != "cpu" or tuple(images.shape[-2:]) == self.image_size:
+            return super().preprocess(images)
+        images = F.interpolate(images.contiguous(memory_format=torch.channels_last), size=self.image_size,
+                               mode="bilinear", align_corners=False, antialias=True)
+        pixels = images.to(dtype=self.pixel_mean.dtype).div_(255.0)
+        return (pixels - self.pixel_mean) / self.pixel_std
 
     def _patch_grid(self, pixels: torch.Tensor) -> torch.Tensor:
         return self.model.forward_features(pixels, stage=self.stage)  # (N, C, h/s, w/s)

@@ -102,7 +102,7 @@ def test_toy_images_comparison_with_parallel_cells(tmp_path):
                             variants=["raw_chunk", "edar", "no_future"], eval_workers=0, jobs=2, floor=None)
     assert [c["variant"] for c in res["cells"]] == ["raw_chunk", "edar", "no_future"]  # the last two in a pool
     assert res["timings"]["feature_cache_s"] > 0
-    manifest = json.loads((out / "data" / "features" / "offline-random-conv" / "manifest.json").read_text())
+    manifest = json.loads((out / "data" / "features" / "efficientnet-lite0" / "manifest.json").read_text())
     assert manifest["complete"] and manifest["frames_done"] == manifest["num_frames"]
     assert "feature cache" in (out / "results.md").read_text()
 

@@ -17,6 +17,7 @@ from edar_rl.keys import IMAGE_KEY, VISUAL_TOKENS_KEY
 from edar_rl.vision import (
     EfficientNetLite0,
     EfficientNetLite0Encoder,
+    ImageEncoder,
     VisualTokens,
     WeightsNotAvailableError,
     available_encoders,
@@ -133,6 +134,9 @@ class TestEfficientNetLite0:
 class TestEfficientNetLite0Encoder:
     def test_registered(self):
         assert "efficientnet_lite0" in available_encoders()
+        default = make_image_encoder("efficientnet_lite0")  # the probe's choice
+        assert (default.stage, default.image_size, default.token_grid, default.token_norm) == (10, (64, 64), (2, 2),
+                                                                                               "layer")
         enc = make_image_encoder("efficientnet_lite0", stage=4, token_grid=None)
         assert isinstance(enc, EfficientNetLite0Encoder) and enc.stage == 4
 
@@ -173,6 +177,17 @@ class TestEfficientNetLite0Encoder:
         with pytest.raises(ValueError, match="token_norm must be"):
             make_image_encoder("efficientnet_lite0", token_norm="batch")
 
+    def test_uint8_resize_matches_the_float_reference(self):
+        enc = make_image_encoder("efficientnet_lite0")
+        images = torch.randint(0, 256, (4, 3, 128, 128), dtype=torch.uint8, generator=torch.Generator().manual_seed(4))
+        fast = enc.preprocess(images)
+        reference = ImageEncoder.preprocess(enc, images)  # float resize, then the same [-1, 1] scaling
+        assert fast.shape == reference.shape == (4, 3, 64, 64)
+        # one grey level of rounding at most: 1/255 in [0, 1] is 2/255 in [-1, 1]
+        assert float((fast - reference).abs().max()) <= 2 / 255 + 1e-6
+        unresized = torch.randint(0, 256, (2, 3, 64, 64), dtype=torch.uint8)
+        torch.testing.assert_close(enc.preprocess(unresized), ImageEncoder.preprocess(enc, unresized))
+
     def test_token_norm(self):
         images = torch.randint(0, 256, (2, 1, 3, 64, 64), dtype=torch.uint8, generator=torch.Generator().manual_seed(1))
         raw = make_image_encoder("efficientnet_lite0", stage=10, token_grid=2, token_norm="none")(images)
@@ -198,7 +213,7 @@ class TestEfficientNetLite0Encoder:
     def test_identity_keys_caches_apart(self):
         a = make_image_encoder("efficientnet_lite0", stage=10, token_grid=2)
         b = make_image_encoder("efficientnet_lite0", stage=14, token_grid=2)
-        c = make_image_encoder("efficientnet_lite0", stage=10, token_grid=2, token_norm="layer")
+        c = make_image_encoder("efficientnet_lite0", stage=10, token_grid=2, token_norm="none")
         ident = a.identity
         assert ident["pretrained"] is True and ident["weights_file_sha256"].startswith("57934424")
         assert ident["mean"] == [0.5] * 3 and ident["std"] == [0.5] * 3
@@ -218,3 +233,35 @@ class TestEfficientNetLite0Encoder:
                                     progress=False)
         assert cache.manifest["encoder"]["name"] == "efficientnet-lite0"
         torch.testing.assert_close(cache.lookup(torch.arange(6)), expected, rtol=1e-5, atol=1e-5)
+
+
+class TestImagesContextDefault:
+    """``context=images`` builds the pretrained encoder; the random-conv one stays one override away."""
+
+    @staticmethod
+    def _spec(overrides: list[str]):
+        from omegaconf import OmegaConf
+
+        from edar_rl.cli import compose_config
+        from edar_rl.pipeline import ContextSpec
+
+        return ContextSpec.from_dict(OmegaConf.to_container(compose_config("train_edar", overrides).context))
+
+    def test_images_context_uses_efficientnet_lite0(self):
+        spec = self._spec(["context=images"])
+        enc = spec.image_encoder
+        assert isinstance(enc, EfficientNetLite0Encoder) and enc.identity["pretrained"] is True
+        # rendered at 128, encoded at 64: the probe's choice, 8 tokens of width 112 for the two views
+        assert spec.image_size == 128 and enc.image_size == (64, 64)
+        assert enc.num_tokens(len(spec.camera_names)) == 8 and enc.embed_dim == 112
+
+    def test_random_conv_context_and_old_checkpoints_keep_the_offline_encoder(self):
+        from edar_rl.pipeline import ContextSpec
+        from edar_rl.vision import RandomConvEncoder
+
+        spec = self._spec(["context=images", "context=images_random_conv"])
+        assert isinstance(spec.image_encoder, RandomConvEncoder) and spec.image_size == 64
+        # the context of a checkpoint written before this default changed
+        old = {"kind": "images", "camera_names": ["corner", "corner2"], "image_size": 64, "encoder": "offline",
+               "encoder_kwargs": {"token_grid": 2}, "segments": [[0, 4], [4, 11], [11, 18], [18, 36], [36, 39]]}
+        assert isinstance(ContextSpec.from_dict(old).image_encoder, RandomConvEncoder)
