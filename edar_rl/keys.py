@@ -77,6 +77,7 @@ __all__ = [
     "EXECUTED_STEPS_KEY",
     "EPISODE_KEY",
     "TASK_KEY",
+    "INSTRUCTION_INDEX_KEY",
     "STEP_KEY",
     "INDEX_KEY",
     "EPISODE_INDEX_KEY",
@@ -119,6 +120,9 @@ EXECUTED_STEPS_KEY: NestedKey = (EDAR_KEY, "executed_steps")
 EPISODE_KEY: NestedKey = "episode"
 #: Integer task id inside a dataset (int64).
 TASK_KEY: NestedKey = "task_id"
+#: Index of a training sample's instruction (int64) into its dataset's instruction set (the task
+#: instructions, then the episodes' own sentences: CALVIN's paraphrases).
+INSTRUCTION_INDEX_KEY: NestedKey = "instruction_id"
 #: Step of a frame inside its episode (int64), 0 at the episode's first frame.
 STEP_KEY: NestedKey = "step_count"
 #: Row of a frame in its dataset storage (int64); TorchRL's replay buffers write it on sample.

@@ -48,6 +48,7 @@ from edar_rl.keys import (
     FUTURE_VISUAL_TOKENS_KEY,
     IMAGE_KEY,
     INDEX_KEY,
+    INSTRUCTION_INDEX_KEY,
     SIM_STATE_KEY,
     SIM_STATE_NORM_KEY,
     STATE_KEY,
@@ -63,6 +64,28 @@ logger = logging.getLogger(__name__)
 
 ContextSource = Literal["images", "tokens", "sim_state", "none"]
 _MASK_KEY = ("collector", "mask")
+
+
+def _instruction_set(meta) -> tuple[list[str], torch.Tensor]:
+    """The dataset's sentences (task instructions first, index = task id, then the episodes' own)
+    and each episode's index into them (int64 ``[E]``).
+
+    Training on every paraphrase is what the policy meets at evaluation, where the benchmark's
+    sentence (CALVIN: the validation one) may be none of the task's first sentences.
+    """
+    texts = list(meta.instructions)
+    first: dict[str, int] = {}
+    per_episode = []
+    for ep in meta.episodes:
+        text = meta.instruction_of_episode(ep.index)
+        if text == texts[ep.task_id]:
+            per_episode.append(ep.task_id)
+            continue
+        if text not in first:
+            first[text] = len(texts)
+            texts.append(text)
+        per_episode.append(first[text])
+    return texts, torch.tensor(per_episode, dtype=torch.int64)
 
 
 def _plain(t: torch.Tensor) -> torch.Tensor:
@@ -158,6 +181,8 @@ class ChunkDataset:
         self._state = frames.get(STATE_KEY)[self._rows]
         self._sim_state = frames.get(SIM_STATE_KEY)[self._rows] if SIM_STATE_KEY in present else None
         self._task = frames.get(TASK_KEY)[self._rows]
+        self._instruction_texts, episode_sentence = _instruction_set(self.meta)
+        self._instruction = episode_sentence[frames.get(EPISODE_KEY)[self._rows]]
         self._step = frames.get(STEP_KEY)[self._rows]
         self._sampler = SliceSampler(
             slice_len=self.chunk_size + 1,
@@ -223,8 +248,10 @@ class ChunkDataset:
 
     @property
     def instructions(self) -> list[str]:
-        """Instruction of each task id (``TASK_KEY``)."""
-        return self.meta.instructions
+        """Every instruction the dataset holds: entry ``i < len(tasks)`` is task ``i``'s
+        (``TASK_KEY``), the episodes' own sentences follow (CALVIN's paraphrases); a batch's
+        ``INSTRUCTION_INDEX_KEY`` indexes this list."""
+        return self._instruction_texts
 
     @property
     def action_dim(self) -> int:
@@ -255,7 +282,8 @@ class ChunkDataset:
             a TensorDict of batch size ``[B]`` with ``ACTION_CHUNK_KEY`` ``[B, H, A]``
             (normalised iff ``normalize``), ``ACTION_IS_PAD_KEY`` ``[B, H]``, the raw ``STATE_KEY``
             and ``SIM_STATE_KEY`` (when stored), with ``normalize`` also ``STATE_NORM_KEY`` and
-            ``SIM_STATE_NORM_KEY``, then ``TASK_KEY``, ``EPISODE_KEY``, ``STEP_KEY`` and
+            ``SIM_STATE_NORM_KEY``, then ``TASK_KEY``, ``INSTRUCTION_INDEX_KEY`` (the episode's
+            sentence in :attr:`instructions`), ``EPISODE_KEY``, ``STEP_KEY`` and
             ``INDEX_KEY`` (the dataset row of frame ``t``), plus the context pair.
         """
         H = self.chunk_size
@@ -274,6 +302,7 @@ class ChunkDataset:
                 ACTION_IS_PAD_KEY: ~valid[:, :H],
                 STATE_KEY: state,
                 TASK_KEY: self._task.index_select(0, start),
+                INSTRUCTION_INDEX_KEY: self._instruction.index_select(0, start),
                 EPISODE_KEY: window.get(EPISODE_KEY)[:, 0],
                 STEP_KEY: self._step.index_select(0, start),
                 INDEX_KEY: self._rows.index_select(0, start),

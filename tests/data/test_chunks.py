@@ -17,6 +17,7 @@ from edar_rl.keys import (
     FUTURE_VISUAL_TOKENS_KEY,
     IMAGE_KEY,
     INDEX_KEY,
+    INSTRUCTION_INDEX_KEY,
     SIM_STATE_KEY,
     SIM_STATE_NORM_KEY,
     STATE_KEY,
@@ -127,6 +128,33 @@ class TestChunkDataset:
         assert set(b[EPISODE_KEY].tolist()) <= {2, 4}
         assert len(ds) == LENGTHS[2] + LENGTHS[4]
         assert ds.instructions[int(b[TASK_KEY][0])].startswith("synthetic task")
+
+    def test_every_paraphrase_is_a_training_instruction(self, tmp_path):
+        from tensordict import TensorDict
+
+        from edar_rl.data.format import DatasetWriter
+        from edar_rl.pipeline import TargetBuilder, make_instruction_encoder
+
+        # CALVIN-like: several sentences per task, kept per episode (None: the task's instruction)
+        sentences = [None, "open it", "close the drawer", "open it", "pull the handle"]
+        tasks = [0, 0, 1, 0, 0]
+        writer = DatasetWriter(tmp_path / "ds")
+        for n, (task, sentence) in enumerate(zip(tasks, sentences)):
+            frames = TensorDict({ACTION_KEY: torch.full((6, 2), float(n)), STATE_KEY: torch.zeros(6, 3)}, [6])
+            writer.add_episode(frames, task_id=task, success=True, instruction=sentence)
+        writer.close(tasks=["open_drawer", "close_drawer"], instructions=["open the drawer", "close the drawer"])
+        ds = ChunkDataset(tmp_path / "ds", chunk_size=2, context="none", normalize=False)
+        assert ds.instructions == ["open the drawer", "close the drawer", "open it", "pull the handle"]
+        expected = {0: 0, 1: 2, 2: 1, 3: 2, 4: 3}  # episode -> its sentence's index
+        batch = ds.sample(200, generator=torch.Generator().manual_seed(0))
+        episodes = batch[ACTION_CHUNK_KEY][:, 0, 0].long()  # the action value names the episode
+        assert batch[INSTRUCTION_INDEX_KEY].tolist() == [expected[int(e)] for e in episodes]
+        assert set(batch[INSTRUCTION_INDEX_KEY].tolist()) == {0, 1, 2, 3}
+        # the policy's target batch embeds each sample's own sentence, not its task's first one
+        encoder = make_instruction_encoder("hashed", dim=16)
+        out = TargetBuilder("raw_chunk", None, encoder.encode(ds.instructions).float())(batch)
+        own = encoder.encode([ds.instructions[expected[int(e)]] for e in episodes]).float()
+        torch.testing.assert_close(out[("edar", "instruction_embedding")], own)
 
     def test_errors(self, dataset_dir, tmp_path):
         with pytest.raises(ValueError, match="needs token_cache"):
