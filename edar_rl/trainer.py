@@ -387,6 +387,7 @@ def train_edar(
     final_lr: float = 1e-4,
     betas: tuple[float, float] = (0.9, 0.99),
     effect_weight: float = 0.2,
+    latent_noise: float = 0.0,
     seed: int = 0,
     distributed: DistributedContext | None = None,
     log_every: int = 50,
@@ -413,6 +414,8 @@ def train_edar(
         out_dir: the run folder (``edar/``, ``summary.json``, ``metrics/``, ``training_state/``).
         steps / batch_size / lr / final_lr / betas: the optimisation recipe.
         effect_weight: ``λ`` of ``L_act + λ L_eff``.
+        latent_noise: relative noise on the latent the decoder reads (a departure from the paper, off
+            by default; see :class:`~edar_rl.objectives.EDARLoss`).
         seed: seed of the batch generator.
         distributed: the torchrun job's context (default: one process).
         log_every / checkpoint_every / tensorboard / progress: see :class:`Trainer`.
@@ -430,7 +433,7 @@ def train_edar(
     dctx = distributed or D.DistributedContext()
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    loss_fn = EDARLoss(edar, effect_weight=float(effect_weight))
+    loss_fn = EDARLoss(edar, effect_weight=float(effect_weight), latent_noise=float(latent_noise))
     # Wrapped before the optimiser is built (FSDP replaces the parameters); same init on every rank.
     train_loss = D.wrap_model(loss_fn, dctx.strategy, context=dctx)
     if dctx.rank > 0:

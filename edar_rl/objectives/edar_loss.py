@@ -75,6 +75,12 @@ class EDARLoss(LossModule):
     Args:
         edar: the model being trained.
         effect_weight: λ (paper: 0.2 LIBERO, 0.2 Meta-World, 0.1 CALVIN).
+        latent_noise: departure from the paper, off (``0``) by default: the decoder reads
+            ``Z + latent_noise * std(Z) * ε`` (``ε ~ N(0, I)``, ``std`` per latent coordinate over
+            the batch, detached) instead of ``Z``, so that it learns to decode the latent errors a
+            stage-2 policy makes (which are of that relative size in the policy's normalised
+            units). Relative to the latent's own spread so that the encoder cannot escape it by
+            scaling the latent up. The stage-2 targets are always the clean ``Z``.
 
     Examples:
         >>> from edar_rl.modules import EDAR, EDARConfig
@@ -109,10 +115,13 @@ class EDARLoss(LossModule):
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
 
-    def __init__(self, edar: EDAR, *, effect_weight: float = 0.2) -> None:
+    def __init__(self, edar: EDAR, *, effect_weight: float = 0.2, latent_noise: float = 0.0) -> None:
+        if latent_noise < 0:
+            raise ValueError(f"latent_noise must be >= 0 (a std relative to the latent's), got {latent_noise}.")
         super().__init__()
         self.edar = edar
         self.effect_weight = float(effect_weight)
+        self.latent_noise = float(latent_noise)
 
     @property
     def in_keys(self) -> list[NestedKey]:
@@ -141,7 +150,13 @@ class EDARLoss(LossModule):
         if context is not None:
             context = context.reshape(-1, *context.shape[-2:])
 
-        z, a_hat, x_hat = self.edar(chunk, context)
+        z = self.edar.encode(chunk, context)
+        z_dec = z
+        if self.latent_noise > 0:
+            # per (token, dim) spread over the batch, detached: noise relative to the latent's scale
+            spread = z.detach().std(0, keepdim=True, correction=0)  # (1, K, d)
+            z_dec = z + self.latent_noise * spread * torch.randn_like(z)
+        a_hat, x_hat = self.edar.decode(z_dec, context)
         loss_act = masked_action_mse(a_hat, chunk, is_pad)
         out = {
             "loss_act": loss_act,

@@ -112,6 +112,44 @@ class TestEDARLoss:
             torch.testing.assert_close(a, b, atol=1e-6, rtol=1e-6)
 
 
+class TestLatentNoise:
+    """``latent_noise``: the decoder reads a noisy latent (off by default, a departure from the paper)."""
+
+    def test_off_is_the_plain_objective(self):
+        model, data = make(), batch()
+        plain = EDARLoss(model)(data)
+        z, a_hat, x_hat = model(data[K.ACTION_CHUNK_KEY], data[K.VISUAL_TOKENS_KEY])
+        assert plain["loss_act"] == masked_action_mse(a_hat, data[K.ACTION_CHUNK_KEY], data[K.ACTION_IS_PAD_KEY])
+        assert EDARLoss(model, latent_noise=0.0)(data)["loss_act"] == plain["loss_act"]
+
+    def test_noise_reaches_the_decoder_and_is_relative_to_the_latent_spread(self):
+        data = batch(16)
+        model = make()
+        torch.manual_seed(5)
+        noisy = EDARLoss(model, latent_noise=0.3)(data)
+        assert noisy["loss_act"] != EDARLoss(model)(data)["loss_act"]
+        # the same function with a latent 10x larger (encoder output x10, decoder input /10): a noise of
+        # fixed size would matter 10x less; relative noise gives the very same loss
+        scaled = make()
+        with torch.no_grad():
+            scaled.encoder.latent_out.weight.mul_(10.0)
+            scaled.encoder.latent_out.bias.mul_(10.0)
+            scaled.decoder.latent_in.weight.div_(10.0)
+        torch.manual_seed(5)
+        again = EDARLoss(scaled, latent_noise=0.3)(data)
+        torch.testing.assert_close(again["loss_act"], noisy["loss_act"], rtol=1e-4, atol=1e-6)
+        torch.testing.assert_close(again["loss_eff"], noisy["loss_eff"], rtol=1e-4, atol=1e-6)
+
+    def test_gradient_still_reaches_the_encoder(self):
+        model = make()
+        EDARLoss(model, latent_noise=0.5)(batch())["loss_act"].backward()
+        assert model.encoder.latent_out.weight.grad.abs().sum() > 0
+
+    def test_negative_is_refused(self):
+        with pytest.raises(ValueError, match="latent_noise must be >= 0"):
+            EDARLoss(make(), latent_noise=-0.1)
+
+
 def _synthetic_effect_task(gen: torch.Generator, b: int, scenes: torch.Tensor, chunks: torch.Tensor,
                            effects: torch.Tensor) -> TensorDict:
     """Same chunks, scene-dependent consequences: X_{t+H} = effects[scene, chunk]."""
