@@ -132,16 +132,29 @@ RL_METHODS = {
     "awr": "AWR (rollouts + demos)",
     "sac_raw": "SAC from scratch, raw actions",
 }
-#: Why these tasks (the comparison's EDAR agent at the reduced budget, 2 seeds x 5 episodes each):
-#: reach-v3 60/60%, shelf-place-v3 20/40%, push-v3 0/40% -- the three of the ten whose mean lies in 10-60%.
-RL_TASKS = ("reach-v3", "shelf-place-v3", "push-v3")
+#: How --rl picks its tasks (``--tasks auto``, the default): from the starting agent's own evaluation.
+RL_TASK_BAND = (0.1, 0.6)
 RL_TASK_RATIONALE = (
-    "Starting agent: the comparison's EDAR cell at the reduced budget (benchmarks/results/compare/sim_state_reduced: "
-    "10 MT50 tasks x 20 scripted demos, privileged-state context, EDAR 600 steps, policy 1000 steps). Its measured "
-    "per-task success (2 seeds x 5 episodes) puts three tasks in the 10-60% band the issue asks for: reach-v3 "
-    "60/60%, shelf-place-v3 20/40%, push-v3 0/40%. At the default budget (1500/2500 steps) only reach-v3 (30%) and "
-    "shelf-place-v3 (57%) are in the band (every other task >= 90%), so the reduced agent is the one with three."
+    "Starting agent: the comparison's EDAR cell at the reduced budget (compare_metaworld.py, sim_state, 10 MT50 "
+    "tasks x 20 scripted demos, EDAR 600 steps, policy 1000 steps; trained here with the comparison's code), "
+    "because it is the one with three tasks in the 10-60% band: in the stored reduced run "
+    "(benchmarks/results/compare/sim_state_reduced, 2 seeds x 5 episodes) reach 60/60%, shelf-place 20/40%, push "
+    "0/40%, while at the default budget only reach (30%) and shelf-place (57%) are (every other task >= 90%). "
+    "The tasks are then chosen by a fixed rule on the starting agent's own 10-episode evaluation (500-step "
+    "horizon), before any RL: the three whose success is in [10%, 60%], nearest to 35% (the middle of the band), "
+    "ties in the comparison's task order."
 )
+
+
+def pick_tasks(start: dict[str, float], *, count: int = 3, band: tuple[float, float] = RL_TASK_BAND) -> list[str]:
+    """The ``count`` tasks whose starting success lies in ``band``, nearest to its middle (ties: given order)."""
+    mid = sum(band) / 2
+    inside = [t for t, v in start.items() if band[0] <= v <= band[1]]
+    if len(inside) < count:
+        raise SystemExit(f"only {len(inside)} tasks start in {band}: {start}; pass --tasks explicitly.")
+    order = {t: i for i, t in enumerate(start)}
+    # rounded: success rates are multiples of 1/episodes, ties must not depend on float error
+    return sorted(inside, key=lambda t: (round(abs(start[t] - mid), 6), order[t]))[:count]
 
 
 def comparison_agent(a: argparse.Namespace, work: Path) -> tuple[Path, Path, dict]:
@@ -208,6 +221,11 @@ def rl_comparison(a: argparse.Namespace, work: Path) -> dict:
         agent_dir, data_dir, start_eval = Path(a.agent_dir), Path(a.data_dir), {}
     else:
         agent_dir, data_dir, start_eval = comparison_agent(a, work)
+    if a.tasks == ["auto"]:
+        if not start_eval:
+            raise SystemExit("--tasks auto needs the comparison's starting agent (no --agent-dir) or explicit tasks.")
+        a.tasks = pick_tasks(start_eval)
+        logger.info("tasks (starting success in %s, nearest its middle): %s", RL_TASK_BAND, a.tasks)
     seconds = {"starting agent": time.perf_counter() - t0}
     agent = Agent.from_pretrained(agent_dir)
     runs: dict[str, dict[str, dict[str, dict]]] = {}
@@ -260,6 +278,9 @@ def rl_markdown(result: dict) -> str:
         f"{result['load_after']:.1f} after (shared machine: wall times are not idle-machine numbers). "
         f"Command: `{result['command']}`.", "",
         result["task_rationale"], "",
+        *([f"Starting agent's success per task (its 10-episode evaluation): "
+           + ", ".join(f"{t} {100 * v:.0f}%" for t, v in result["start_eval_500_steps"].items())
+           + f"; tasks run: {', '.join(s['tasks'])}.", ""] if result.get("start_eval_500_steps") else []),
         f"Budget: {s['env_steps']} env steps per run, seeds {s['seeds']}. Evaluation: {s['eval_episodes']} episodes "
         f"(goals 0..{s['eval_episodes'] - 1}, seeds 1000+i, deterministic), success at any step within "
         f"{s['max_steps']} env steps (success ends an episode); training on goals {s['episode_offset']}+. "
@@ -329,7 +350,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--agent-dir", default=None)
     p.add_argument("--data-dir", default=None)
     p.add_argument("--tasks", nargs="+", default=None,
-                   help="default: reach-v3 button-press-topdown-v3 (RL_TASKS with --rl)")
+                   help="default: reach-v3 button-press-topdown-v3 (with --rl: auto, see pick_tasks)")
     p.add_argument("--demos", type=int, default=10, help="scripted demos per task (own agent only)")
     p.add_argument("--edar-steps", type=int, default=600)
     p.add_argument("--policy-steps", type=int, default=800)
@@ -350,7 +371,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--quick", action="store_true", help="toy sizes (a smoke run: the numbers mean nothing)")
     p.add_argument("--render", default=None, help="only rewrite the .md of an existing result .json")
     rl = p.add_argument_group("--rl: online RL against the rollout methods (issue 17)")
-    rl.add_argument("--rl", action="store_true", help="run the online-RL comparison (default tasks: RL_TASKS)")
+    rl.add_argument("--rl", action="store_true", help="run the online-RL comparison (default --tasks auto)")
     rl.add_argument("--rl-methods", nargs="+", default=list(RL_METHODS), choices=list(RL_METHODS))
     rl.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     rl.add_argument("--env-steps", type=int, default=50_000, help="env steps per run (rollouts worth as much)")
@@ -452,7 +473,8 @@ def _main_rl(a: argparse.Namespace, argv: list[str] | None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     if a.agent_dir and not a.data_dir:
         raise SystemExit("--agent-dir needs --data-dir (the demonstrations it was trained on: SI/AWR mix them in).")
-    a.tasks = a.tasks or list(RL_TASKS)
+    a.tasks = a.tasks or ["auto"]
+    auto = a.tasks == ["auto"]
     work, out = Path(a.work_dir), Path(a.out)
     work.mkdir(parents=True, exist_ok=True)
     out.mkdir(parents=True, exist_ok=True)
@@ -464,7 +486,8 @@ def _main_rl(a: argparse.Namespace, argv: list[str] | None) -> int:
                    f"{torch.get_num_threads()} torch threads",
         "command": "OMP_NUM_THREADS=1 MUJOCO_GL=egl .venv/bin/python benchmarks/bench_finetune.py "
                    + " ".join(argv or sys.argv[1:]),
-        "task_rationale": RL_TASK_RATIONALE if not a.agent_dir else f"Starting agent: {a.agent_dir} (given).",
+        "task_rationale": (RL_TASK_RATIONALE if not a.agent_dir else f"Starting agent: {a.agent_dir} (given).")
+        + ("" if auto else f" This run's tasks were given with --tasks: {', '.join(a.tasks)}."),
         "settings": {k: getattr(a, k) for k in ("tasks", "seeds", "env_steps", "eval_every", "eval_episodes",
                                                  "max_steps", "episode_offset", "utd", "raw_utd", "sac_batch",
                                                  "sac_hidden", "learning_starts", "finetune_steps", "batch_size",

@@ -13,6 +13,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2]))  # `benchmarks` liv
 from benchmarks import bench_finetune as bf  # noqa: E402
 
 
+def test_pick_tasks_takes_the_band_nearest_its_middle():
+    start = {"a": 1.0, "b": 0.6, "c": 0.3, "d": 0.0, "e": 0.4, "f": 0.6, "g": 0.1}
+    assert bf.pick_tasks(start) == ["c", "e", "b"]  # 0.3 and 0.4 first; b, f and g tie at 0.25 from 0.35: order
+    with pytest.raises(SystemExit, match="only 1 tasks"):
+        bf.pick_tasks({"a": 0.3, "b": 0.9})
+
+
 @pytest.mark.metaworld
 @pytest.mark.slow
 def test_rl_comparison_toy(tmp_path):
