@@ -97,6 +97,30 @@ class ContextSpec:
     def from_dict(cls, values: dict[str, Any]) -> ContextSpec:
         return cls(**values)
 
+    @classmethod
+    def for_dataset(cls, data_dir: str | Path, **kwargs: Any) -> ContextSpec:
+        """A spec whose state segments fit the benchmark ``data_dir`` comes from (its ``meta.json`` source).
+
+        Meta-World and CALVIN both store a 39-d simulator state, cut into different entities
+        (:func:`~edar_rl.vision.state_segments_for`); other sources keep the default segments.
+
+        Args:
+            data_dir: an edar_rl dataset directory.
+            **kwargs: the other fields (``kind``, ``camera_names``...); an explicit ``segments`` wins.
+
+        Returns:
+            The :class:`ContextSpec`.
+        """
+        import json
+
+        from edar_rl.vision import state_segments_for
+
+        if "segments" not in kwargs:
+            source = json.loads((Path(data_dir) / "meta.json").read_text()).get("source", "unknown")
+            if source in ("metaworld", "calvin"):
+                kwargs["segments"] = state_segments_for(source)
+        return cls(**kwargs)
+
     @functools.cached_property
     def image_encoder(self):
         """The frozen encoder (built once per spec); ``None`` for ``"sim_state"``."""

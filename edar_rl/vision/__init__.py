@@ -37,10 +37,12 @@ from edar_rl.vision.encoders import (
     make_image_encoder,
 )
 from edar_rl.vision.transforms import (
+    CALVIN_STATE_SEGMENTS,
     METAWORLD_STATE_SEGMENTS,
     StateTokens,
     VisualTokens,
     split_state_into_tokens,
+    state_segments_for,
 )
 
 __all__ = [
@@ -59,6 +61,8 @@ __all__ = [
     "VisualTokens",
     "StateTokens",
     "METAWORLD_STATE_SEGMENTS",
+    "CALVIN_STATE_SEGMENTS",
+    "state_segments_for",
     "split_state_into_tokens",
     "build_feature_cache",
     "FeatureCache",

@@ -30,6 +30,8 @@ from edar_rl.vision.encoders import ImageEncoder, check_images
 
 __all__ = [
     "METAWORLD_STATE_SEGMENTS",
+    "CALVIN_STATE_SEGMENTS",
+    "state_segments_for",
     "VisualTokens",
     "StateTokens",
     "split_state_into_tokens",
@@ -41,6 +43,35 @@ logger = logging.getLogger(__name__)
 #: (0:4), object 1 position + quaternion (4:11), object 2 position + quaternion
 #: (11:18), the previous frame's copy of those 18 values (18:36), goal (36:39).
 METAWORLD_STATE_SEGMENTS: tuple[tuple[int, int], ...] = ((0, 4), (4, 11), (11, 18), (18, 36), (36, 39))
+
+#: CALVIN's 39-d ``robot_obs ++ scene_obs`` split into entities: end effector (tcp position,
+#: euler angles, gripper width; 0:7), arm (7 joints, last gripper action; 7:15), the articulated
+#: scene (sliding door, drawer, button, switch, lightbulb, green light; 15:21), and the red, blue
+#: and pink blocks' poses (position + euler; 21:27, 27:33, 33:39).
+CALVIN_STATE_SEGMENTS: tuple[tuple[int, int], ...] = ((0, 7), (7, 15), (15, 21), (21, 27), (27, 33), (33, 39))
+
+_SEGMENTS_BY_SOURCE = {"metaworld": METAWORLD_STATE_SEGMENTS, "calvin": CALVIN_STATE_SEGMENTS}
+
+
+def state_segments_for(source: str) -> tuple[tuple[int, int], ...]:
+    """The entity segments of a benchmark's simulator state, by dataset ``source`` (``meta.json``).
+
+    Args:
+        source: ``"metaworld"`` or ``"calvin"`` (what their collectors / converters write).
+
+    Returns:
+        :data:`METAWORLD_STATE_SEGMENTS` or :data:`CALVIN_STATE_SEGMENTS`.
+
+    Raises:
+        ValueError: no entity layout is known for ``source`` (LIBERO's simulator state is the
+            task's flattened MuJoCo state, whose size and layout differ per task).
+    """
+    if source not in _SEGMENTS_BY_SOURCE:
+        raise ValueError(
+            f"No entity layout of the simulator state is known for {source!r} data (known: "
+            f"{sorted(_SEGMENTS_BY_SOURCE)}): pass segments=((start, stop), ...) yourself, or use the images context."
+        )
+    return _SEGMENTS_BY_SOURCE[source]
 
 
 def _next_key(key: NestedKey) -> tuple:
