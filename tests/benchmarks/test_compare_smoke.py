@@ -90,6 +90,17 @@ def test_toy_comparison_end_to_end_and_resume(tmp_path):
     assert "reconstruction" not in probe["cells"]["raw_chunk"]["seed0"]
     assert probe["cells"]["edar"]["seed0"]["prediction"]["per_task"]["reach-v3"] >= 0.0
     assert "| EDAR (ours) |" in (tmp_path / "probe" / "probe.md").read_text()
+    # the root-cause measurements read the same cells (the MLP peer is not among their rows)
+    from benchmarks import latent_rootcause
+
+    rc = latent_rootcause.main(["--compare-dir", str(out), "--num-chunks", "16", "--closed-loop-tasks", "reach-v3",
+                                "--episodes", "1", "--max-episode-steps", "24", "--out", str(tmp_path / "rc")])
+    assert set(rc["rows"]) == {"raw_chunk", "edar"}
+    edar_row = rc["rows"]["edar"]
+    assert edar_row["context"]["decode_shuffled_context_max_abs_change"] == 0.0  # Appendix-A: actions need only Z
+    assert edar_row["decoder_gain"]["gain"] > 0 and set(edar_row["sampling"]) == {"1", "2", "5", "10", "20", "50"}
+    assert set(edar_row["closed_loop"]["reach-v3"]["per_episode"][0]["rows"][0]["rows"]) == {"raw_chunk", "edar"}
+    assert "## Closed loop" in (tmp_path / "rc" / "rootcause.md").read_text()
 
 
 @pytest.mark.metaworld
