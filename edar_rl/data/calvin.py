@@ -21,7 +21,9 @@ Two ways to cut it into episodes (``segments``):
 - ``"episodes"``: the long unlabelled play episodes of ``ep_start_end_ids.npy``, one task
   ``"play"``.
 
-Views are resized to one ``image_size`` (they differ natively: 200 and 84 px).
+Views are resized to one ``image_size`` (they differ natively: 200 and 84 px) with
+:func:`edar_rl.envs.libs.calvin.resize_view`, the resize :class:`~edar_rl.envs.libs.calvin.CalvinEnv`
+applies to its renders.
 ``STATE_KEY`` is ``robot_obs`` and ``SIM_STATE_KEY`` is ``robot_obs ++ scene_obs`` (39-d).
 
 .. note:: **The one pickle we read.** ``auto_lang_ann.npy`` is an object array (a pickled dict),
@@ -41,7 +43,6 @@ from typing import Any, Literal
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from tensordict import TensorDict
 
 from edar_rl._errors import missing_key_error
@@ -171,10 +172,10 @@ class CalvinReader:
             return {k: z[k] for k in needed}
 
     def _resize(self, img: np.ndarray) -> torch.Tensor:
-        x = torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1).unsqueeze(0).float()  # (1, 3, h, w)
-        if tuple(x.shape[-2:]) != (self.image_size, self.image_size):
-            x = F.interpolate(x, size=(self.image_size, self.image_size), mode="bilinear", antialias=True)
-        return x.round().clamp_(0, 255).to(torch.uint8)[0]
+        # the env's resize (CalvinEnv(render_size="native") renders at these sizes): same pixels
+        from edar_rl.envs.libs.calvin import resize_view
+
+        return resize_view(torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1), self.image_size)
 
     def iter_episodes(self, max_episodes: int | None = None):
         """Yield ``(frames, task_name, instruction)``, ``frames`` a TensorDict ``[L]``."""

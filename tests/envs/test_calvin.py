@@ -306,6 +306,56 @@ class TestRealCalvin:
         assert not nxt[SUCCESS_KEY].item()
         env.close()
 
+    def test_frames_match_the_converted_dataset(self, tmp_path):
+        # what the policy sees here must be what it was trained on: a converted CALVIN split holds
+        # frames rendered at 200 / 84 px, resized by the converter
+        from edar_rl.data.calvin import convert_calvin
+        from edar_rl.data.format import EdarDataset
+
+        env = CalvinEnv("open_drawer", image_size=64)
+        try:
+            td = env.reset()
+            native = [cam.render()[0][..., :3] for cam in env._cameras_by_name()]
+            state = env._env.get_state_obs()
+        finally:
+            env.close()
+        assert [f.shape for f in native] == [(200, 200, 3), (84, 84, 3)]
+        split = tmp_path / "training"
+        split.mkdir()
+        np.savez(split / "episode_0000000.npz", rgb_static=native[0], rgb_gripper=native[1],
+                 robot_obs=state["robot_obs"], scene_obs=state["scene_obs"], rel_actions=np.zeros(7))
+        np.save(split / "ep_start_end_ids.npy", np.array([[0, 0]]))
+        data = EdarDataset(convert_calvin(split, tmp_path / "ds", segments="episodes", image_size=64))
+        assert torch.equal(data.frames[IMAGE_KEY][0], td[IMAGE_KEY])
+
+    def test_env_from_the_dataset_config(self, tmp_path):
+        # the official evaluation builds its env from <dataset>/validation/.hydra/merged_config.yaml
+        from pathlib import Path
+
+        import calvin_env
+        from omegaconf import OmegaConf
+
+        from edar_rl.envs.libs.calvin import _compose_calvin_config, calvin_env_config
+
+        conf_dir = Path(next(iter(calvin_env.__path__))).parent / "conf"
+        recorded = _compose_calvin_config(conf_dir, ["cameras=static_gripper_tactile", "cameras.static.fov=20"])
+        hydra_dir = tmp_path / "task_D_D" / "validation" / ".hydra"
+        hydra_dir.mkdir(parents=True)
+        OmegaConf.save(recorded, hydra_dir / "merged_config.yaml")
+        assert calvin_env_config(tmp_path / "task_D_D" / "training") == hydra_dir / "merged_config.yaml"
+        assert calvin_env_config(tmp_path / "task_D_D") == hydra_dir / "merged_config.yaml"
+        assert calvin_env_config(tmp_path) is None
+        env = CalvinEnv("open_drawer", env_config=hydra_dir / "merged_config.yaml", image_size=S)
+        try:
+            cameras = {c.name: c for c in env._env.cameras}
+            assert set(cameras) == {"static", "gripper"}  # the tactile sensor is left out
+            assert cameras["static"].fov == 20  # the recorded config, not calvin_env's default (10)
+            assert env.reset()[IMAGE_KEY].shape == (2, 3, S, S)
+        finally:
+            env.close()
+        with pytest.raises(FileNotFoundError, match="merged_config.yaml"):
+            CalvinEnv("open_drawer", env_config=tmp_path / "missing.yaml")
+
     def test_parallel_env(self):
         import functools
 
