@@ -27,6 +27,8 @@ import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
+from edar_rl.errors import UserError
+
 __all__ = [
     "CheckpointError",
     "Checkpoint",
@@ -46,8 +48,11 @@ CONFIG_NAME = "config.json"
 FORMAT_VERSION = 1
 
 
-class CheckpointError(RuntimeError):
-    """A checkpoint is missing, damaged, or does not match what it is loaded into."""
+class CheckpointError(UserError, RuntimeError):
+    """A checkpoint is missing, damaged, or does not match what it is loaded into.
+
+    A :class:`~edar_rl.errors.UserError`: ``edar-rl`` reports it in one line (exit status 2).
+    """
 
 
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
@@ -179,7 +184,8 @@ def load_checkpoint(path: str | os.PathLike, *, kind: str, map_location: str | t
     """
     path = Path(path)
     if not path.is_dir():
-        raise CheckpointError(f"No checkpoint directory at {path}: expected a folder with {CONFIG_NAME} and {WEIGHTS_NAME}.")
+        raise CheckpointError(f"No checkpoint directory at {path}",
+                              hint=f"pass a folder with {CONFIG_NAME} and {WEIGHTS_NAME} (the output of a training run)")
     cfg_path, w_path = path / CONFIG_NAME, path / WEIGHTS_NAME
     if not cfg_path.exists():
         raise CheckpointError(
@@ -189,12 +195,15 @@ def load_checkpoint(path: str | os.PathLike, *, kind: str, map_location: str | t
     try:
         info = json.loads(cfg_path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise CheckpointError(f"{cfg_path} is not valid JSON ({err}); the file is corrupted.") from err
+        raise CheckpointError(f"{cfg_path} is not valid JSON ({err}); the file is corrupted",
+                              hint="copy the checkpoint again or retrain it") from err
     if not isinstance(info, dict) or info.get("format") != "edar_rl":
-        raise CheckpointError(f"{cfg_path} is not an edar_rl checkpoint config (no 'format': 'edar_rl').")
+        raise CheckpointError(f"{cfg_path} is not an edar_rl checkpoint config (no 'format': 'edar_rl')",
+                              hint="point to a folder written by edar-rl train-edar / train-policy")
     if info.get("kind") != kind:
         raise CheckpointError(
-            f"{path} holds a {info.get('kind')!r} checkpoint, but a {kind!r} checkpoint was expected."
+            f"{path} holds a {info.get('kind')!r} checkpoint, but a {kind!r} checkpoint was expected",
+            hint=f"pass the folder of a {kind!r} checkpoint",
         )
     if not w_path.exists():
         raise CheckpointError(f"{path} has {CONFIG_NAME} but no {WEIGHTS_NAME}; copy the weights file next to it.")
@@ -207,7 +216,8 @@ def load_checkpoint(path: str | os.PathLike, *, kind: str, map_location: str | t
     try:
         state_dict = load_file(w_path, device=str(map_location))
     except (SafetensorError, OSError, ValueError) as err:
-        raise CheckpointError(f"{w_path} could not be read as safetensors ({err}); the file is corrupted.") from err
+        raise CheckpointError(f"{w_path} could not be read as safetensors ({err}); the file is corrupted",
+                              hint="copy the checkpoint again or retrain it") from err
     return Checkpoint(
         path=path,
         kind=kind,

@@ -28,6 +28,9 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import hashlib
+import logging
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
@@ -37,12 +40,14 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.envs import EnvBase, ObservationNorm, Transform, TransformedEnv
 
 from edar_rl import keys as K
+from edar_rl.errors import UserValueError
 from edar_rl.normalization import NormalizationStats
 from edar_rl.precision import Precision, check_precision
 from edar_rl.vision import METAWORLD_STATE_SEGMENTS, StateTokens, VisualTokens, make_image_encoder
 
 if TYPE_CHECKING:
     from edar_rl.data.chunks import ChunkDataset
+    from edar_rl.data.format import DatasetMeta
     from edar_rl.modules import EDAR
 
 __all__ = [
@@ -52,6 +57,9 @@ __all__ = [
     "AgentPolicyFactory",
     "MLPAgent",
     "prepare_context",
+    "check_context",
+    "default_cache_root",
+    "feature_cache_dir",
     "make_chunk_dataset",
     "sample_batch",
     "context_shape",
@@ -60,6 +68,8 @@ __all__ = [
     "make_instruction_encoder",
     "load_agent_cached",
 ]
+
+logger = logging.getLogger(__name__)
 
 ContextKind = Literal["sim_state", "images"]
 
@@ -153,6 +163,90 @@ def prepare_context(batch: TensorDictBase, spec: ContextSpec) -> TensorDictBase:
     return batch
 
 
+def check_context(spec: ContextSpec, meta: DatasetMeta, *, where: str = "the dataset") -> None:
+    """Refuse a context the dataset cannot give: views, image size or simulator state it does not hold.
+
+    The feature cache encodes every stored view, in order, so ``spec.camera_names`` must be the
+    dataset's views exactly (they are what the env renders for the trained model), and
+    ``spec.image_size`` the stored size (what the env renders at).
+
+    Args:
+        spec: the context the model is trained with.
+        meta: the dataset's ``meta.json``.
+        where: how the dataset is named in the message (its folder).
+
+    Raises:
+        UserValueError: the dataset does not hold what ``spec`` needs.
+    """
+    if spec.kind == "images":
+        if not meta.views:
+            raise UserValueError(f"context.kind=images but {where} holds no images",
+                                 hint="collect it with rendering on (edar-rl collect render=true), or use context=sim_state")
+        if list(spec.camera_names) != list(meta.views):
+            raise UserValueError(
+                f"context.camera_names={list(spec.camera_names)} are not the views of {where} ({list(meta.views)}; "
+                "the feature cache encodes every stored view, in order)",
+                hint=f"pass context.camera_names=[{','.join(meta.views)}], or leave the option unset to take them "
+                "from the dataset",
+            )
+        stored = list(meta.image_size or [])
+        if len(stored) == 2 and stored[0] == stored[1] and spec.image_size != stored[0]:
+            raise UserValueError(
+                f"context.image_size={spec.image_size} but {where} stores {stored[0]}-px images (the env would "
+                "render at another size than the model was trained on)",
+                hint=f"pass context.image_size={stored[0]}, or leave the option unset to take it from the dataset",
+            )
+    elif meta.sim_state_dim <= 0:
+        raise UserValueError(f"context.kind=sim_state but {where} holds no simulator state",
+                             hint="use context=images, or collect the dataset with its simulator state")
+    else:
+        needed = max(b for _, b in spec.segments)
+        if needed > meta.sim_state_dim:
+            raise UserValueError(
+                f"the sim_state context cuts a {needed}-d state into tokens, but {where} stores a "
+                f"{meta.sim_state_dim}-d simulator state",
+                hint="use context=images, or a ContextSpec(segments=...) that fits the dataset's state",
+            )
+
+
+def default_cache_root() -> Path:
+    """Where feature caches go by default: ``$EDAR_CACHE_DIR``, else ``$XDG_CACHE_HOME/edar_rl/features``
+    (``~/.cache/edar_rl/features``): outside the dataset, which may be read-only or shared."""
+    if os.environ.get("EDAR_CACHE_DIR"):
+        return Path(os.environ["EDAR_CACHE_DIR"])
+    base = Path(os.environ["XDG_CACHE_HOME"]) if os.environ.get("XDG_CACHE_HOME") else Path.home() / ".cache"
+    return base / "edar_rl" / "features"
+
+
+def feature_cache_dir(data_dir: str | Path, spec: ContextSpec, *, root: str | Path | None = None) -> Path:
+    """The feature-cache folder of ``data_dir`` under ``spec``'s encoder.
+
+    ``<root>/<dataset name>-<hash>/<cache_key>``: the hash covers the dataset's absolute path and
+    its ``meta.json``, so a re-collected dataset never meets the cache of the old one;
+    :func:`~edar_rl.vision.cache_key` names the encoder and hashes its identity (weights, sizes,
+    pooling) with the image shape, so two encoder settings never share a folder. The cache's own
+    manifest still refuses frames that differ.
+
+    Args:
+        data_dir: an edar_rl dataset directory.
+        spec: an ``"images"`` context.
+        root: the root of all caches (default :func:`default_cache_root`).
+
+    Returns:
+        The folder (not created).
+    """
+    import json
+
+    from edar_rl.vision import cache_key
+
+    data = Path(data_dir).resolve()
+    meta = (data / "meta.json").read_bytes()
+    digest = hashlib.sha256(str(data).encode() + b"\0" + meta).hexdigest()[:12]
+    info = json.loads(meta)
+    shape = (len(info.get("views") or []), 3, *(info.get("image_size") or []))
+    return Path(root or default_cache_root()) / f"{data.name}-{digest}" / cache_key(spec.image_encoder, shape)
+
+
 def make_chunk_dataset(
     data_dir: str | Path,
     spec: ContextSpec,
@@ -160,36 +254,43 @@ def make_chunk_dataset(
     chunk_size: int,
     seed: int = 0,
     cache_dir: str | Path | None = None,
+    cache_root: str | Path | None = None,
     progress: bool = True,
 ) -> ChunkDataset:
     """A normalising chunk sampler over ``data_dir`` whose context matches ``spec``.
 
     ``"sim_state"`` reads the privileged state; ``"images"`` encodes every stored frame once
     with ``spec``'s image encoder into a feature cache (built on first use, reused after) and
-    samples its tokens, so training never re-encodes images.
+    samples its tokens, so training never re-encodes images. ``spec`` is checked against the
+    dataset first (:func:`check_context`).
 
     Args:
         data_dir: an edar_rl dataset directory.
         spec: the context the model will see.
         chunk_size: ``H``.
         seed: seed of the dataset's default generator.
-        cache_dir: where the feature cache lives (default ``data_dir/features/<encoder name>``).
+        cache_dir: the feature cache's folder (default :func:`feature_cache_dir`).
+        cache_root: the root of the caches when ``cache_dir`` is not given (default
+            :func:`default_cache_root`: ``$EDAR_CACHE_DIR`` or ``~/.cache/edar_rl/features``).
         progress: show the cache build's progress bar.
 
     Returns:
         a :class:`~edar_rl.data.ChunkDataset`.
+
+    Raises:
+        UserValueError: the dataset does not hold the context ``spec`` asks for.
     """
     from edar_rl.data.chunks import ChunkDataset
-
-    if spec.kind == "sim_state":
-        return ChunkDataset(data_dir, chunk_size=chunk_size, context="sim_state", seed=seed)
     from edar_rl.data.format import EdarDataset
-    from edar_rl.vision import build_feature_cache
 
     dataset = EdarDataset(data_dir)
-    encoder = spec.image_encoder
-    cache_dir = Path(cache_dir) if cache_dir else Path(data_dir) / "features" / encoder.name
-    cache = build_feature_cache(dataset.frames, encoder, cache_dir, progress=progress)
+    check_context(spec, dataset.meta, where=str(data_dir))
+    if spec.kind == "sim_state":
+        return ChunkDataset(dataset, chunk_size=chunk_size, context="sim_state", seed=seed)
+    from edar_rl.vision import build_feature_cache
+
+    cache_dir = Path(cache_dir) if cache_dir else feature_cache_dir(data_dir, spec, root=cache_root)
+    cache = build_feature_cache(dataset.frames, spec.image_encoder, cache_dir, progress=progress)
     return ChunkDataset(dataset, chunk_size=chunk_size, context="tokens", token_cache=cache.tokens, seed=seed)
 
 

@@ -38,7 +38,7 @@ def main(cfg: DictConfig) -> dict[str, Any]:
     seed_everything(int(cfg.seed))
     spec = make_context_spec(cfg.context)
     ds = make_chunk_dataset(cfg.data.dir, spec, chunk_size=int(cfg.data.chunk_size), seed=int(cfg.seed),
-                            progress=bool(cfg.logger.progress))
+                            cache_root=cfg.data.get("cache_dir"), progress=bool(cfg.logger.progress))
     edar = make_edar(cfg.model, action_dim=ds.normalizer.features["action"].dim, chunk_size=ds.chunk_size,
                      context_tokens=context_shape(ds, spec))
     o = cfg.optim

@@ -51,7 +51,7 @@ def main(cfg: DictConfig) -> dict[str, Any]:
     else:
         spec = make_context_spec(cfg.context)
     ds = make_chunk_dataset(cfg.data.dir, spec, chunk_size=int(cfg.data.chunk_size), seed=int(cfg.seed),
-                            progress=bool(cfg.logger.progress))
+                            cache_root=cfg.data.get("cache_dir"), progress=bool(cfg.logger.progress))
     p, o = cfg.policy, cfg.policy_optim
     ev = to_container(cfg.get("periodic_eval") or {})
     periodic = None

@@ -9,3 +9,9 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
 # Nothing in the tests may reach a model hub.
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
+# Image feature caches go outside the datasets, by default under ~/.cache: keep the suite's in a
+# temporary folder of its own (worker processes inherit it).
+if "EDAR_CACHE_DIR" not in os.environ:
+    import tempfile
+
+    os.environ["EDAR_CACHE_DIR"] = tempfile.mkdtemp(prefix="edar-test-cache-")

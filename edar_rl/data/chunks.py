@@ -37,6 +37,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import SliceSampler, TensorDictReplayBuffer, TensorStorage
 
 from edar_rl._errors import missing_key_error
+from edar_rl.errors import UserKeyError
 from edar_rl.data.format import EdarDataset
 from edar_rl.normalization import NormalizationStats
 from edar_rl.keys import (
@@ -212,7 +213,8 @@ class ChunkDataset:
             if views is not None:
                 missing = [v for v in views if v not in self.meta.views]
                 if missing:
-                    raise KeyError(f"Views {missing} not in the dataset; its views: {self.meta.views}.")
+                    raise UserKeyError(f"Views {missing} not in the dataset {self.dataset.path}",
+                                       hint=f"choose among its views {self.meta.views}")
                 self._view_index = torch.tensor([self.meta.views.index(v) for v in views])
             stored = tuple(self._images.shape[-2:])
             self.image_size = stored if image_size is None else (int(image_size), int(image_size))
@@ -233,7 +235,8 @@ class ChunkDataset:
                 )
             self._tokens = _plain(torch.as_tensor(token_cache))
         elif context == "sim_state" and self._sim_state is None:
-            raise KeyError(f"context='sim_state' but {self.dataset.path} has no {SIM_STATE_KEY} frames.")
+            raise UserKeyError(f"context='sim_state' but {self.dataset.path} has no {SIM_STATE_KEY} frames",
+                               hint="use context=images, or collect the dataset with its simulator state")
         if views is not None and context != "images":
             logger.warning("views=%s is ignored with context=%r.", list(views), context)
 

@@ -1,9 +1,10 @@
 """Collect Meta-World scripted-expert demonstrations into an edar_rl dataset.
 
-Command (the recipe entry point)::
+Command (the recipe ``recipes/collect.py`` behind it; ``python -m edar_rl.data.collect --tasks MT10
+--episodes-per-task 50 --out DIR`` is the same without Hydra)::
 
-    python -m edar_rl.data.collect --tasks MT10 --episodes-per-task 50 --out data/mt10_demos \\
-        --image-size 64 --cameras corner corner2 --workers 2 --seed 0
+    edar-rl collect tasks=MT10 episodes_per_task=50 out_dir=data/mt10_demos image_size=64 \\
+        "camera_names=[corner,corner2]" num_workers=2 seed=0
 
 What it does, per task (in parallel over processes, one task per job):
 
@@ -42,6 +43,7 @@ from tensordict import TensorDict
 from torchrl.envs.utils import step_mdp
 
 from edar_rl.data.format import EdarDataset, merge_datasets
+from edar_rl.errors import UserFileExistsError, UserValueError
 from edar_rl.keys import ACTION_KEY, IMAGE_KEY, SIM_STATE_KEY, STATE_KEY, SUCCESS_KEY, TRUNCATED_KEY
 
 __all__ = ["CollectConfig", "collect_metaworld_demos", "main"]
@@ -179,9 +181,9 @@ def _shard_done(shard_dir: Path, cfg: CollectConfig, task: str) -> bool:
     stored = {k: v for k, v in stored.items() if k != "attempts"}
     if stored != cfg.shard_config(task):
         diff = sorted(k for k in set(stored) | set(cfg.shard_config(task)) if stored.get(k) != cfg.shard_config(task).get(k))
-        raise ValueError(
-            f"{shard_dir} was collected with another configuration (differs in {diff}): delete it, or use "
-            "the same settings to resume, or another output directory."
+        raise UserValueError(
+            f"{shard_dir} was collected with another configuration (differs in {diff})",
+            hint="delete it, or use the same settings to resume, or another output directory",
         )
     return True
 
@@ -235,10 +237,11 @@ def collect_metaworld_demos(
 
     names = list(resolve_tasks(tasks))
     if episodes_per_task < 1:
-        raise ValueError(f"episodes_per_task must be >= 1, got {episodes_per_task}.")
+        raise UserValueError(f"episodes_per_task must be >= 1, got {episodes_per_task}", hint="pass a positive count")
     out_dir = Path(out_dir)
     if out_dir.exists() and not overwrite:
-        raise FileExistsError(f"{out_dir} already exists: pass overwrite=True or choose another directory.")
+        raise UserFileExistsError(f"{out_dir} already exists",
+                                  hint="choose another out_dir, or delete it (or pass overwrite=True) to collect again")
     cfg = CollectConfig(
         tasks=names,
         episodes_per_task=int(episodes_per_task),

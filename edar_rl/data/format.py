@@ -51,6 +51,7 @@ from torchrl.data import LazyMemmapStorage
 
 from edar_rl._errors import missing_key_error
 from edar_rl.checkpoint import atomic_write_json
+from edar_rl.errors import UserFileNotFoundError, UserValueError
 from edar_rl.normalization import NormalizationMode, NormalizationStats
 from edar_rl.keys import (
     ACTION_KEY,
@@ -138,12 +139,14 @@ class DatasetMeta:
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> DatasetMeta:
         if d.get("format") != FORMAT_NAME:
-            raise ValueError(
-                f"Not an edar_rl dataset: meta.json has format={d.get('format')!r}, expected {FORMAT_NAME!r}."
+            raise UserValueError(
+                f"Not an edar_rl dataset: meta.json has format={d.get('format')!r}, expected {FORMAT_NAME!r}",
+                hint="convert it first (edar-rl collect, or a reader in edar_rl.data)",
             )
         if int(d.get("version", -1)) > FORMAT_VERSION:
-            raise ValueError(
-                f"Dataset format version {d['version']} is newer than this edar_rl ({FORMAT_VERSION}): upgrade edar_rl."
+            raise UserValueError(
+                f"Dataset format version {d['version']} is newer than this edar_rl ({FORMAT_VERSION})",
+                hint="upgrade edar_rl",
             )
         d = dict(d)
         d["episodes"] = [EpisodeInfo(**e) for e in d["episodes"]]
@@ -351,7 +354,8 @@ def _check_memmap_sizes(frames_dir: Path) -> None:
         try:
             entries = json.loads(meta_path.read_text())
         except (json.JSONDecodeError, UnicodeDecodeError) as err:
-            raise ValueError(f"{meta_path} is corrupted ({err}); re-collect or re-convert the dataset.") from err
+            raise UserValueError(f"{meta_path} is corrupted ({err})",
+                                 hint="re-collect or re-convert the dataset") from err
         for name, info in entries.items():
             if not isinstance(info, dict) or "shape" not in info or "dtype" not in info:
                 continue
@@ -362,10 +366,10 @@ def _check_memmap_sizes(frames_dir: Path) -> None:
             expected = int(torch.Size(info["shape"]).numel()) * torch.empty((), dtype=dtype).element_size()
             actual = file.stat().st_size
             if actual < expected:
-                raise ValueError(
+                raise UserValueError(
                     f"The frames of {frames_dir.parent} are truncated or corrupted: {file} holds {actual} bytes, "
-                    f"its shape {info['shape']} needs {expected}; re-collect or re-convert the dataset (an "
-                    "interrupted copy leaves such files)."
+                    f"its shape {info['shape']} needs {expected} (an interrupted copy leaves such files)",
+                    hint="re-collect or re-convert the dataset",
                 )
 
 
@@ -392,30 +396,32 @@ class EdarDataset:
             hint = ""
             if self.path.exists():
                 hint = f" (found: {sorted(p.name for p in self.path.iterdir())[:10]})"
-            raise FileNotFoundError(
-                f"{meta_path} not found{hint}: is {self.path} an edar_rl dataset? Create one with "
-                "`python -m edar_rl.data.collect` or a reader in edar_rl.data."
+            raise UserFileNotFoundError(
+                f"{meta_path} not found{hint}: {self.path} is not an edar_rl dataset",
+                hint="pass the folder written by `edar-rl collect` (or by a reader in edar_rl.data)",
             )
         try:
             with open(meta_path) as f:
                 self.meta = DatasetMeta.from_dict(json.load(f))
         except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError) as err:
-            raise ValueError(
-                f"{meta_path} is corrupted or not an edar_rl dataset description ({type(err).__name__}: {err}); "
-                "re-collect or re-convert the dataset."
+            raise UserValueError(
+                f"{meta_path} is corrupted or not an edar_rl dataset description ({type(err).__name__}: {err})",
+                hint="re-collect or re-convert the dataset",
             ) from err
         _check_memmap_sizes(self.path / "frames")
         try:
             self.frames: TensorDictBase = TensorDict.load_memmap(self.path / "frames")
         except (OSError, ValueError, RuntimeError) as err:
             # numpy refuses a memmap file shorter than its recorded shape: a truncated copy.
-            raise ValueError(
-                f"The frames of {self.path} are truncated or corrupted ({type(err).__name__}: {err}); "
-                "re-collect or re-convert the dataset (a copy interrupted mid-way leaves such files)."
+            raise UserValueError(
+                f"The frames of {self.path} are truncated or corrupted ({type(err).__name__}: {err}; a copy "
+                "interrupted mid-way leaves such files)",
+                hint="re-collect or re-convert the dataset",
             ) from err
         if self.frames.shape[0] != self.meta.num_frames:
-            raise ValueError(
-                f"{self.path}: frames hold {self.frames.shape[0]} rows but meta.json says {self.meta.num_frames}."
+            raise UserValueError(
+                f"{self.path}: frames hold {self.frames.shape[0]} rows but meta.json says {self.meta.num_frames}",
+                hint="re-collect or re-convert the dataset",
             )
         self.stats = self.meta.stats
 

@@ -61,6 +61,7 @@ from torchrl.envs.transforms import Transform
 from tqdm.auto import tqdm
 
 from edar_rl._errors import missing_key_error
+from edar_rl.errors import UserValueError
 from edar_rl.keys import (
     EPISODE_KEY,
     FUTURE_VISUAL_TOKENS_KEY,
@@ -87,8 +88,8 @@ _TOKENS_DIR = "tokens"
 _FINGERPRINT_FRAMES = 16
 
 
-class CacheMismatchError(ValueError):
-    """A feature cache does not match the encoder, images or source it is used with."""
+class CacheMismatchError(UserValueError):
+    """A feature cache does not match the encoder, images or source it is used with (a ``ValueError``)."""
 
 
 def _jsonable(value: Any) -> Any:

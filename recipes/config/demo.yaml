@@ -22,6 +22,7 @@ collect:
   progress: true
 data:
   chunk_size: 16
+  cache_dir: null      # root of the image feature caches (null: $EDAR_CACHE_DIR or ~/.cache/edar_rl/features)
 optim:
   steps: 1500
 policy_optim:

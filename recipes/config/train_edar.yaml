@@ -12,3 +12,4 @@ out_dir: runs/edar
 data:
   dir: data/metaworld
   chunk_size: 16
+  cache_dir: null      # root of the image feature caches (null: $EDAR_CACHE_DIR or ~/.cache/edar_rl/features)

@@ -14,6 +14,7 @@ edar_dir: runs/edar/edar
 data:
   dir: data/metaworld
   chunk_size: 16
+  cache_dir: null      # root of the image feature caches (null: $EDAR_CACHE_DIR or ~/.cache/edar_rl/features)
 periodic_eval:
   every: 0             # policy steps between evaluations (0: off); logged as eval/success_rate
   episodes_per_task: 2

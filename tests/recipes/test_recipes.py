@@ -89,10 +89,14 @@ class TestToyRecipes:
         with pytest.raises(ValueError, match="acts with 7-d actions.*env takes 4-d"):
             agent.make_metaworld_env("reach-v3")
 
-    def test_resume_refuses_other_model(self, toy_runs):
+    def test_resume_refuses_other_model(self, toy_runs, capsys):
+        args = ["train-edar", "--config", "train_edar_toy", f"data.dir={toy_runs / 'data'}",
+                f"out_dir={toy_runs / 'edar'}", "model=cpu_small", "logger.progress=false"]
+        assert main(args) == 2  # an expected mistake: one line on stderr, the run folder kept as it was
+        assert "edar-rl train-edar: error: " in capsys.readouterr().err
         with pytest.raises(CheckpointError, match="different model configuration"):
-            main(["train-edar", "--config", "train_edar_toy", f"data.dir={toy_runs / 'data'}",
-                  f"out_dir={toy_runs / 'edar'}", "model=cpu_small", "logger.progress=false"])
+            main([*args, "--debug"])
+        assert (toy_runs / "edar" / "edar" / "model.safetensors").exists()
 
 
 def _edar_cmd(data: Path, out: Path, steps: int) -> list[str]:
@@ -142,7 +146,11 @@ def test_demo_toy_with_image_context(tmp_path):
     assert "| EDAR latent policy |" in (out / "results.md").read_text()
     agent = json.loads((out / "policy_latent" / "agent" / "config.json").read_text())
     assert agent["metadata"]["context"]["kind"] == "images"
-    assert (out / "data" / "features").is_dir(), "image tokens come from the feature cache"
+    from edar_rl.pipeline import ContextSpec, feature_cache_dir
+
+    cache = feature_cache_dir(out / "data", ContextSpec.from_dict(agent["metadata"]["context"]))
+    assert (cache / "manifest.json").is_file(), "image tokens come from the feature cache"
+    assert not (out / "data" / "features").exists(), "the cache is not written into the dataset"
     # a rerun skips every finished step and reproduces the table
     assert main(["demo", "--config", "demo_toy", "context=images", "context.image_size=32", f"out_dir={out}",
                  "eval.num_workers=1"]) == 0

@@ -264,12 +264,18 @@ def check_task(task: str) -> str:
         ValueError: the name is not one of the 50 v3 tasks (the message lists them).
     """
     if task not in TASK_INSTRUCTIONS:
-        hint = ""
+        import difflib
+
+        from edar_rl.errors import UserValueError
+
         if task.endswith("-v2") and task[:-3] + "-v3" in TASK_INSTRUCTIONS:
-            hint = f" Did you mean {task[:-3] + '-v3'!r}? Only v3 tasks exist in metaworld 3.x."
-        raise ValueError(
-            f"Unknown Meta-World task {task!r}.{hint} Valid task names: {sorted(TASK_INSTRUCTIONS)}; "
-            f"valid task sets: {sorted(TASK_SETS)}."
+            guess = f"Did you mean {task[:-3] + '-v3'!r}? Only v3 tasks exist in metaworld 3.x. "
+        else:
+            close = difflib.get_close_matches(task, [*TASK_INSTRUCTIONS, *TASK_SETS], n=3)
+            guess = f"Did you mean {' or '.join(map(repr, close))}? " if close else ""
+        raise UserValueError(
+            f"Unknown Meta-World task {task!r}",
+            hint=f"{guess}Valid task names: {sorted(TASK_INSTRUCTIONS)}; valid task sets: {sorted(TASK_SETS)}.",
         )
     return task
 

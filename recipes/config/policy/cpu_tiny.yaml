@@ -4,6 +4,8 @@ interface: latent          # latent | raw_chunk | action_only_latent
 num_inference_steps: 10    # Euler steps (paper default)
 attention: prefix          # prefix: conditions encoded once per sample (pi0/SmolVLA layout) | full
 n_exec: 8                  # actions executed per chunk (paper: 8 of 16)
+stats_samples: 4096        # training chunks the target's normalisation statistics are fitted on
+backbone: {}               # size overrides of the preset, e.g. {hidden_dim: 64, depth: 3}
 instruction:
   kind: hashed             # hashed (offline, not pretrained) | minilm | transformers
   dim: 64
