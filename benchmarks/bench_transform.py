@@ -19,6 +19,12 @@ Settings:
    (``render_inner_steps=True``, isolating the decoder) and with its default of rendering only
    the observation the policy sees (``render_inner_steps=False``).
 
+Without rendering, ``--compiled`` adds a ``latent_compiled`` row
+(``LatentActionTransform(compile=True)``: the decode through ``torch.compile`` with the frozen
+weights folded in, compiled in the warm-up outside the timing) and ``--bf16`` a ``latent_bf16``
+row (bf16 autocast decode). Since issue 19 the transform decodes only the ``n_exec`` executed
+actions (``EDAR.decode_actions(num_actions=)``).
+
 Each configuration runs ``--repeats`` times, interleaved with its baseline (the 2 CPU cores
 are shared); the median is reported. Frames are collector frames (one per chunk); env steps/s
 count the executed base-env steps.
@@ -152,13 +158,16 @@ def run(args: argparse.Namespace) -> dict:
                     env.append_transform(RawChunkTransform(N_EXEC, A, n_exec=N_EXEC))
                     policy = ReplayPolicy(chunks, ACTION_CHUNK_KEY)
                 else:
-                    env.append_transform(LatentActionTransform(edar, n_exec=N_EXEC, render_inner_steps=kind == "latent_same_render"))
+                    env.append_transform(LatentActionTransform(
+                        edar, n_exec=N_EXEC, render_inner_steps=kind == "latent_same_render",
+                        compile=kind == "latent_compiled", precision="bf16" if kind == "latent_bf16" else "fp32"))
                     policy = ReplayPolicy(latents, LATENT_KEY)
                 if render:
                     env.append_transform(VisualTokens(enc))
                 return env, policy
 
-            kinds = ["baseline", "latent_same_render", "latent"] if render else ["baseline", "raw_transform", "latent"]
+            extra = (["latent_compiled"] if args.compiled else []) + (["latent_bf16"] if args.bf16 else [])
+            kinds = ["baseline", "latent_same_render", "latent"] if render else ["baseline", "raw_transform", "latent", *extra]
             runs: dict[str, list[dict]] = {k: [] for k in kinds}
             for r in range(args.repeats):
                 for kind in kinds:
@@ -184,6 +193,10 @@ def run(args: argparse.Namespace) -> dict:
             }
             if "raw_transform" in med:
                 cfg["cpu_ratio_raw_transform_vs_baseline"] = med_cpu["raw_transform"] / med_cpu["baseline"]
+            for kind in ("latent_compiled", "latent_bf16"):
+                if kind in med:
+                    cfg[f"ratio_{kind}_vs_baseline"] = med[kind] / med["baseline"]
+                    cfg[f"cpu_ratio_{kind}_vs_baseline"] = med_cpu[kind] / med_cpu["baseline"]
             if render:
                 cfg["ratio_latent_same_render_vs_baseline"] = med["latent_same_render"] / med["baseline"]
                 cfg["cpu_ratio_latent_same_render_vs_baseline"] = med_cpu["latent_same_render"] / med_cpu["baseline"]
@@ -238,6 +251,13 @@ def to_markdown(res: dict) -> str:
                 f"LatentActionTransform {per_chunk['latent']:.2f}: bookkeeping "
                 f"{per_chunk['raw_transform'] - per_chunk['baseline']:.2f} ms, decoding in the loop "
                 f"{per_chunk['latent'] - per_chunk['raw_transform']:.2f} ms.")
+            for kind, label in (("latent_compiled", "compiled decode"), ("latent_bf16", "bf16 decode")):
+                if kind in mc:
+                    lines.append(
+                        f"With the {label} ({c['edar_preset']}): {mc[kind]:.1f} frames per CPU-s "
+                        f"({c['median_frames_per_s'][kind]:.1f} wall), ratio {c[f'cpu_ratio_{kind}_vs_baseline']:.3f} "
+                        f"({c[f'ratio_{kind}_vs_baseline']:.3f}); decoding in the loop "
+                        f"{1e3 / mc[kind] - per_chunk['raw_transform']:.2f} ms per chunk.")
     lines.append("")
     return "\n".join(lines)
 
@@ -250,6 +270,8 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--presets", nargs="+", default=["cpu_small", "paper"])
     parser.add_argument("--quick", action="store_true", help="smoke run: few frames, one repeat")
+    parser.add_argument("--compiled", action="store_true", help="add a compiled-decode row (no rendering)")
+    parser.add_argument("--bf16", action="store_true", help="add a bf16-decode row (no rendering)")
     args = parser.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     if args.quick:

@@ -23,6 +23,7 @@ from edar_rl.modules import EDAR, EDARConfig
 from edar_rl.objectives import EDARLoss, make_edar_optimizer
 from edar_rl.policies.backbone import FlowBackboneConfig
 from edar_rl.policies.latent_flow import LatentFlowPolicy
+from edar_rl.precision import autocast
 
 H, A = 16, 4
 CONTEXTS = {"sim_state": (5, 18), "images": (8, 128)}
@@ -47,18 +48,20 @@ def _batch(batch: int, context: str) -> TensorDict:
     return synthetic_batch(batch, H, A, CONTEXTS[context], torch.Generator().manual_seed(0))
 
 
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
 @pytest.mark.parametrize("context", list(CONTEXTS))
-def test_edar_train_step(benchmark, context):
-    """One stage-1 step (EDARLoss forward + backward + Adam), batch 64: training samples/s."""
+def test_edar_train_step(benchmark, context, precision):
+    """One stage-1 step (EDARLoss forward + backward + fused Adam), batch 64, in each precision: samples/s."""
     edar = _edar(context)
     loss_fn = EDARLoss(edar, effect_weight=0.2)
     optim, sched = make_edar_optimizer(edar, total_steps=10_000, lr=1e-4)
     batch = _batch(64, context)
 
     def step():
-        out = loss_fn(batch)
+        with autocast(precision):
+            out = loss_fn(batch)
         optim.zero_grad(set_to_none=True)
-        sum(v for k, v in out.items() if k.startswith("loss_")).backward()
+        sum(v.float() for k, v in out.items() if k.startswith("loss_")).backward()
         optim.step()
         sched.step()
 
@@ -79,7 +82,7 @@ def test_edar_encode(benchmark, context):
 
 @pytest.mark.parametrize("context", list(CONTEXTS))
 def test_edar_decode_actions_one_chunk(benchmark, context):
-    """Decoding one latent chunk, batch 1: the per-chunk cost LatentActionTransform adds to a rollout."""
+    """Decoding one latent chunk, batch 1, all 16 actions: the per-chunk decode before issue 19."""
     edar = _edar(context).eval()
     batch = _batch(1, context)
     with torch.inference_mode():
@@ -88,18 +91,49 @@ def test_edar_decode_actions_one_chunk(benchmark, context):
         benchmark(edar.decode_actions, z, batch.get(K.VISUAL_TOKENS_KEY))
 
 
+@pytest.mark.parametrize("path", ["eager", "eager bf16", "compiled"])
+def test_executed_actions_one_chunk(benchmark, path):
+    """What LatentActionTransform's decode costs per chunk now: the 8 executed actions only (sim_state EDAR),
+    eager fp32, eager bf16 autocast, or compiled (frozen weights); batch 1."""
+    from edar_rl.envs.transforms import _compiled_decode, _decode_actions
+
+    edar = _edar("sim_state").eval().requires_grad_(False)
+    batch = _batch(1, "sim_state")
+    decode = _compiled_decode() if path == "compiled" else _decode_actions
+    precision = "bf16" if "bf16" in path else "fp32"
+    with torch.inference_mode():
+        z = edar.encode(batch.get(K.ACTION_CHUNK_KEY), batch.get(K.VISUAL_TOKENS_KEY))
+
+        def call():
+            with autocast(precision):
+                return decode(edar, z, None, 8)
+
+        call()  # compiles (not timed)
+        benchmark.extra_info.update(items=1, unit="chunks")
+        benchmark(call)
+
+
+@pytest.mark.parametrize("path", ["full", "prefix", "prefix bf16", "prefix compiled"])
 @pytest.mark.parametrize("interface", ["latent", "raw_chunk"])
-def test_policy_sample_one_observation(benchmark, interface):
-    """One actor call of the comparison's flow policy (64 x 3 backbone, 10 Euler steps), batch 1."""
+def test_policy_sample_one_observation(benchmark, interface, path):
+    """One actor call of the comparison's flow policy (64 x 3 backbone, 10 Euler steps), batch 1.
+
+    ``full``: the bidirectional layout, the whole backbone re-run over the conditions at every step
+    (before issue 19); ``prefix``: the conditions encoded once, per-step suffix only (the default);
+    ``bf16``: bf16 autocast; ``compiled``: the whole integration through torch.compile.
+    """
     n, d = CONTEXTS["sim_state"]
     tokens, dim = (4, A) if interface == "latent" else (H, A)
     torch.manual_seed(0)
     policy = LatentFlowPolicy(FlowBackboneConfig(num_tokens=tokens, token_dim=dim, context_dim=d,
                                                  num_context_tokens=n, state_dim=4, instruction_dim=32,
-                                                 hidden_dim=64, depth=3), interface=interface).eval()
+                                                 hidden_dim=64, depth=3, attention=path.split()[0]),
+                              interface=interface, precision="bf16" if "bf16" in path else "fp32",
+                              compile="compiled" in path).eval()
     ctx, state, instr = torch.randn(1, n, d), torch.randn(1, 4), torch.randn(1, 32)
     benchmark.extra_info.update(items=1, unit="chunks")
     with torch.inference_mode():
+        policy.sample(ctx, state, instr, deterministic=True)  # compiles (not timed)
         benchmark(policy.sample, ctx, state, instr, deterministic=True)
 
 
