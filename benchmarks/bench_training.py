@@ -5,6 +5,7 @@ Command::
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_training.py                 # cpu_tiny, cpu_small, paper
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_training.py --presets cpu_small --steps 20
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_training.py --presets cpu_small --compile  # + compiled rows
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_training.py --compile --paper-batch-size 8 64  # issue-19 run
 
 For each EDAR preset and each context shape (privileged state: Meta-World's 39-d state cut into
 entity tokens; images: two views x 2x2 pooled offline-encoder tokens of width 128), one full
@@ -238,7 +239,9 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     p.add_argument("--batch-size", type=int, default=64)
     p.add_argument("--paper-batch-size", type=int, nargs="+", default=[8],
                    help="batch(es) of the paper preset (the paper trains at 64; a step at 64 takes seconds here)")
-    p.add_argument("--compile", action="store_true", help="also time the compiled variants (minutes of compilation)")
+    p.add_argument("--compile", nargs="*", default=None, metavar="PRESET",
+                   help="also time the compiled variants (minutes of compilation each) of these presets "
+                        "(no name: every preset but paper)")
     p.add_argument("--out", default=str(Path(__file__).resolve().parent / "results" / "training"))
     args = p.parse_args(argv)
     load_before = os.getloadavg()[0]
@@ -247,7 +250,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     rows: list[dict[str, Any]] = []
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    variants = ["fp32 before", "fp32", "bf16"] + (["fp32 compiled", "bf16 compiled"] if args.compile else [])
+    compiled = set() if args.compile is None else set(args.compile or [x for x in args.presets if x != "paper"])
 
     def best(runs: list[dict[str, float]]) -> dict[str, Any]:
         return {k: (max(r[k] for r in runs) if isinstance(runs[0][k], float) else runs[0][k]) for k in runs[0]}
@@ -270,6 +273,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         paper = preset == "paper"
         for batch in (args.paper_batch_size if paper else [args.batch_size]):
             for context in args.contexts:
+                variants = ["fp32 before", "fp32", "bf16"] + (["fp32 compiled", "bf16 compiled"]
+                                                              if preset in compiled else [])
                 steps = max(2, args.steps // 5) if paper else args.steps
                 logger.info("timing %s / %s (%d steps, batch %d, %s)", preset, context, steps, batch, variants)
                 rows.extend(bench_preset(preset, context, shapes[context], batch_size=batch, steps=steps,
