@@ -6,7 +6,8 @@
 - :class:`NormalizationStats` (defined in :mod:`edar_rl.normalization`, re-exported here): the
   one place actions and states are normalised;
 - sources: :func:`collect_metaworld_demos` (scripted experts), :func:`convert_lerobot` (LeRobot
-  v2.1 / v3.0 directories), :func:`convert_calvin` (CALVIN splits),
+  v2.1 / v3.0 directories), :func:`convert_calvin` (CALVIN splits), :func:`convert_libero_hdf5`
+  (LIBERO's original ``*_demo.hdf5`` files),
   :func:`write_synthetic_dataset` (tests, toy configs);
 - ``python -m edar_rl.data.summary DIR``: a readable summary.
 """
@@ -24,6 +25,7 @@ from edar_rl.data.format import (
     merge_datasets,
 )
 from edar_rl.data.lerobot import LeRobotLocalReader, convert_lerobot
+from edar_rl.data.libero import LiberoHDF5Reader, convert_libero_hdf5
 from edar_rl.normalization import FeatureStats, NormalizationMode, NormalizationStats
 from edar_rl.data.synthetic import write_synthetic_dataset
 
@@ -38,11 +40,13 @@ __all__ = [
     "EpisodeInfo",
     "FeatureStats",
     "LeRobotLocalReader",
+    "LiberoHDF5Reader",
     "NormalizationMode",
     "NormalizationStats",
     "collect_metaworld_demos",
     "convert_calvin",
     "convert_lerobot",
+    "convert_libero_hdf5",
     "load_calvin_language_annotations",
     "load_dataset",
     "merge_datasets",
