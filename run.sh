@@ -36,6 +36,21 @@ setup() {
   fi
 }
 
+# LIBERO needs mujoco==3.3.7 and numpy<2, against the main environment's numpy 2: a second
+# environment, .venv-libero, with the same stamp logic.
+setup_libero() {
+  local stamp_want stamp_have=""
+  stamp_want="$(sha256sum pyproject.toml | cut -d' ' -f1) libero,test"
+  [ -f .venv-libero/.edar-stamp ] && stamp_have=$(cat .venv-libero/.edar-stamp)
+  if [ ! -x .venv-libero/bin/python ] || [ "$stamp_want" != "$stamp_have" ]; then
+    echo "[run.sh] setting up .venv-libero (LIBERO and its assets: a few minutes)" >&2
+    [ -x .venv-libero/bin/python ] || "$PYTHON" -m venv .venv-libero
+    .venv-libero/bin/python -m pip install -q --upgrade pip
+    .venv-libero/bin/python -m pip install -q "torch==2.13.0" -e ".[libero,test]"
+    echo "$stamp_want" > .venv-libero/.edar-stamp
+  fi
+}
+
 cmd=${1:-}
 [ $# -gt 0 ] && shift
 case "$cmd" in
@@ -43,6 +58,9 @@ case "$cmd" in
   # Tests start worker processes beside the main one: one OpenMP thread each keeps 2 cores from
   # being oversubscribed (spinning OpenMP threads made oversubscribed runs 20x slower here).
   test)  setup; export OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}; exec .venv/bin/python -m pytest -q "$@" ;;
+  # The tests marked `libero` (real simulator) in .venv-libero; other args go to pytest.
+  test-libero) setup_libero; export OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
+               exec .venv-libero/bin/python -m pytest -q -m libero "$@" ;;
   setup) setup ;;
-  *) echo "usage: ./run.sh demo|test|setup [args...]" >&2; exit 2 ;;
+  *) echo "usage: ./run.sh demo|test|test-libero|setup [args...]" >&2; exit 2 ;;
 esac

@@ -396,9 +396,13 @@ class EdarDataset:
             hint = ""
             if self.path.exists():
                 hint = f" (found: {sorted(p.name for p in self.path.iterdir())[:10]})"
+            from edar_rl.data.convert import convert_hint
+
             raise UserFileNotFoundError(
                 f"{meta_path} not found{hint}: {self.path} is not an edar_rl dataset",
-                hint="pass the folder written by `edar-rl collect` (or by a reader in edar_rl.data)",
+                # a LeRobot / CALVIN / LIBERO folder gets the command that converts it
+                hint=convert_hint(self.path) or "pass the folder written by `edar-rl collect` (or by a reader in "
+                "edar_rl.data, or `edar-rl convert`)",
             )
         try:
             with open(meta_path) as f:

@@ -1,0 +1,119 @@
+"""One entry point for every external dataset format: detect it, convert it (``edar-rl convert``).
+
+Formats, recognised by what their folders hold:
+
+===============  =====================================================  =====================================
+``format``       recognised by                                          converter
+===============  =====================================================  =====================================
+``"lerobot"``    ``meta/info.json`` (LeRobot v2.1 / v3.0)               :func:`~edar_rl.data.lerobot.convert_lerobot`
+``"calvin"``     ``ep_start_end_ids.npy`` (a split: ``training``, ...)  :func:`~edar_rl.data.calvin.convert_calvin`
+``"libero"``     ``*.hdf5`` files (LIBERO's ``<task>_demo.hdf5``)       :func:`~edar_rl.data.libero.convert_libero_hdf5`
+===============  =====================================================  =====================================
+
+A CALVIN dataset root (``task_D_D``) is accepted too: its ``training`` split is converted.
+"""
+
+from __future__ import annotations
+
+import inspect
+from pathlib import Path
+from typing import Any, Literal
+
+__all__ = ["DatasetFormat", "detect_format", "convert_dataset", "convert_hint", "resolve_source"]
+
+DatasetFormat = Literal["lerobot", "calvin", "libero"]
+_FORMATS: tuple[str, ...] = ("lerobot", "calvin", "libero")
+
+
+def resolve_source(path: str | Path) -> Path:
+    """The folder or file a converter reads: a CALVIN dataset root becomes its ``training`` split."""
+    path = Path(path)
+    if path.is_dir() and not (path / "ep_start_end_ids.npy").exists() and (path / "training" / "ep_start_end_ids.npy").exists():
+        return path / "training"
+    return path
+
+
+def detect_format(path: str | Path) -> DatasetFormat | None:
+    """Which external format ``path`` holds, or ``None`` (an edar_rl dataset, or nothing known).
+
+    Args:
+        path: a dataset folder (or a LIBERO ``.hdf5`` file).
+    """
+    path = resolve_source(path)
+    if path.is_file():
+        return "libero" if path.suffix == ".hdf5" else None
+    if not path.is_dir() or (path / "meta.json").exists():
+        return None
+    if (path / "meta" / "info.json").exists():
+        return "lerobot"
+    if (path / "ep_start_end_ids.npy").exists():
+        return "calvin"
+    if next(path.glob("*.hdf5"), None) is not None:
+        return "libero"
+    return None
+
+
+def convert_hint(path: str | Path) -> str | None:
+    """The ``edar-rl convert`` command for ``path`` when it holds a known external format, else ``None``."""
+    fmt = detect_format(path)
+    if fmt is None:
+        return None
+    name = Path(path).name or "dataset"
+    return f"it is a {fmt} dataset: convert it first with `edar-rl convert src={path} out_dir=data/{name}`"
+
+
+def _converter(fmt: str):
+    if fmt == "lerobot":
+        from edar_rl.data.lerobot import convert_lerobot
+
+        return convert_lerobot
+    if fmt == "calvin":
+        from edar_rl.data.calvin import convert_calvin
+
+        return convert_calvin
+    from edar_rl.data.libero import convert_libero_hdf5
+
+    return convert_libero_hdf5
+
+
+def convert_dataset(
+    src: str | Path,
+    out_dir: str | Path,
+    *,
+    format: DatasetFormat | Literal["auto"] = "auto",
+    **options: Any,
+) -> Path:
+    """Convert ``src`` (LeRobot folder, CALVIN split, LIBERO HDF5 files) into an edar_rl dataset.
+
+    Args:
+        src: the external dataset (see the module docstring).
+        out_dir: the edar_rl dataset to write.
+        format: ``"auto"`` (detected) or one of ``"lerobot"``, ``"calvin"``, ``"libero"``.
+        **options: the converter's keyword arguments (``image_size``, ``max_episodes``,
+            ``overwrite``, ``camera_keys``, ``segments``...); ``None`` values are dropped so a
+            config can leave them unset.
+
+    Returns:
+        ``out_dir``.
+
+    Raises:
+        ValueError: the format is unknown or cannot be detected, or an option does not belong
+            to the detected converter.
+    """
+    source = resolve_source(src)
+    fmt = detect_format(source) if format == "auto" else format
+    if fmt is None:
+        what = "an edar_rl dataset already" if (Path(src) / "meta.json").exists() else "no format we know"
+        raise ValueError(
+            f"{src} is {what}: edar-rl convert reads a LeRobot v2.1/v3.0 folder (meta/info.json), a CALVIN split "
+            "(ep_start_end_ids.npy) or LIBERO *_demo.hdf5 files; pass format=lerobot|calvin|libero to force one."
+        )
+    if fmt not in _FORMATS:
+        raise ValueError(f"Unknown dataset format {fmt!r}: use one of {list(_FORMATS)} or 'auto'.")
+    converter = _converter(fmt)
+    options = {k: v for k, v in options.items() if v is not None}
+    accepted = set(inspect.signature(converter).parameters) - {"root", "path", "out_dir"}
+    unknown = sorted(set(options) - accepted)
+    if unknown:
+        raise ValueError(f"Option(s) {unknown} do not apply to {fmt} data; its options: {sorted(accepted)}.")
+    return converter(source, out_dir, **options)
