@@ -8,7 +8,7 @@ cd "$(dirname "$0")"
 
 PYTHON=${PYTHON:-python3.11}
 command -v "$PYTHON" >/dev/null 2>&1 || PYTHON=python3
-EXTRAS=${EDAR_EXTRAS:-metaworld,sb3,lerobot,language,test}
+EXTRAS=${EDAR_EXTRAS:-metaworld,sb3,lerobot,language,ray,test}
 export MUJOCO_GL=${MUJOCO_GL:-egl}
 export PYOPENGL_PLATFORM=${PYOPENGL_PLATFORM:-$MUJOCO_GL}
 export HF_HUB_OFFLINE=${HF_HUB_OFFLINE:-1}

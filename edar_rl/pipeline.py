@@ -513,18 +513,32 @@ class Agent:
 
     def make_metaworld_env(
         self, task: str, *, episode_index: int = 0, seed: int = 0, max_episode_steps: int = 500,
-        terminate_on_success: bool = True,
+        terminate_on_success: bool = True, film: bool = False, film_size: int = 128,
     ) -> TransformedEnv:
-        from edar_rl.envs.libs.metaworld import MetaWorldEnv
+        """The agent in Meta-World's ``task`` (goal ``episode_index``), ready for :meth:`actor`.
+
+        Args:
+            task: a Meta-World v3 task name.
+            episode_index: the task's fixed goal.
+            seed: the env's seed.
+            max_episode_steps: the truncation horizon.
+            terminate_on_success: end the episode at its first success (the protocol's rollouts).
+            film: also render views for a video when the policy sees none (``"sim_state"``):
+                Meta-World's two corner cameras at ``film_size`` px, once per executed chunk.
+                An image context is filmed through the views it renders anyway.
+            film_size: the filmed views' size for ``"sim_state"`` agents.
+        """
+        from edar_rl.envs.libs.metaworld import DEFAULT_CAMERAS, MetaWorldEnv
 
         images = self.context.kind == "images"
+        render = images or film
         base = MetaWorldEnv(
             task,
             seed=seed,
             episode_index=episode_index,
-            camera_names=self.context.camera_names if images else None,
-            image_size=self.context.image_size,
-            render=images,
+            camera_names=self.context.camera_names if images else (DEFAULT_CAMERAS if film else None),
+            image_size=self.context.image_size if images else int(film_size),
+            render=render,
             max_episode_steps=max_episode_steps,
             terminate_on_success=terminate_on_success,
         )
@@ -571,17 +585,23 @@ def load_agent_cached(path: str, agent_cls: type[Agent] | None = None, precision
 
 @dataclass(frozen=True)
 class AgentEnvFactory:
-    """Picklable ``(task, episode_index, seed) -> env`` for :func:`edar_rl.eval.runner.run_episodes`."""
+    """Picklable ``(task, episode_index, seed) -> env`` for :func:`edar_rl.eval.runner.run_episodes`.
+
+    ``film`` lists the ``(task, episode_index)`` episodes to be filmed: their envs render views
+    even for an agent that sees none (:meth:`Agent.make_metaworld_env`'s ``film``).
+    """
 
     agent_dir: str
     max_episode_steps: int = 500
     agent_cls: type[Agent] | None = None
     precision: Precision = "fp32"
     compile: bool = False
+    film: frozenset[tuple[str, int]] = frozenset()
 
     def __call__(self, task: str, episode_index: int, seed: int) -> TransformedEnv:
         return load_agent_cached(self.agent_dir, self.agent_cls, self.precision, self.compile).make_metaworld_env(
-            task, episode_index=episode_index, seed=seed, max_episode_steps=self.max_episode_steps
+            task, episode_index=episode_index, seed=seed, max_episode_steps=self.max_episode_steps,
+            film=(task, int(episode_index)) in self.film,
         )
 
 

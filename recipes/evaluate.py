@@ -3,11 +3,16 @@
 Command::
 
     edar-rl evaluate agent_dir=runs/policy/agent tasks=MT10 episodes_per_task=10 num_workers=2
+    edar-rl evaluate agent_dir=... video_episodes=2                       # film episodes 0, 1 of each task
+    edar-rl evaluate agent_dir=... "video_episodes=[[reach-v3,4]]"        # or chosen (task, episode) pairs
+    edar-rl evaluate agent_dir=... backend=ray num_workers=16 ray_address=auto   # on a Ray cluster
 
 Each episode ``i`` of a task uses the task's fixed goal ``i`` and seed ``seed + i`` whatever the
-worker count; success at any step; per-task, per-difficulty-group and mean-of-groups success.
-Writes ``out_dir/episodes.jsonl`` as episodes finish (a rerun resumes), ``results.json`` and
-``results.md``; optional videos of ``video_episodes``.
+worker count or backend; success at any step; per-task, per-difficulty-group and mean-of-groups
+success. Writes ``out_dir/episodes.jsonl`` as episodes finish (a rerun resumes), ``results.json``
+and ``results.md``; one MP4 per filmed episode in ``out_dir/videos/`` (one frame per executed
+chunk: what the policy saw; a video that cannot be written is reported in the episode's record,
+whose result stands).
 """
 
 from __future__ import annotations
@@ -19,6 +24,7 @@ from typing import Any
 
 from omegaconf import DictConfig
 
+from edar_rl.errors import ConfigError
 from edar_rl.eval.metaworld import evaluate_metaworld
 from edar_rl.pipeline import AgentEnvFactory, AgentPolicyFactory, load_agent_cached
 
@@ -27,15 +33,54 @@ from .utils import to_container
 logger = logging.getLogger(__name__)
 
 
+def video_episodes(value: Any, tasks: list[str], episodes_per_task: int) -> list[tuple[str, int]]:
+    """The ``(task, episode_index)`` pairs ``video_episodes=`` names.
+
+    Args:
+        value: ``N`` (episodes ``0 .. N-1`` of every task), a list of ``[task, index]`` pairs, or
+            nothing.
+        tasks: the evaluated task names.
+        episodes_per_task: episodes per task.
+
+    Returns:
+        The pairs, in order.
+
+    Raises:
+        ConfigError: a pair names a task or an episode the run does not evaluate.
+    """
+    if value is None or value == [] or value == 0:
+        return []
+    if isinstance(value, int) and not isinstance(value, bool):
+        if value < 0:
+            raise ConfigError(f"video_episodes={value} is out of range",
+                              hint="pass a count >= 0 or a list of [task, episode_index] pairs", key="video_episodes")
+        return [(t, i) for t in tasks for i in range(min(value, episodes_per_task))]
+    pairs = []
+    for item in value:
+        if not (isinstance(item, (list, tuple)) and len(item) == 2 and item[0] in tasks
+                and isinstance(item[1], int) and 0 <= item[1] < episodes_per_task):
+            raise ConfigError(
+                f"video_episodes entry {item!r} is not an evaluated episode",
+                hint=f"write [task, episode_index] with a task of {tasks} and an index below "
+                f"episodes_per_task={episodes_per_task}, or video_episodes=N for the first N of each task",
+                key="video_episodes")
+        pairs.append((str(item[0]), int(item[1])))
+    return pairs
+
+
 def main(cfg: DictConfig) -> dict[str, Any]:
     agent_dir = str(Path(cfg.agent_dir).resolve())
     # inference options of the run (not of the agent): bf16 autocast and torch.compile of sampling and decoding
     options = {"precision": str(cfg.get("precision", "fp32")), "compile": bool(cfg.get("compile", False))}
     agent = load_agent_cached(agent_dir, None, **options)  # fail here, not in a worker, if the folder is wrong
-    tasks = to_container(cfg)["tasks"]
+    from edar_rl.envs.libs.metaworld_tasks import resolve_tasks
+
+    c = to_container(cfg)
+    tasks = list(resolve_tasks(c["tasks"]))
     horizon = int(cfg.max_episode_steps)
+    film = video_episodes(c.get("video_episodes"), tasks, int(cfg.episodes_per_task))
     summary = evaluate_metaworld(
-        AgentEnvFactory(agent_dir, max_episode_steps=horizon, **options),
+        AgentEnvFactory(agent_dir, max_episode_steps=horizon, film=frozenset(film), **options),
         policy_factory=AgentPolicyFactory(agent_dir, **options),
         tasks=tasks,
         episodes_per_task=int(cfg.episodes_per_task),
@@ -45,7 +90,14 @@ def main(cfg: DictConfig) -> dict[str, Any]:
         num_workers=int(cfg.num_workers),
         out_dir=cfg.out_dir,
         overwrite=bool(cfg.get("overwrite", False)),
-        video_episodes=[tuple(v) for v in to_container(cfg).get("video_episodes") or []],
+        video_episodes=film,
         progress=bool(cfg.get("progress", True)),
+        backend=str(cfg.get("backend", "process")),
+        ray_address=cfg.get("ray_address"),
     )
+    for rec in summary["episodes"]:
+        if "video" in rec:
+            logger.info("video of %s episode %d: %s", rec["task"], rec["episode_index"], rec["video"])
+        elif "video_error" in rec:
+            logger.warning("no video of %s episode %d: %s", rec["task"], rec["episode_index"], rec["video_error"])
     return summary

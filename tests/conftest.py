@@ -12,6 +12,9 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 # Image feature caches go outside the datasets, by default under ~/.cache: keep the suite's in a
 # temporary folder of its own (worker processes inherit it).
 if "EDAR_CACHE_DIR" not in os.environ:
+    import atexit
+    import shutil
     import tempfile
 
     os.environ["EDAR_CACHE_DIR"] = tempfile.mkdtemp(prefix="edar-test-cache-")
+    atexit.register(shutil.rmtree, os.environ["EDAR_CACHE_DIR"], True)

@@ -97,6 +97,10 @@ class TestConfigErrors:
         assert "num_workers=64 is more than the" in caplog.text
         demo = check_config(cli.compose_config("demo", ["eval.num_workers=64", "collect.num_workers=64"]))
         assert demo.eval.num_workers == demo.collect.num_workers == usable_cpus()
+        ray = check_config(cli.compose_config("evaluate", ["num_workers=64", "backend=ray", "ray_address=auto"]))
+        assert ray.num_workers == 64  # a Ray cluster has cores of its own
+        with pytest.raises(ConfigError, match=r"backend='rai' is not one of \['process', 'ray'\]"):
+            check_config(cli.compose_config("evaluate", ["backend=rai"]))
 
 
 class TestDatasetChecks:
@@ -230,3 +234,26 @@ class TestFeatureCacheLocation:
         check_context(ContextSpec(segments=((0, 39),)), meta)  # the whole 39-d state: fits
         with pytest.raises(ValueError, match="cuts a 50-d state into tokens, but the dataset stores a 39-d"):
             check_context(ContextSpec(segments=((0, 50),)), meta)
+
+
+class TestEvaluateAndDemoOutputs:
+    def test_video_episodes(self):
+        from edar_rl.recipes.evaluate import video_episodes
+
+        tasks = ["reach-v3", "push-v3"]
+        assert video_episodes([], tasks, 3) == [] and video_episodes(None, tasks, 3) == []
+        assert video_episodes(2, tasks, 3) == [("reach-v3", 0), ("reach-v3", 1), ("push-v3", 0), ("push-v3", 1)]
+        assert video_episodes(9, tasks, 1) == [("reach-v3", 0), ("push-v3", 0)]
+        assert video_episodes([["push-v3", 2]], tasks, 3) == [("push-v3", 2)]
+        with pytest.raises(ConfigError, match=r"video_episodes entry \['push-v3', 3\] is not an evaluated episode"):
+            video_episodes([["push-v3", 3]], tasks, 3)
+        with pytest.raises(ConfigError, match="not an evaluated episode"):
+            video_episodes([["door-open-v3", 0]], tasks, 3)
+
+    def test_demo_plot(self, tmp_path):
+        from edar_rl.recipes.demo import plot_results
+
+        rows = {name: {"per_task": {"reach-v3": {"success_rate": a}, "push-v3": {"success_rate": b}}}
+                for name, a, b in (("EDAR latent policy", 1.0, 0.5), ("raw-action baseline", 0.8, 0.1))}
+        path = plot_results(rows, ["reach-v3", "push-v3"], tmp_path / "results.png")
+        assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -288,6 +288,7 @@ def run_episodes(
     on_error: Literal["raise", "record"] = "raise",
     video_episodes: Collection[tuple[str, int]] = (),
     progress: bool = False,
+    ray_address: str | None = None,
 ) -> list[dict]:
     """Run evaluation items, in parallel, resumably; return one record per item.
 
@@ -304,7 +305,9 @@ def run_episodes(
         num_workers: worker processes; ``0`` runs in this process (no timeout
             enforcement, useful for debugging and unpicklable policies).
         backend: ``"process"`` (spawned processes) or ``"ray"`` (one Ray task per
-            item, needs ``pip install ray``).
+            item, at most ``num_workers`` at once, with the same retries and records; needs
+            ``pip install "edar-rl[ray]"``). Ray is started locally with ``num_workers`` CPUs
+            unless it is already initialised, or ``ray_address`` / ``RAY_ADDRESS`` names a cluster.
         out_dir: where ``episodes.jsonl``, ``run.json`` and ``videos/`` go;
             ``None`` keeps results in memory only (no resume).
         protocol: JSON-able description of the evaluation, stored in
@@ -322,6 +325,10 @@ def run_episodes(
         video_episodes: ``(task, episode_index)`` pairs to film (needs the env to
             render :data:`~edar_rl.keys.IMAGE_KEY`).
         progress: show a tqdm progress bar.
+        ray_address: the Ray cluster to run on with ``backend="ray"`` (``"auto"``: the one
+            ``ray start --head`` started on this machine; ``"ray://host:10001"``: a remote head);
+            ``None``: ``RAY_ADDRESS`` or a local instance. Every node needs edar_rl installed, and
+            videos are written on the node that ran the episode.
 
     Returns:
         Records sorted by ``(task, episode_index)``: the spec fields plus what
@@ -402,7 +409,7 @@ def run_episodes(
         if not todo:
             pass
         elif backend == "ray":
-            _run_ray(todo, job, num_workers, episode_timeout_s, max_retries, finish, fail)
+            _run_ray(todo, job, num_workers, episode_timeout_s, max_retries, finish, fail, ray_address)
         elif backend != "process":
             raise ValueError(f"backend must be 'process' or 'ray', got {backend!r}.")
         elif num_workers == 0:
@@ -511,13 +518,31 @@ def _run_processes(todo, job, num_workers, timeout, start_timeout, max_retries, 
         outbox.close()
 
 
-def _run_ray(todo, job, num_workers, timeout, max_retries, finish, fail) -> None:
-    if not _has_ray:
-        raise ImportError("backend='ray' needs Ray: pip install ray")
+def _init_ray(num_workers: int, address: str | None) -> None:
     import ray
 
-    if not ray.is_initialized():
-        ray.init(num_cpus=num_workers or None, ignore_reinit_error=True)
+    if ray.is_initialized():
+        return
+    address = address or os.environ.get("RAY_ADDRESS")
+    if address:
+        logger.info("Connecting to the Ray cluster at %s.", address)
+        ray.init(address=address)
+    else:
+        # a local instance with one CPU per worker: Ray schedules one episode per CPU
+        ray.init(num_cpus=max(num_workers, 1), include_dashboard=False)
+
+
+def _run_ray(todo, job, num_workers, timeout, max_retries, finish, fail, address=None) -> None:
+    if not _has_ray:
+        from edar_rl.errors import UserValueError
+
+        raise UserValueError("backend='ray' needs Ray, which is not installed",
+                             hint='pip install "edar-rl[ray]" (or use backend=process)')
+    import ray
+
+    _init_ray(num_workers, address)
+    # Ray's own task retries are off: a failed or crashed episode is retried here, like the
+    # process backend does, so that it is counted in `attempts` and reported.
     remote = ray.remote(num_cpus=1, max_retries=0)(_ray_run_one)
     job_ref = ray.put(job)
     pending = list(reversed(todo))
@@ -545,6 +570,7 @@ def _run_ray(todo, job, num_workers, timeout, max_retries, finish, fail) -> None
                 running.pop(ref)
                 errors.append((spec, f"episode exceeded episode_timeout_s={timeout:g} s; Ray task cancelled"))
         for spec, err in errors:
+            logger.warning("Episode %s failed on Ray (attempt %d):\n%s", spec.describe(), attempts[spec.key], err)
             if attempts[spec.key] <= max_retries:
                 pending.append(spec)
             else:
@@ -584,7 +610,7 @@ class RunOptions(TypedDict, total=False):
     Keys: ``num_workers`` (int), ``backend`` (``"process"`` | ``"ray"``), ``overwrite`` (bool),
     ``episode_timeout_s`` (float), ``worker_start_timeout_s`` (float), ``max_retries`` (int),
     ``on_error`` (``"raise"`` | ``"record"``), ``video_episodes`` (``(task, episode_index)``
-    pairs) and ``progress`` (bool).
+    pairs), ``progress`` (bool) and ``ray_address`` (str | None).
     """
 
     num_workers: int
@@ -596,6 +622,7 @@ class RunOptions(TypedDict, total=False):
     on_error: Literal["raise", "record"]
     video_episodes: Collection[tuple[str, int]]
     progress: bool
+    ray_address: str | None
 
 
 def run_protocol(

@@ -10,6 +10,7 @@ defaults:
   - _self_
 seed: 0
 out_dir: runs/demo
+videos: true      # film episode 0 of the first task for each policy (out_dir/video_<policy>.mp4)
 collect:
   tasks: [button-press-topdown-v3, drawer-close-v3, reach-v3, window-open-v3]
   episodes_per_task: 20

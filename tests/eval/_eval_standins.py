@@ -6,12 +6,13 @@ the start position on the seed; the matching ``GoalSeeker`` policy moves at most
 the success rate is neither 0 nor 1. Special task names inject failures:
 ``"raises"`` raises in ``step``, ``"flaky"`` raises on the first attempt only
 (a marker file remembers across processes), ``"dies"`` kills its process,
-``"hangs"`` sleeps forever.
+``"hangs"`` sleeps forever, ``"killed_once"`` SIGKILLs its process on the first attempt only.
 """
 
 from __future__ import annotations
 
 import os
+import signal
 import time
 import zlib
 from pathlib import Path
@@ -77,6 +78,11 @@ class StandInEnv(EnvBase):
                 raise RuntimeError("stand-in env fails once")
         if self.task == "dies" and self.t == 2:
             os._exit(3)
+        if self.task == "killed_once" and self.t == 1:
+            marker = Path(self.marker_dir) / f"killed-{self.episode_index}"
+            if not marker.exists():  # the first attempt's process is killed, as by the OOM killer
+                marker.touch()
+                os.kill(os.getpid(), signal.SIGKILL)
         if self.task == "hangs":
             time.sleep(3600)
         a = float(tensordict.get(ACTION_KEY).clamp(-1, 1)[0]) * 0.15

@@ -138,10 +138,13 @@ class TestRunEpisodes:
         with pytest.raises(ValueError, match="needs out_dir"):
             run_episodes(SPECS[:1], StandInFactory(), policy=GoalSeeker(), video_episodes=[SPECS[0].key])
 
-    def test_argument_errors(self):
+    def test_argument_errors(self, monkeypatch):
+        from edar_rl.eval import runner
+
         with pytest.raises(ValueError, match="exactly one of policy"):
             run_episodes(SPECS, StandInFactory())
         with pytest.raises(ValueError, match="Duplicate"):
             run_episodes(SPECS + SPECS[:1], StandInFactory(), policy=GoalSeeker())
-        with pytest.raises(ImportError, match="pip install ray"):
+        monkeypatch.setattr(runner, "_has_ray", False)  # as on an install without the [ray] extra
+        with pytest.raises(ValueError, match=r'needs Ray.*pip install "edar-rl\[ray\]"'):
             run_episodes(SPECS[:1], StandInFactory(), policy=GoalSeeker(), backend="ray")

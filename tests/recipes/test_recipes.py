@@ -99,6 +99,53 @@ class TestToyRecipes:
         assert (toy_runs / "edar" / "edar" / "model.safetensors").exists()
 
 
+    def test_evaluate_films_episodes_and_a_failed_video_keeps_the_result(self, toy_runs, tmp_path, monkeypatch):
+        imageio = pytest.importorskip("imageio.v2")
+        pytest.importorskip("imageio_ffmpeg")
+        agent = toy_runs / "policy" / "agent"
+        base = ["evaluate", "--config", "evaluate_toy", f"agent_dir={agent}", "progress=false", "video_episodes=1"]
+        assert main([*base, f"out_dir={tmp_path / 'filmed'}"]) == 0
+        records = json.loads((tmp_path / "filmed" / "results.json").read_text())["episodes"]
+        filmed = [r for r in records if "video" in r]
+        assert [(r["task"], r["episode_index"]) for r in filmed] == [("reach-v3", 0)]  # video_episodes=1: episode 0
+        video = Path(filmed[0]["video"])
+        assert video.suffix == ".mp4" and video.parent == tmp_path / "filmed" / "videos"
+        frames = imageio.mimread(video)
+        assert len(frames) == filmed[0]["length"] + 1 and frames[0].shape[-1] == 3  # one frame per executed chunk
+        reference = json.loads((toy_runs / "eval" / "results.json").read_text())["episodes"]
+        assert _det(records) == _det(reference), "filming does not change the episodes"
+
+        from edar_rl.eval import episode
+
+        def broken(*args, **kwargs):
+            raise OSError("disk full")
+
+        monkeypatch.setattr(episode, "save_video", broken)  # evaluate_toy runs in this process (num_workers=0)
+        assert main([*base, f"out_dir={tmp_path / 'broken'}"]) == 0
+        records = json.loads((tmp_path / "broken" / "results.json").read_text())["episodes"]
+        assert records[0]["video_error"] == "OSError: disk full" and "video" not in records[0]
+        assert _det(records) == _det(reference), "the episode's result stands"
+
+    @pytest.mark.ray
+    def test_evaluate_on_ray_gives_the_process_records(self, toy_runs, tmp_path):
+        ray = pytest.importorskip("ray")
+        assert not ray.is_initialized()
+        try:
+            assert main(["evaluate", "--config", "evaluate_toy", f"agent_dir={toy_runs / 'policy' / 'agent'}",
+                         f"out_dir={tmp_path / 'ray'}", "progress=false", "backend=ray", "num_workers=2"]) == 0
+        finally:
+            ray.shutdown()
+        got = json.loads((tmp_path / "ray" / "results.json").read_text())["episodes"]
+        reference = json.loads((toy_runs / "eval" / "results.json").read_text())["episodes"]
+        assert _det(got) == _det(reference)
+
+
+def _det(records: list[dict]) -> list[dict]:
+    from edar_rl.eval.runner import DETERMINISTIC_FIELDS
+
+    return [{k: r.get(k) for k in DETERMINISTIC_FIELDS} for r in records]
+
+
 def _edar_cmd(data: Path, out: Path, steps: int) -> list[str]:
     return [sys.executable, "-m", "edar_rl.cli", "train-edar", "--config", "train_edar_toy", f"data.dir={data}",
             f"out_dir={out}", f"optim.steps={steps}", "logger.checkpoint_every=25", "logger.log_every=25",
@@ -155,3 +202,10 @@ def test_demo_toy_with_image_context(tmp_path):
     assert main(["demo", "--config", "demo_toy", "context=images", "context.image_size=32", f"out_dir={out}",
                  "eval.num_workers=1"]) == 0
     assert json.loads((out / "results.json").read_text())["rows"] == results["rows"]
+    # a plot and one short video per policy next to results.md, named in it
+    assert (out / "results.png").stat().st_size > 0
+    assert {Path(p).name for p in results["videos"].values()} == {"video_edar_latent_policy.mp4",
+                                                                   "video_raw_action_baseline.mp4"}
+    assert all(Path(p).stat().st_size > 0 for p in results["videos"].values())
+    assert "results.png" in (out / "results.md").read_text() and "video_edar_latent_policy.mp4" in (
+        out / "results.md").read_text()
