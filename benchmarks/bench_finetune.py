@@ -185,13 +185,18 @@ def _sac_run(a: argparse.Namespace, agent, task: str, method: str, seed: int, ru
 
 
 def _rollout_run(a: argparse.Namespace, agent_dir: Path, data_dir: Path, task: str, method: str, seed: int,
-                 run: Path, start: float) -> dict:
-    """Self-imitation / AWR on rollouts worth ``--env-steps`` env steps (whole failing episodes), one point."""
+                 run: Path, start: float, episode_len: float) -> dict:
+    """Self-imitation / AWR on rollouts worth about ``--env-steps`` env steps, one point.
+
+    ``collect_rollouts`` stores whole episodes: as many as the budget holds at the starting policy's
+    mean episode length ``episode_len`` (its deterministic evaluation); the report gives the env steps
+    they really took.
+    """
     import math
 
     from edar_rl.finetune import load_rollout_buffer
 
-    episodes = max(1, math.ceil(a.env_steps / a.max_steps))
+    episodes = max(1, math.ceil(a.env_steps / max(episode_len, 1.0)))
     # self-imitation and AWR of one seed share its rollouts
     rollouts = run.parent.parent / f"rollouts_seed{seed}"
     t0 = time.perf_counter()
@@ -238,12 +243,13 @@ def rl_comparison(a: argparse.Namespace, work: Path) -> dict:
                     record = json.loads(done.read_text())
                 else:
                     if method in ("self_imitation", "awr"):
-                        start = runs.get(task, {}).get("latent_sac_noise", {}).get(str(seed), {})
-                        start = start.get("evals", [{}])[0].get("success_rate")
+                        # the starting policy's evaluation: the noise run's at env step 0 (a = 0 is z_0 = 0)
+                        first = runs.get(task, {}).get("latent_sac_noise", {}).get(str(seed), {}).get("evals", [{}])[0]
+                        start, length = first.get("success_rate"), first.get("env_steps_mean", a.max_steps)
                         if start is None:
                             b = argparse.Namespace(**{**vars(a), "tasks": [task]})
                             start = evaluate(agent_dir, work / "rl" / task / "eval_start", b)[task]["success_rate"]
-                        record = _rollout_run(a, agent_dir, data_dir, task, method, seed, run, start)
+                        record = _rollout_run(a, agent_dir, data_dir, task, method, seed, run, start, length)
                     else:
                         s = _sac_run(a, agent, task, method, seed, run)
                         record = {"env_steps": s["env_steps"], "updates": s["updates"], "evals": s["evals"],
@@ -285,7 +291,8 @@ def rl_markdown(result: dict) -> str:
         f"(goals 0..{s['eval_episodes'] - 1}, seeds 1000+i, deterministic), success at any step within "
         f"{s['max_steps']} env steps (success ends an episode); training on goals {s['episode_offset']}+. "
         f"SAC: batch {s['sac_batch']}, hidden {s['sac_hidden']}x3, {s['utd']} updates per chunk (latent), "
-        f"{s['raw_utd']} per env step (raw). Self-imitation / AWR: rollouts of whole episodes worth the budget, "
+        f"{s['raw_utd']} per env step (raw). Self-imitation / AWR: rollouts of whole episodes, as many as the budget holds "
+        "at the starting policy's mean episode length, "
         f"{s['finetune_steps']} fine-tuning steps, demo_ratio {s['demo_ratio']} (one point at the rollouts' env "
         "steps).", "",
         "| task | method | start | final | env steps | wall (s) |", "|---|---|---:|---:|---:|---:|",
@@ -314,31 +321,32 @@ def rl_plot(result: dict, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     tasks = list(result["runs"])
-    fig, axes = plt.subplots(1, len(tasks), figsize=(5 * len(tasks), 3.8), squeeze=False)
+    colors = {m: f"C{i}" for i, m in enumerate(RL_METHODS)}  # one colour per method in every panel
+    fig, axes = plt.subplots(1, len(tasks), figsize=(max(7.0, 5 * len(tasks)), 4.4), squeeze=False)
     for ax, task in zip(axes[0], tasks):
         for method, per_seed in result["runs"][task].items():
-            label = RL_METHODS.get(method, method)
+            label, color = RL_METHODS.get(method, method), colors.get(method)
             curves = [r["evals"] for r in per_seed.values()]
             if method in ("self_imitation", "awr"):
                 xs = [c[-1]["env_steps"] for c in curves]
                 ys = [100 * c[-1]["success_rate"] for c in curves]
-                ax.scatter(xs, ys, label=label, marker="s" if method == "awr" else "D", zorder=3)
+                ax.scatter(xs, ys, label=label, marker="s" if method == "awr" else "D", color=color, zorder=3)
                 continue
             n = min(len(c) for c in curves)
             xs = [sum(c[i]["env_steps"] for c in curves) / len(curves) for i in range(n)]
             ys = [[100 * c[i]["success_rate"] for c in curves] for i in range(n)]
             mean = [sum(y) / len(y) for y in ys]
-            line, = ax.plot(xs, mean, label=label, marker=".")
-            if len(curves) > 1:
-                ax.fill_between(xs, [min(y) for y in ys], [max(y) for y in ys], alpha=0.15, color=line.get_color())
+            ax.plot(xs, mean, label=label, marker=".", color=color)
+            if len(curves) > 1:  # the band: min to max over seeds
+                ax.fill_between(xs, [min(y) for y in ys], [max(y) for y in ys], alpha=0.15, color=color)
         ax.set_title(task)
         ax.set_xlabel("env steps")
         ax.set_ylabel("success (%)")
         ax.set_ylim(-5, 105)
         ax.grid(alpha=0.3)
     handles, labels = axes[0][0].get_legend_handles_labels()
-    fig.legend(handles, labels, loc="lower center", ncol=min(len(labels), 5), fontsize=8)
-    fig.tight_layout(rect=(0, 0.1, 1, 1))
+    fig.legend(handles, labels, loc="lower center", ncol=min(len(labels), 3), fontsize=8)
+    fig.tight_layout(rect=(0, 0.16, 1, 1))
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
@@ -369,7 +377,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--methods", nargs="+", default=["self_imitation", "awr"])
     p.add_argument("--name", default="bench_finetune", help="stem of the result files")
     p.add_argument("--quick", action="store_true", help="toy sizes (a smoke run: the numbers mean nothing)")
-    p.add_argument("--render", default=None, help="only rewrite the .md of an existing result .json")
+    p.add_argument("--render", default=None, help="only rewrite the .md (and an --rl result's .png) of a result .json")
     rl = p.add_argument_group("--rl: online RL against the rollout methods (issue 17)")
     rl.add_argument("--rl", action="store_true", help="run the online-RL comparison (default --tasks auto)")
     rl.add_argument("--rl-methods", nargs="+", default=list(RL_METHODS), choices=list(RL_METHODS))
@@ -388,6 +396,8 @@ def main(argv: list[str] | None = None) -> int:
     if a.render:
         src = Path(a.render)
         data = json.loads(src.read_text())
+        if "runs" in data:  # an --rl result: the curves are redrawn too
+            rl_plot(data, src.with_suffix(".png"))
         src.with_suffix(".md").write_text(rl_markdown(data) if "runs" in data else markdown(data))
         return 0
     if a.rl:
