@@ -24,7 +24,7 @@ from typing import Any
 
 from omegaconf import DictConfig
 
-from edar_rl.errors import ConfigError
+from edar_rl.errors import ConfigError, UserFileNotFoundError
 from edar_rl.eval.metaworld import evaluate_metaworld
 from edar_rl.pipeline import AgentEnvFactory, AgentPolicyFactory, load_agent_cached
 
@@ -70,6 +70,9 @@ def video_episodes(value: Any, tasks: list[str], episodes_per_task: int) -> list
 
 def main(cfg: DictConfig) -> dict[str, Any]:
     agent_dir = str(Path(cfg.agent_dir).resolve())
+    if not Path(agent_dir).is_dir():
+        raise UserFileNotFoundError(f"agent_dir={cfg.agent_dir} does not exist",
+                                    hint="pass the `agent` folder of train-policy (or of a finetune run)")
     # inference options of the run (not of the agent): bf16 autocast and torch.compile of sampling and decoding
     options = {"precision": str(cfg.get("precision", "fp32")), "compile": bool(cfg.get("compile", False))}
     agent = load_agent_cached(agent_dir, None, **options)  # fail here, not in a worker, if the folder is wrong

@@ -42,6 +42,7 @@ from tensordict import TensorDict
 from torch import nn
 
 from edar_rl import keys as K
+from edar_rl.errors import ConfigError, UserFileNotFoundError
 from edar_rl.finetune import (
     DEMO_BATCH_KEY,
     ROLLOUT_BATCH_KEY,
@@ -97,7 +98,7 @@ def main(cfg: DictConfig) -> dict[str, Any]:
     seed_everything(int(cfg.seed))
     method = str(cfg.method)
     if method not in _METHODS:
-        raise ValueError(f"method must be one of {_METHODS}, got {method!r}.")
+        raise ConfigError(f"method must be one of {_METHODS}, got {method!r}", hint="pass one of them", key="method")
     if method == "latent_sac":
         from .latent_sac import main as latent_sac_main
 
@@ -106,7 +107,8 @@ def main(cfg: DictConfig) -> dict[str, Any]:
     out_dir.mkdir(parents=True, exist_ok=True)
     agent_dir = Path(cfg.agent_dir)
     if not agent_dir.exists():
-        raise FileNotFoundError(f"agent_dir={agent_dir} does not exist: pass the `agent` folder of train-policy.")
+        raise UserFileNotFoundError(f"agent_dir={agent_dir} does not exist",
+                                    hint="pass the `agent` folder of train-policy")
     agent = Agent.from_pretrained(agent_dir)
     policy = agent.policy
     target_key = default_out_key(policy.interface)
@@ -131,7 +133,8 @@ def main(cfg: DictConfig) -> dict[str, Any]:
     demo_loss = None
     if n_demo:
         if not cfg.data.get("dir"):
-            raise ValueError("demo_ratio > 0 needs data.dir= (the demonstrations the agent was trained on).")
+            raise ConfigError("demo_ratio > 0 needs data.dir=", hint="pass the demonstrations the agent was trained on, "
+                              "or demo_ratio=0", key="data.dir")
         ds = make_chunk_dataset(cfg.data.dir, agent.context, chunk_size=agent.chunk_size, seed=int(cfg.seed),
                                 progress=bool(cfg.logger.progress))
         table = agent.instruction_encoder().encode(list(ds.instructions)).float()

@@ -30,6 +30,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from edar_rl.checkpoint import atomic_write_json
+from edar_rl.errors import UserFileNotFoundError
 from edar_rl.finetune.latent_sac import train_metaworld_sac
 from edar_rl.pipeline import Agent
 
@@ -40,7 +41,8 @@ def main(cfg: DictConfig) -> dict[str, Any]:
     torch.manual_seed(int(cfg.seed))
     agent_dir = Path(cfg.agent_dir)
     if not agent_dir.exists():
-        raise FileNotFoundError(f"agent_dir={agent_dir} does not exist: pass the `agent` folder of train-policy.")
+        raise UserFileNotFoundError(f"agent_dir={agent_dir} does not exist",
+                                    hint="pass the `agent` folder of train-policy")
     agent = Agent.from_pretrained(agent_dir)
     c = OmegaConf.to_container(cfg.latent_sac, resolve=True)
     ev = cfg.eval

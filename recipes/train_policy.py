@@ -26,6 +26,7 @@ from typing import Any
 from omegaconf import DictConfig
 
 from edar_rl import distributed as D
+from edar_rl.errors import ConfigError
 from edar_rl.modules import EDAR
 from edar_rl.pipeline import ContextSpec, make_chunk_dataset
 from edar_rl.trainer import MetaWorldPeriodicEval, seed_everything, train_policy
@@ -43,7 +44,9 @@ def main(cfg: DictConfig) -> dict[str, Any]:
     edar = None
     if interface != "raw_chunk":
         if not cfg.get("edar_dir"):
-            raise ValueError(f"policy.interface={interface} needs edar_dir= (the stage-1 output, e.g. runs/edar/edar).")
+            raise ConfigError(f"policy.interface={interface} needs edar_dir=",
+                              hint="pass the stage-1 output (e.g. edar_dir=runs/edar/edar), or policy.interface=raw_chunk",
+                              key="edar_dir")
         edar = EDAR.from_pretrained(cfg.edar_dir).eval().requires_grad_(False)
         spec = ContextSpec.from_dict(edar.metadata["context"])
         if interface == "latent" and edar.config.variant == "action_only":

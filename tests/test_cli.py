@@ -147,6 +147,15 @@ class TestDatasetChecks:
         assert_one_line_error(rc, err, "train-policy", "config.json is not valid JSON", "retrain")
         assert not (tmp_path / "o").exists()
 
+    def test_missing_agent_and_stage_one(self, capsys, tmp_path, dataset):
+        for command in ("evaluate", "finetune"):
+            rc, err = run(capsys, command, f"agent_dir={tmp_path / 'none'}", f"out_dir={tmp_path / 'o'}")
+            assert_one_line_error(rc, err, command, str(tmp_path / "none"), "train-policy")
+            assert not (tmp_path / "o").exists()
+        rc, err = run(capsys, "train-policy", "edar_dir=null", f"data.dir={dataset}", f"out_dir={tmp_path / 'o'}")
+        assert_one_line_error(rc, err, "train-policy", "policy.interface=latent needs edar_dir=",
+                              "policy.interface=raw_chunk")
+
     def test_unknown_task(self, capsys, tmp_path):
         rc, err = run(capsys, "collect", "tasks=[reach-v4]", f"out_dir={tmp_path / 'd'}")
         assert_one_line_error(rc, err, "collect", "Unknown Meta-World task 'reach-v4'", "Did you mean 'reach-v3'")

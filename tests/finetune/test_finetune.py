@@ -392,6 +392,8 @@ class TestFinetuneRecipe:
         assert json.loads((tmp_path / "lsac" / "summary.json").read_text())["per_task"]["reach-v3"]["updates"] == \
             run["updates"]
 
-    def test_bad_method(self, toy_agent, rollouts, tmp_path):
-        with pytest.raises(ValueError, match="method must be one of"):
-            _finetune(toy_agent, tmp_path / "x", rollouts[3], "method=ppo")
+    def test_bad_method(self, tmp_path, capsys):
+        # refused with the config check, before the agent or the rollouts are read
+        assert main(["finetune", "--config", "finetune_toy", "method=ppo", f"out_dir={tmp_path / 'x'}"]) == 2
+        assert "error: method='ppo' is not one of ['self_imitation', 'awr', 'latent_sac']" in capsys.readouterr().err
+        assert not (tmp_path / "x").exists()
