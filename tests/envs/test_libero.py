@@ -139,3 +139,29 @@ class TestRealLibero:
             assert env.rand_step(nxt)["next"][IMAGE_KEY].any()
         finally:
             env.close()
+
+    def test_latent_transform_and_visual_tokens(self):
+        from torchrl.envs import TransformedEnv
+        from torchrl.envs.utils import check_env_specs
+
+        from edar_rl.envs.transforms import LatentActionTransform
+        from edar_rl.keys import EXECUTED_STEPS_KEY, LATENT_KEY, VISUAL_TOKENS_KEY
+        from edar_rl.modules import EDAR, EDARConfig
+        from edar_rl.normalization import NormalizationStats
+        from edar_rl.vision import VisualTokens, make_image_encoder
+
+        torch.manual_seed(0)
+        stats = NormalizationStats.from_data(action=torch.rand(64, 7) * 0.2 - 0.1)
+        cfg = EDARConfig.from_preset("cpu_tiny", action_dim=7, chunk_size=8, context_dim=8, num_context_tokens=2)
+        edar = EDAR(cfg, metadata={"normalization": stats.to_dict()})
+        env = TransformedEnv(LiberoEnv("libero_spatial", 0, image_size=64), LatentActionTransform(edar, n_exec=4))
+        env = env.append_transform(VisualTokens(make_image_encoder("offline")))
+        try:
+            check_env_specs(env)
+            assert LATENT_KEY in env.full_action_spec.keys(True, True)
+            rollout = env.rollout(2)  # random latents, decoded into 4 LIBERO steps each
+            assert rollout.get(("next", *EXECUTED_STEPS_KEY)).squeeze(-1).tolist() == [4, 4]
+            tokens = rollout.get(("next", *VISUAL_TOKENS_KEY))
+            assert tokens.shape[0] == 2 and tokens.isfinite().all() and tokens.std() > 0
+        finally:
+            env.close()

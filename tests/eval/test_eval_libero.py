@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import importlib.util
+from pathlib import Path
+
 import pytest
+import torch
 
 from edar_rl.eval.libero import (
     aggregate_libero,
@@ -56,3 +60,32 @@ class TestLiberoProtocol:
         again = evaluate_libero(StandInFactory(), policy=GoalSeeker(), suites=["libero_goal"], num_init_states=3,
                                 task_ids=[0, 1], num_workers=0, out_dir=tmp_path)
         assert again["per_suite"] == s["per_suite"]
+
+
+class ZeroAction:
+    """Holds the arm still (zero delta pose, gripper open)."""
+
+    def __call__(self, td):
+        action = torch.zeros(7)
+        action[-1] = -1.0
+        td.set("action", action)
+        return td
+
+
+@pytest.mark.libero
+@pytest.mark.slow
+@pytest.mark.skipif(importlib.util.find_spec("libero") is None, reason="needs LIBERO (the libero extra)")
+def test_two_episode_protocol_on_the_real_simulator(tmp_path):
+    from edar_rl.eval.libero import LiberoEnvFactory
+
+    horizon = 12  # truncation instead of the suite's 220 steps: the protocol, not the policy, is tested
+    summary = evaluate_libero(LiberoEnvFactory(image_size=64, max_episode_steps=horizon), policy=ZeroAction(),
+                              suites=["libero_spatial"], task_ids=[0], num_init_states=2, num_workers=0,
+                              out_dir=tmp_path, video_episodes=[("libero_spatial/0", 1)])
+    episodes = summary["episodes"]
+    assert [(e["task"], e["episode_index"], e["seed"]) for e in episodes] == [("libero_spatial/0", 0, 0),
+                                                                              ("libero_spatial/0", 1, 1)]
+    assert all(e["length"] == e["env_steps"] == horizon and not e["success"] and "error" not in e for e in episodes)
+    assert summary["per_suite"] == {"libero_spatial": 0.0} and summary["num_episodes"] == 2
+    assert Path(episodes[1]["video"]).stat().st_size > 0 and "video" not in episodes[0]
+    assert "| Spatial | Avg. |" in (tmp_path / "results.md").read_text()
