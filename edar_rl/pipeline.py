@@ -72,6 +72,7 @@ __all__ = [
 logger = logging.getLogger(__name__)
 
 ContextKind = Literal["sim_state", "images"]
+Benchmark = Literal["metaworld", "libero", "calvin"]
 
 
 @dataclass
@@ -544,6 +545,78 @@ class Agent:
         )
         return self.wrap_env(base)
 
+    def make_libero_env(
+        self, task: str, *, episode_index: int = 0, seed: int = 0, max_episode_steps: int | None = None,
+        **env_kwargs: Any,
+    ) -> TransformedEnv:
+        """The agent in LIBERO's ``task`` (``"<suite>/<task_id>"``, initial state ``episode_index % 50``).
+
+        The views are the context's cameras at its size: a dataset converted from LIBERO's HDF5
+        files names them ``agentview`` / ``robot0_eye_in_hand``, LeRobot's LIBERO datasets
+        ``image`` / ``wrist_image`` (:data:`~edar_rl.envs.libs.libero.LIBERO_VIEW_ALIASES`), both at 128 px.
+
+        Args:
+            task: ``"libero_spatial/3"`` and the like (:func:`~edar_rl.eval.libero.libero_task_name`).
+            episode_index: the initial state.
+            seed: the env's seed.
+            max_episode_steps: the truncation horizon (default: the suite's protocol limit).
+            **env_kwargs: forwarded to :class:`~edar_rl.envs.libs.libero.LiberoEnv`.
+
+        Raises:
+            ValueError: a ``"sim_state"`` agent (LIBERO's MuJoCo state differs in size per task).
+        """
+        from edar_rl.envs.libs.libero import LIBERO_VIEW_ALIASES, LiberoEnv
+        from edar_rl.eval.libero import parse_libero_task
+
+        if self.context.kind != "images":
+            raise ValueError(
+                "LIBERO agents see images: LIBERO's simulator state is each task's flattened MuJoCo state, whose "
+                "size and layout differ per task. Train with context=images (+paper=libero) on LIBERO data."
+            )
+        suite, task_id = parse_libero_task(task)
+        cameras = tuple(LIBERO_VIEW_ALIASES.get(c, c) for c in self.context.camera_names)
+        base = LiberoEnv(suite, task_id, camera_names=cameras, image_size=self.context.image_size,
+                         episode_index=episode_index, max_episode_steps=max_episode_steps, **env_kwargs)
+        base.set_seed(seed)
+        return self.wrap_env(base)
+
+    def make_calvin_env(
+        self, *, episode_index: int = 0, seed: int = 0, env_config: str | Path | None = None, film: bool = False,
+        **env_kwargs: Any,
+    ) -> TransformedEnv:
+        """The agent in CALVIN (the chains set the subtasks: :func:`~edar_rl.eval.calvin.run_chain`).
+
+        Args:
+            episode_index: the chain's index.
+            seed: the simulator's seed.
+            env_config: the dataset's ``validation/.hydra/merged_config.yaml``
+                (:func:`~edar_rl.envs.libs.calvin.calvin_env_config`), as the official evaluation.
+            film: render the views for a video when the policy sees none (``"sim_state"``).
+            **env_kwargs: forwarded to :class:`~edar_rl.envs.libs.calvin.CalvinEnv`.
+        """
+        from edar_rl.envs.libs.calvin import CalvinEnv
+
+        images = self.context.kind == "images"
+        cameras = self.context.camera_names if images else ("static", "gripper")
+        base = CalvinEnv(None, camera_names=cameras, image_size=self.context.image_size, render=images or film,
+                         env_config=env_config, seed=seed, episode_index=episode_index, **env_kwargs)
+        return self.wrap_env(base)
+
+    def make_env(self, benchmark: Benchmark, task: str, *, episode_index: int = 0, seed: int = 0,
+                 **env_kwargs: Any) -> TransformedEnv:
+        """:meth:`make_metaworld_env`, :meth:`make_libero_env` or :meth:`make_calvin_env` by ``benchmark``.
+
+        ``task`` is a Meta-World task, a ``"<suite>/<task_id>"`` LIBERO task, or ignored for CALVIN
+        (a chain's subtasks are set as it runs).
+        """
+        if benchmark == "metaworld":
+            return self.make_metaworld_env(task, episode_index=episode_index, seed=seed, **env_kwargs)
+        if benchmark == "libero":
+            return self.make_libero_env(task, episode_index=episode_index, seed=seed, **env_kwargs)
+        if benchmark == "calvin":
+            return self.make_calvin_env(episode_index=episode_index, seed=seed, **env_kwargs)
+        raise ValueError(f"Unknown benchmark {benchmark!r}: use 'metaworld', 'libero' or 'calvin'.")
+
 
 class MLPAgent(Agent):
     """An :class:`Agent` whose policy is an :class:`~edar_rl.policies.MLPChunkPolicy` (no EDAR).
@@ -592,17 +665,26 @@ class AgentEnvFactory:
     """
 
     agent_dir: str
-    max_episode_steps: int = 500
+    max_episode_steps: int | None = 500
     agent_cls: type[Agent] | None = None
     precision: Precision = "fp32"
     compile: bool = False
     film: frozenset[tuple[str, int]] = frozenset()
+    #: which simulator: Meta-World tasks, LIBERO "<suite>/<id>" tasks or CALVIN chains
+    benchmark: Benchmark = "metaworld"
+    #: extra keyword arguments of the env (CALVIN's ``env_config``...), as ``(name, value)`` pairs
+    env_kwargs: tuple[tuple[str, Any], ...] = ()
 
     def __call__(self, task: str, episode_index: int, seed: int) -> TransformedEnv:
-        return load_agent_cached(self.agent_dir, self.agent_cls, self.precision, self.compile).make_metaworld_env(
-            task, episode_index=episode_index, seed=seed, max_episode_steps=self.max_episode_steps,
-            film=(task, int(episode_index)) in self.film,
-        )
+        agent = load_agent_cached(self.agent_dir, self.agent_cls, self.precision, self.compile)
+        kwargs = dict(self.env_kwargs)
+        if self.benchmark == "metaworld":
+            kwargs.update(max_episode_steps=self.max_episode_steps, film=(task, int(episode_index)) in self.film)
+        elif self.benchmark == "libero":
+            kwargs.update(max_episode_steps=self.max_episode_steps)  # None: the suite's limit
+        else:
+            kwargs.update(film=(task, int(episode_index)) in self.film)
+        return agent.make_env(self.benchmark, task, episode_index=episode_index, seed=seed, **kwargs)
 
 
 @dataclass(frozen=True)

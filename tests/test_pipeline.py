@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import importlib.util
+
 import pytest
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -266,3 +268,74 @@ class TestMLPAgent:
         torch.testing.assert_close(executed, again.normalization.unnormalize_action(chunk[:N_EXEC]).clamp(-1, 1))
         with pytest.raises(CheckpointError, match="'mlp_chunk_policy' checkpoint, but a 'latent_flow_policy'"):
             Agent.from_pretrained(tmp_path / "mlp")  # an MLP folder is not a flow-policy folder
+
+
+def _seven_dof_agent(context: ContextSpec, context_tokens: tuple[int, int], state_dim: int) -> Agent:
+    """An untrained latent agent with LIBERO's / CALVIN's 7-d actions (the benchmarks' env glue is tested)."""
+    from edar_rl.normalization import NormalizationStats
+
+    torch.manual_seed(0)
+    n, d = context_tokens
+    edar = EDAR(EDARConfig.from_preset("cpu_tiny", action_dim=7, chunk_size=8, context_dim=d, num_context_tokens=n))
+    backbone = FlowBackboneConfig.from_preset("cpu_tiny", num_tokens=4, token_dim=7, context_dim=d,
+                                              num_context_tokens=n, state_dim=state_dim, instruction_dim=16)
+    stats = NormalizationStats.from_data(action=torch.rand(200, 7) * 0.4 - 0.2, state=torch.randn(200, state_dim),
+                                         sim_state=torch.randn(200, 39))
+    return Agent(LatentFlowPolicy(backbone, num_inference_steps=2), edar, context=context, normalization=stats,
+                 instruction={"kind": "hashed", "dim": 16}, n_exec=4, chunk_size=8, action_dim=7)
+
+
+class TestAgentBenchmarks:
+    def test_dispatch_and_refusals(self, tmp_path):
+        from edar_rl.pipeline import AgentEnvFactory
+
+        agent = _seven_dof_agent(ContextSpec(kind="sim_state"), (5, 18), 8)
+        with pytest.raises(ValueError, match="Unknown benchmark 'maniskill'"):
+            agent.make_env("maniskill", "x")
+        # LIBERO's state is per-task MuJoCo state: an image context is required, said before any simulator
+        with pytest.raises(ValueError, match="LIBERO agents see images.*context=images"):
+            agent.make_env("libero", "libero_spatial/0")
+        agent.save_pretrained(tmp_path / "agent")
+        factory = AgentEnvFactory(str(tmp_path / "agent"), benchmark="libero", max_episode_steps=None)
+        with pytest.raises(ValueError, match="LIBERO agents see images"):
+            factory("libero_spatial/0", 0, 0)
+        import pickle
+
+        assert pickle.loads(pickle.dumps(factory)) == factory  # workers receive it
+
+    @pytest.mark.calvin
+    @pytest.mark.slow
+    @pytest.mark.skipif(importlib.util.find_spec("calvin_env") is None, reason="needs calvin_env (README)")
+    def test_calvin_chain_through_the_agent(self, tmp_path):
+        from edar_rl.eval.calvin import evaluate_calvin
+        from edar_rl.pipeline import AgentEnvFactory, AgentPolicyFactory
+        from edar_rl.vision import CALVIN_STATE_SEGMENTS
+
+        spec = ContextSpec(kind="sim_state", segments=CALVIN_STATE_SEGMENTS)
+        _seven_dof_agent(spec, (6, 8), 15).save_pretrained(tmp_path / "agent")
+        agent_dir = str(tmp_path / "agent")
+        summary = evaluate_calvin(AgentEnvFactory(agent_dir, benchmark="calvin"), policy_factory=AgentPolicyFactory(agent_dir),
+                                  num_chains=1, max_steps=3, num_workers=0, out_dir=tmp_path / "eval")
+        (chain,) = summary["episodes"]
+        assert "error" not in chain and chain["completed"] == 0  # an untrained policy, 3 chunks
+        assert chain["subtasks"][0] == {"subtask": chain["sequence"][0], "success": False, "length": 3, "env_steps": 12}
+
+    @pytest.mark.libero
+    @pytest.mark.slow
+    @pytest.mark.skipif(importlib.util.find_spec("libero") is None, reason="needs LIBERO (the libero extra)")
+    def test_libero_episode_through_the_agent(self, tmp_path):
+        from edar_rl.eval.libero import evaluate_libero
+        from edar_rl.pipeline import AgentEnvFactory, AgentPolicyFactory
+
+        # LeRobot's LIBERO view names: rendered by the cameras agentview / robot0_eye_in_hand
+        spec = ContextSpec(kind="images", camera_names=("image", "wrist_image"), image_size=32,
+                           encoder="offline", encoder_kwargs={"token_grid": 2})
+        probe = spec.image_encoder(torch.zeros(1, 2, 3, 32, 32, dtype=torch.uint8))  # (1, N, D) tokens
+        n, d = probe.shape[-2:]
+        _seven_dof_agent(spec, (int(n), int(d)), 8).save_pretrained(tmp_path / "agent")
+        agent_dir = str(tmp_path / "agent")
+        summary = evaluate_libero(AgentEnvFactory(agent_dir, benchmark="libero", max_episode_steps=8),
+                                  policy_factory=AgentPolicyFactory(agent_dir), suites=["libero_spatial"], task_ids=[0],
+                                  num_init_states=1, num_workers=0)
+        (episode,) = summary["episodes"]
+        assert "error" not in episode and episode["env_steps"] == 8 and episode["length"] == 2

@@ -75,6 +75,7 @@ __all__ = [
     "LIBERO_NUM_INIT_STATES",
     "LIBERO_SETTLE_STEPS",
     "LIBERO_INSTALL",
+    "LIBERO_VIEW_ALIASES",
     "quat_to_axis_angle",
     "refresh_libero_config",
 ]
@@ -99,6 +100,9 @@ LIBERO_NUM_TASKS = 10
 LIBERO_NUM_INIT_STATES = 50
 #: No-op steps after setting the initial state ("num_steps_wait" in OpenVLA's evaluation).
 LIBERO_SETTLE_STEPS = 10
+#: View names of LeRobot's LIBERO datasets (``observation.images.image`` / ``.wrist_image``, upright
+#: like this env's views) -> the LIBERO cameras that render them.
+LIBERO_VIEW_ALIASES: dict[str, str] = {"image": "agentview", "wrist_image": "robot0_eye_in_hand"}
 
 
 def _require_libero() -> None:
