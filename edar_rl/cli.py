@@ -4,6 +4,7 @@ Usage::
 
     edar-rl demo                                   # the whole pipeline on an embedded default
     edar-rl collect tasks=MT10 episodes_per_task=20 out_dir=data/mt10
+    edar-rl convert src=<LeRobot folder | CALVIN split | LIBERO *.hdf5 folder> out_dir=data/name
     edar-rl train-edar data.dir=data/mt10 out_dir=runs/edar
     edar-rl train-policy data.dir=data/mt10 edar_dir=runs/edar/edar out_dir=runs/policy
     edar-rl evaluate agent_dir=runs/policy/agent tasks=MT10
@@ -44,6 +45,7 @@ __all__ = ["main", "compose_config", "config_dir", "recipe_main", "COMMANDS"]
 #: command -> (recipe module in :mod:`edar_rl.recipes`, default config name)
 COMMANDS: dict[str, tuple[str, str]] = {
     "collect": ("collect", "collect"),
+    "convert": ("convert", "convert"),
     "train-edar": ("train_edar", "train_edar"),
     "train-policy": ("train_policy", "train_policy"),
     "evaluate": ("evaluate", "evaluate"),
@@ -64,6 +66,8 @@ def recipe_main(command: str) -> Callable[[Any], Any]:
     module = COMMANDS[command][0]
     if module == "collect":
         from edar_rl.recipes.collect import main
+    elif module == "convert":
+        from edar_rl.recipes.convert import main
     elif module == "train_edar":
         from edar_rl.recipes.train_edar import main
     elif module == "train_policy":

@@ -219,6 +219,9 @@ RANGES: tuple[tuple[str, _Range], ...] = (
     ("model.effect_weight", _NONNEG),
     ("model.num_latent_tokens", _POS_INT),
     ("model.latent_dim", _Range(True, 0, low_open=True, nullable=True)),
+    # edar-rl convert: unset (null) keeps the converter's default
+    ("image_size", _Range(True, 0, low_open=True, nullable=True)),
+    ("max_episodes", _Range(True, 0, low_open=True, nullable=True)),
     ("*image_size", _POS_INT),
     ("demo_ratio", _UNIT),
     ("periodic_eval.every", _NONNEG_INT),

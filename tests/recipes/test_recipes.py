@@ -209,3 +209,27 @@ def test_demo_toy_with_image_context(tmp_path):
     assert all(Path(p).stat().st_size > 0 for p in results["videos"].values())
     assert "results.png" in (out / "results.md").read_text() and "video_edar_latent_policy.mp4" in (
         out / "results.md").read_text()
+
+
+class TestConvert:
+    def test_convert_then_train_reads_it(self, tmp_path, capsys):
+        import sys
+
+        sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "data"))
+        from test_calvin import write_calvin
+
+        write_calvin(tmp_path / "task_D_D" / "training")
+        out = tmp_path / "calvin_D"
+        # before conversion, a training command is told how to convert the folder
+        assert main(["train-edar", "--config", "train_edar_toy", f"data.dir={tmp_path / 'task_D_D' / 'training'}",
+                     f"out_dir={tmp_path / 'edar'}", "logger.progress=false"]) == 2
+        assert "it is a calvin dataset: convert it first with `edar-rl convert src=" in capsys.readouterr().err
+        assert main(["convert", "--config", "convert_toy", f"src={tmp_path / 'task_D_D'}", f"out_dir={out}",
+                     "image_size=16"]) == 0
+        meta = json.loads((out / "meta.json").read_text())
+        assert meta["source"] == "calvin" and len(meta["episodes"]) == 2 and meta["image_size"] == [16, 16]
+        # an option of another format, and a missing src, are one-line errors
+        assert main(["convert", f"src={tmp_path / 'task_D_D'}", f"out_dir={tmp_path / 'x'}", "realign=false"]) == 2
+        assert "['realign'] do not apply to calvin data" in capsys.readouterr().err
+        assert main(["convert"]) == 2
+        assert "src is not set" in capsys.readouterr().err

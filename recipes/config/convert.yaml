@@ -1,0 +1,13 @@
+# Convert an external dataset into the edar_rl format (edar_rl.data.convert.convert_dataset).
+src: null              # required: a LeRobot v2.1/v3.0 folder, CALVIN split (or dataset root), LIBERO *_demo.hdf5 file(s)
+out_dir: null           # default: data/<name of src>
+format: auto            # auto | lerobot | calvin | libero
+overwrite: false
+max_episodes: null      # convert only the first episodes (a quick look)
+image_size: null        # LeRobot / CALVIN: resize the views (CALVIN default 64; LIBERO keeps its 128 px)
+# format-specific (null: the converter's default; an option of another format is refused)
+camera_keys: null       # LeRobot: observation.images.* features to read
+segments: null          # CALVIN: language (annotated windows, default) | episodes (play)
+views: null             # CALVIN: [rgb_static, rgb_gripper]; LIBERO: [agentview_rgb, eye_in_hand_rgb]
+action: null            # CALVIN: rel_actions (default) | actions
+realign: null           # LIBERO: pair each action with the observation before it (default true)

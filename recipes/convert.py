@@ -1,0 +1,42 @@
+"""Convert an external dataset (LeRobot v2.1/v3.0 folder, CALVIN split, LIBERO HDF5 files) into our format.
+
+Command::
+
+    edar-rl convert src=datasets/libero_10_lerobot out_dir=data/libero_10
+    edar-rl convert src=task_D_D out_dir=data/calvin_D image_size=64           # the training split
+    edar-rl convert src=datasets/libero_spatial out_dir=data/libero_spatial    # *_demo.hdf5 files
+
+The format is detected (``format=auto``; see :mod:`edar_rl.data.convert`); options left ``null``
+take the converter's defaults, and an option that does not apply to the detected format is
+refused. The output is what ``edar-rl train-edar data.dir=...`` reads.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from omegaconf import DictConfig
+
+from edar_rl.data.convert import convert_dataset, detect_format
+from edar_rl.errors import ConfigError
+
+from .utils import to_container
+
+#: config keys passed to the converter as keyword arguments (``null``: its default)
+_OPTIONS = ("image_size", "max_episodes", "camera_keys", "segments", "views", "action", "realign")
+
+
+def main(cfg: DictConfig) -> dict[str, Any]:
+    c = to_container(cfg)
+    if not c.get("src"):
+        raise ConfigError("src is not set", hint="pass src=<LeRobot folder | CALVIN split | LIBERO *.hdf5 folder>",
+                          key="src")
+    src = Path(c["src"])
+    out_dir = c.get("out_dir") or str(Path("data") / (src.stem if src.is_file() else src.name))
+    fmt = c.get("format", "auto")
+    options = {k: c.get(k) for k in _OPTIONS}
+    if options.get("views") is not None:
+        options["views"] = tuple(options["views"])
+    out = convert_dataset(src, out_dir, format=fmt, overwrite=bool(c.get("overwrite", False)), **options)
+    return {"dataset_dir": str(out), "format": detect_format(src) if fmt == "auto" else fmt}
