@@ -7,16 +7,24 @@ each reference row (raw chunks, action-only latents) and every other row this re
 minus the reference's, per difficulty group and for the mean of groups, with a 95% percentile
 bootstrap interval over (training seed, episode) units resampled within each task.
 
-Used by :func:`benchmarks.compare_metaworld.run_comparison` (also under ``--report-only``).
+Used by :func:`benchmarks.compare_metaworld.run_comparison` (also under ``--report-only``). As a
+script it compares cells of *different* comparison folders evaluated on the same episodes (an
+option's cells against the default's), each named ``NAME=FOLDER`` where ``FOLDER`` holds
+``seed<k>/`` cell folders (``.../cells/<variant>``)::
+
+    .venv/bin/python benchmarks/paired_report.py --tasks reach-v3 push-v3 --episodes-per-task 10 \
+        --cell default=runs/cmp/cells/edar per_coordinate=runs/cmp_pc/cells/edar --reference default
 """
 
 from __future__ import annotations
 
+import argparse
+import sys
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-__all__ = ["REFERENCES", "cell_outcomes", "paired_comparisons", "paired_markdown"]
+__all__ = ["REFERENCES", "cell_outcomes", "paired_comparisons", "paired_markdown", "main"]
 
 #: Rows every other row is compared against, in the order the report prints them.
 REFERENCES: tuple[str, ...] = ("raw_chunk", "action_only")
@@ -110,3 +118,42 @@ def paired_markdown(paired: Mapping[str, Mapping[str, Any]], *, labels: Mapping[
                          + f" | {format_interval(res['groups_mean'])} | {res['num_units']} |")
         lines.append("")
     return "\n".join(lines) + "\n"
+
+
+def main(argv: Sequence[str] | None = None) -> dict[str, dict[str, Any]]:
+    """Paired differences between named cell folders (see the module docstring); prints the tables."""
+    from edar_rl.envs.libs.metaworld_tasks import DIFFICULTY_GROUPS, resolve_tasks
+
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--cell", nargs="+", required=True, metavar="NAME=FOLDER",
+                   help="a row: FOLDER holds seed<k>/eval/episodes.jsonl (a comparison's cells/<variant>)")
+    p.add_argument("--reference", nargs="+", required=True, help="the NAMEs every other row is compared against")
+    p.add_argument("--tasks", nargs="+", required=True, help="task names or one set name (MT10, ...)")
+    p.add_argument("--episodes-per-task", type=int, required=True)
+    args = p.parse_args(argv)
+    cells: dict[tuple[str, int], Path] = {}
+    for spec in args.cell:
+        name, sep, folder = spec.partition("=")
+        if not sep:
+            raise SystemExit(f"--cell {spec!r}: write NAME=FOLDER (e.g. default=runs/cmp/cells/edar).")
+        seeds = sorted(Path(folder).glob("seed*/eval"))
+        if not seeds:
+            raise SystemExit(f"--cell {spec!r}: no seed<k>/eval folder under {folder}.")
+        for ev in seeds:
+            cells[(name, int(ev.parent.name.removeprefix("seed")))] = ev.parent
+    unknown = [r for r in args.reference if r not in {n for n, _ in cells}]
+    if unknown:
+        raise SystemExit(f"--reference {unknown}: not among the --cell names {sorted({n for n, _ in cells})}.")
+    tasks = resolve_tasks(args.tasks[0] if len(args.tasks) == 1 and "-v3" not in args.tasks[0] else args.tasks)
+    paired = paired_comparisons(cells, tasks=tasks, episodes_per_task=args.episodes_per_task,
+                                references=args.reference)
+    names = {n: n for n, _ in cells}
+    sys.stdout.write(paired_markdown(paired, labels=names, groups=list(DIFFICULTY_GROUPS),
+                                     group_names={g: g for g in DIFFICULTY_GROUPS}))
+    return paired
+
+
+if __name__ == "__main__":
+    if __package__ in (None, ""):  # run as a script: make `benchmarks.` and `edar_rl` importable from the checkout
+        sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    main()

@@ -65,3 +65,15 @@ def test_comparison_markdown_has_the_paired_tables(cells):
     row = next(line for line in md.splitlines() if line.startswith("| EDAR (ours) | -50.0 ["))
     assert row.endswith("| 16 |") and "| +25.0 [" in row
     assert md.index("## Paired differences") < md.index("## Per task")
+
+
+def test_script_compares_cells_of_different_runs(cells, capsys):
+    folder = {v: next(iter(p for (vv, _), p in cells.items() if vv == v)).parent for v, _ in cells}
+    paired = pr.main(["--tasks", *TASKS, "--episodes-per-task", "4", "--reference", "default",
+                      "--cell", f"default={folder['raw_chunk']}", f"option={folder['edar']}"])
+    assert paired["default"]["option"]["groups_mean"]["diff"] == pytest.approx((-0.5 + 0.25) / 2)
+    assert "| option | -50.0 [" in capsys.readouterr().out
+    with pytest.raises(SystemExit, match="not among the --cell names"):
+        pr.main(["--tasks", *TASKS, "--episodes-per-task", "4", "--reference", "nope", "--cell", f"a={folder['edar']}"])
+    with pytest.raises(SystemExit, match="write NAME=FOLDER"):
+        pr.main(["--tasks", *TASKS, "--episodes-per-task", "4", "--reference", "a", "--cell", str(folder["edar"])])
