@@ -45,6 +45,7 @@ def main(cfg: DictConfig) -> dict[str, Any]:
     return train_edar(
         edar, ds, context=spec, out_dir=cfg.out_dir, steps=int(o.steps), batch_size=int(o.batch_size),
         lr=float(o.lr), final_lr=float(o.final_lr), betas=tuple(o.betas), effect_weight=float(cfg.model.effect_weight),
+        latent_noise=float(cfg.model.get("latent_noise", 0.0)),
         seed=int(cfg.seed), distributed=dctx, metadata={"train_config": to_container(cfg)}, **logger_kwargs(cfg.logger),
         precision=str(o.get("precision", "fp32")), compile=bool(o.get("compile", False)),
     )
