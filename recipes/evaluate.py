@@ -6,6 +6,8 @@ Command::
     edar-rl evaluate agent_dir=... video_episodes=2                       # film episodes 0, 1 of each task
     edar-rl evaluate agent_dir=... "video_episodes=[[reach-v3,4]]"        # or chosen (task, episode) pairs
     edar-rl evaluate agent_dir=... backend=ray num_workers=16 ray_address=auto   # on a Ray cluster
+    edar-rl evaluate benchmark=libero agent_dir=... "libero.suites=[libero_spatial]" "libero.task_ids=[0]"
+    edar-rl evaluate benchmark=calvin agent_dir=... calvin.dataset_dir=task_D_D calvin.num_chains=10
 
 Each episode ``i`` of a task uses the task's fixed goal ``i`` and seed ``seed + i`` whatever the
 worker count or backend; success at any step; per-task, per-difficulty-group and mean-of-groups
@@ -73,9 +75,13 @@ def main(cfg: DictConfig) -> dict[str, Any]:
     if not Path(agent_dir).is_dir():
         raise UserFileNotFoundError(f"agent_dir={cfg.agent_dir} does not exist",
                                     hint="pass the `agent` folder of train-policy (or of a finetune run)")
+    benchmark = str(cfg.get("benchmark", "metaworld"))
+    _require_simulator(benchmark)
     # inference options of the run (not of the agent): bf16 autocast and torch.compile of sampling and decoding
     options = {"precision": str(cfg.get("precision", "fp32")), "compile": bool(cfg.get("compile", False))}
     agent = load_agent_cached(agent_dir, None, **options)  # fail here, not in a worker, if the folder is wrong
+    if benchmark in ("libero", "calvin"):
+        return _evaluate_other(benchmark, cfg, agent, agent_dir, options)
     from edar_rl.envs.libs.metaworld_tasks import resolve_tasks
 
     c = to_container(cfg)
@@ -104,3 +110,64 @@ def main(cfg: DictConfig) -> dict[str, Any]:
         elif "video_error" in rec:
             logger.warning("no video of %s episode %d: %s", rec["task"], rec["episode_index"], rec["video_error"])
     return summary
+
+
+def _require_simulator(benchmark: str) -> None:
+    """Refuse a benchmark whose simulator is not installed here, before any work, with its install line."""
+    if benchmark not in ("metaworld", "libero", "calvin"):
+        raise ConfigError(f"benchmark={benchmark!r} is not one of ['metaworld', 'libero', 'calvin']", key="benchmark",
+                          hint="pass benchmark=metaworld, benchmark=libero or benchmark=calvin")
+    if benchmark == "libero":
+        from edar_rl.envs.libs.libero import LIBERO_INSTALL, _has_libero
+
+        if not _has_libero:
+            raise ConfigError("benchmark=libero needs LIBERO, which is not installed in this environment",
+                              hint=f"install it into {LIBERO_INSTALL}", key="benchmark")
+    if benchmark == "calvin":
+        from edar_rl.envs.libs.calvin import CALVIN_INSTALL, _has_calvin
+
+        if not _has_calvin:
+            raise ConfigError("benchmark=calvin needs calvin_env, which is not installed in this environment",
+                              hint=f"install it {CALVIN_INSTALL}", key="benchmark")
+
+
+def _evaluate_other(benchmark: str, cfg: DictConfig, agent, agent_dir: str, options: dict[str, Any]) -> dict[str, Any]:
+    """LIBERO's suites or CALVIN's chains under their protocols (config sections ``libero`` / ``calvin``)."""
+    c = to_container(cfg)
+    run = {"num_workers": int(cfg.num_workers), "out_dir": cfg.out_dir, "overwrite": bool(cfg.get("overwrite", False)),
+           "progress": bool(cfg.get("progress", True)), "backend": str(cfg.get("backend", "process")),
+           "ray_address": cfg.get("ray_address")}
+    policy_factory = AgentPolicyFactory(agent_dir, **options)
+    if benchmark == "libero":
+        from edar_rl.eval.libero import evaluate_libero
+
+        if agent.context.kind != "images":
+            raise ConfigError(f"benchmark=libero with a {agent.context.kind} agent", key="benchmark",
+                              hint="LIBERO agents see images: train with context=images (+paper=libero) on LIBERO data")
+        lib = c.get("libero") or {}
+        return evaluate_libero(
+            AgentEnvFactory(agent_dir, benchmark="libero", max_episode_steps=lib.get("max_episode_steps"), **options),
+            policy_factory=policy_factory, suites=list(lib.get("suites") or []),
+            num_init_states=int(lib.get("num_init_states", 50)),
+            task_ids=None if lib.get("task_ids") is None else [int(i) for i in lib["task_ids"]],
+            seed=int(cfg.seed), **run,
+        )
+    from edar_rl.envs.libs.calvin import CALVIN_MAX_SUBTASK_STEPS, calvin_env_config
+    from edar_rl.eval.calvin import evaluate_calvin
+
+    cal = c.get("calvin") or {}
+    env_kwargs: tuple = ()
+    if cal.get("dataset_dir"):
+        path = calvin_env_config(cal["dataset_dir"])
+        if path is None:
+            raise UserFileNotFoundError(
+                f"calvin.dataset_dir={cal['dataset_dir']} holds no validation/.hydra/merged_config.yaml",
+                hint="pass the CALVIN dataset folder (task_D_D, the one with training/ and validation/), or "
+                "leave calvin.dataset_dir unset for calvin_env's default config")
+        env_kwargs = (("env_config", str(path)),)
+    return evaluate_calvin(
+        AgentEnvFactory(agent_dir, benchmark="calvin", env_kwargs=env_kwargs, **options),
+        policy_factory=policy_factory, num_chains=int(cal.get("num_chains", 1000)), seed=int(cfg.seed),
+        # a policy step executes n_exec actions: the 360 simulator steps of a subtask
+        max_steps=math.ceil(CALVIN_MAX_SUBTASK_STEPS / agent.n_exec) + 1, **run,
+    )

@@ -198,6 +198,9 @@ _UNIT = _Range(False, 0, high=1)
 
 #: ``(pattern over dotted keys, range)``; the first matching pattern decides.
 RANGES: tuple[tuple[str, _Range], ...] = (
+    # first match wins: these exceptions come before the patterns below
+    # evaluate benchmark=libero: null is the suite's own limit
+    ("libero.max_episode_steps", _Range(True, 0, low_open=True, nullable=True)),
     ("*optim.steps", _POS_INT),
     ("*optim.batch_size", _POS_INT),
     ("*optim.lr", _POS),

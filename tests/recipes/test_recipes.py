@@ -233,3 +233,29 @@ class TestConvert:
         assert "['realign'] do not apply to calvin data" in capsys.readouterr().err
         assert main(["convert"]) == 2
         assert "src is not set" in capsys.readouterr().err
+
+
+class TestEvaluateBenchmarks:
+    def test_missing_simulator_or_unknown_benchmark_is_one_line(self, tmp_path, capsys):
+        import importlib.util
+
+        (tmp_path / "agent").mkdir()
+        for benchmark, module, needs in (("libero", "libero", "needs LIBERO"), ("calvin", "calvin_env", "needs calvin_env")):
+            if importlib.util.find_spec(module) is not None:
+                continue
+            assert main(["evaluate", f"benchmark={benchmark}", f"agent_dir={tmp_path / 'agent'}"]) == 2
+            err = capsys.readouterr().err
+            assert needs in err and 'pip install "torch==2.13.0" -e' in err
+        assert main(["evaluate", "benchmark=maniskill", f"agent_dir={tmp_path / 'agent'}"]) == 2
+        assert "benchmark='maniskill' is not one of" in capsys.readouterr().err
+
+    def test_benchmark_sections_compose(self):
+        cfg = compose_config("evaluate", ["benchmark=libero", "libero.task_ids=[0]", "libero.num_init_states=2",
+                                          "calvin.num_chains=3"])
+        assert cfg.benchmark == "libero" and list(cfg.libero.task_ids) == [0] and cfg.calvin.num_chains == 3
+
+    @pytest.mark.parametrize("paper", ["libero", "calvin"])
+    def test_paper_benchmarks_see_images(self, paper):
+        for command in ("train_edar", "train_policy"):
+            cfg = compose_config(command, [f"+paper={paper}"])
+            assert cfg.context.kind == "images" and cfg.context.encoder == "efficientnet_lite0"

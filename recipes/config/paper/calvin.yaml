@@ -2,6 +2,12 @@
 # The paper's recipe for calvin (Appendix A, Table "Training recipes for EDAR representation
 # learning", and the policy-stage paragraphs): use as `edar-rl train-edar +paper=calvin` (or
 # train-policy). A GPU configuration: the paper preset is 8+8 layers of width 512.
+# The paper's CALVIN setting sees images: the static + gripper views, their names and size taken from the
+# converted dataset (edar-rl convert); the pretrained encoder of context=images.
+context:
+  kind: images
+  encoder: efficientnet_lite0
+  encoder_kwargs: {stage: 10, image_size: 64, token_grid: 2, token_norm: layer}
 model:
   preset: paper
   latent_dim: 7
