@@ -36,7 +36,7 @@ def main(cfg: DictConfig) -> dict[str, Any]:
     """
     dctx = D.init_distributed(str(cfg.get("distributed", "none")))
     seed_everything(int(cfg.seed))
-    spec = make_context_spec(cfg.context)
+    spec = make_context_spec(cfg.context, cfg.data.dir)
     ds = make_chunk_dataset(cfg.data.dir, spec, chunk_size=int(cfg.data.chunk_size), seed=int(cfg.seed),
                             cache_root=cfg.data.get("cache_dir"), progress=bool(cfg.logger.progress))
     edar = make_edar(cfg.model, action_dim=ds.normalizer.features["action"].dim, chunk_size=ds.chunk_size,

@@ -52,7 +52,7 @@ def main(cfg: DictConfig) -> dict[str, Any]:
         if interface == "latent" and edar.config.variant == "action_only":
             logger.warning("interface=latent with an action_only EDAR: use interface=action_only_latent to label it.")
     else:
-        spec = make_context_spec(cfg.context)
+        spec = make_context_spec(cfg.context, cfg.data.dir)
     ds = make_chunk_dataset(cfg.data.dir, spec, chunk_size=int(cfg.data.chunk_size), seed=int(cfg.seed),
                             cache_root=cfg.data.get("cache_dir"), progress=bool(cfg.logger.progress))
     p, o = cfg.policy, cfg.policy_optim

@@ -371,5 +371,5 @@ def context_from_dataset(cfg: DictConfig, *, explicit: Iterable[str] = ()) -> Di
             with open_dict(cfg):
                 for k, v in taken.items():
                     OmegaConf.update(cfg, f"context.{k}", v)
-    check_context(make_context_spec(cfg.context), meta, where=str(data_dir))
+    check_context(make_context_spec(cfg.context, data_dir), meta, where=str(data_dir))
     return cfg

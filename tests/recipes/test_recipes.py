@@ -235,6 +235,23 @@ class TestConvert:
         assert "src is not set" in capsys.readouterr().err
 
 
+def test_sim_state_context_takes_the_benchmarks_segments(tmp_path):
+    import sys
+
+    from edar_rl.data.calvin import convert_calvin
+    from edar_rl.recipes.utils import make_context_spec
+    from edar_rl.vision import CALVIN_STATE_SEGMENTS, METAWORLD_STATE_SEGMENTS
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "data"))
+    from test_calvin import write_calvin
+
+    write_calvin(tmp_path / "training")
+    data = convert_calvin(tmp_path / "training", tmp_path / "calvin", image_size=8)
+    context = compose_config("train_edar", ["context=sim_state", f"data.dir={data}"]).context
+    assert make_context_spec(context, data).segments == CALVIN_STATE_SEGMENTS
+    assert make_context_spec(context).segments == METAWORLD_STATE_SEGMENTS
+
+
 class TestEvaluateBenchmarks:
     def test_missing_simulator_or_unknown_benchmark_is_one_line(self, tmp_path, capsys):
         import importlib.util
