@@ -19,6 +19,8 @@ import inspect
 from pathlib import Path
 from typing import Any, Literal
 
+from edar_rl.errors import UserValueError
+
 __all__ = ["DatasetFormat", "detect_format", "convert_dataset", "convert_hint", "resolve_source"]
 
 DatasetFormat = Literal["lerobot", "calvin", "libero"]
@@ -97,23 +99,25 @@ def convert_dataset(
         ``out_dir``.
 
     Raises:
-        ValueError: the format is unknown or cannot be detected, or an option does not belong
-            to the detected converter.
+        UserValueError: the format is unknown or cannot be detected, or an option does not belong
+            to the detected converter (a ``ValueError``).
     """
     source = resolve_source(src)
     fmt = detect_format(source) if format == "auto" else format
     if fmt is None:
         what = "an edar_rl dataset already" if (Path(src) / "meta.json").exists() else "no format we know"
-        raise ValueError(
-            f"{src} is {what}: edar-rl convert reads a LeRobot v2.1/v3.0 folder (meta/info.json), a CALVIN split "
-            "(ep_start_end_ids.npy) or LIBERO *_demo.hdf5 files; pass format=lerobot|calvin|libero to force one."
+        raise UserValueError(
+            f"{src} is {what}",
+            hint="edar-rl convert reads a LeRobot v2.1/v3.0 folder (meta/info.json), a CALVIN split "
+            "(ep_start_end_ids.npy) or LIBERO *_demo.hdf5 files; pass format=lerobot|calvin|libero to force one",
         )
     if fmt not in _FORMATS:
-        raise ValueError(f"Unknown dataset format {fmt!r}: use one of {list(_FORMATS)} or 'auto'.")
+        raise UserValueError(f"Unknown dataset format {fmt!r}", hint=f"use one of {list(_FORMATS)} or 'auto'")
     converter = _converter(fmt)
     options = {k: v for k, v in options.items() if v is not None}
     accepted = set(inspect.signature(converter).parameters) - {"root", "path", "out_dir"}
     unknown = sorted(set(options) - accepted)
     if unknown:
-        raise ValueError(f"Option(s) {unknown} do not apply to {fmt} data; its options: {sorted(accepted)}.")
+        raise UserValueError(f"Option(s) {unknown} do not apply to {fmt} data",
+                             hint=f"leave them unset; the {fmt} converter's options: {sorted(accepted)}")
     return converter(source, out_dir, **options)
