@@ -36,30 +36,12 @@ import logging
 from pathlib import Path
 from typing import Any
 
-import torch
 from omegaconf import DictConfig, OmegaConf
-from tensordict import TensorDict
-from torch import nn
 
-from edar_rl import keys as K
 from edar_rl.errors import ConfigError, UserFileNotFoundError
-from edar_rl.finetune import (
-    DEMO_BATCH_KEY,
-    ROLLOUT_BATCH_KEY,
-    AdvantageWeightedFlowLoss,
-    MixedFinetuneLoss,
-    collect_rollouts,
-    load_rollout_buffer,
-    make_value_operator,
-    rollout_summary,
-    sampling_buffer,
-    split_batch_size,
-    successful_transitions,
-)
-from edar_rl.objectives.flow_matching import FlowMatchingLoss
-from edar_rl.pipeline import Agent, TargetBuilder, make_chunk_dataset, sample_batch
-from edar_rl.policies.latent_flow import default_out_key
-from edar_rl.trainer import Trainer, seed_everything
+from edar_rl.finetune import AWROptions, collect_rollouts, finetune_from_rollouts, load_rollout_buffer
+from edar_rl.pipeline import Agent
+from edar_rl.trainer import seed_everything
 
 from .utils import logger_kwargs, to_container, write_json
 
@@ -109,112 +91,23 @@ def main(cfg: DictConfig) -> dict[str, Any]:
     if not agent_dir.exists():
         raise UserFileNotFoundError(f"agent_dir={agent_dir} does not exist",
                                     hint="pass the `agent` folder of train-policy")
+    if float(cfg.demo_ratio) > 0 and not cfg.data.get("dir"):
+        raise ConfigError("demo_ratio > 0 needs data.dir=", hint="pass the demonstrations the agent was trained on, "
+                          "or demo_ratio=0", key="data.dir")
     agent = Agent.from_pretrained(agent_dir)
-    policy = agent.policy
-    target_key = default_out_key(policy.interface)
-
-    # 1. rollouts
     buffer, manifest = _rollouts(cfg, agent, out_dir)
-    data = buffer[:]
-    per_task = rollout_summary(data, manifest["tasks"])
-    logger.info("rollouts: %s", {t: f"{v['successes']}/{v['episodes']}" for t, v in per_task.items()})
-    train_data = successful_transitions(data) if method == "self_imitation" else data
-    gen = torch.Generator().manual_seed(int(cfg.seed) + 7)
     o = cfg.optim
-    n_roll, n_demo = split_batch_size(int(o.batch_size), float(cfg.demo_ratio),
-                                      rollouts_available=train_data.batch_size.numel() > 0)
-    if n_roll == 0 and float(cfg.demo_ratio) < 1.0:
-        logger.warning("no %s rollout transitions to train on (0 successful episodes?): fine-tuning on the "
-                       "demonstrations only.", "successful" if method == "self_imitation" else "")
-    rollout_rb = sampling_buffer(train_data.to_tensordict(), gen) if n_roll else None
-
-    # 2. demonstrations, with the targets of stage 2
-    ds = None
-    demo_loss = None
-    if n_demo:
-        if not cfg.data.get("dir"):
-            raise ConfigError("demo_ratio > 0 needs data.dir=", hint="pass the demonstrations the agent was trained on, "
-                              "or demo_ratio=0", key="data.dir")
-        ds = make_chunk_dataset(cfg.data.dir, agent.context, chunk_size=agent.chunk_size, seed=int(cfg.seed),
-                                progress=bool(cfg.logger.progress))
-        table = agent.instruction_encoder().encode(list(ds.instructions)).float()
-        targets = TargetBuilder(policy.interface, agent.edar, table)
-        demo_loss = FlowMatchingLoss(policy)
-        demo_loss.set_keys(target=target_key, state=K.STATE_NORM_KEY)
-
-    if method == "self_imitation":
-        rollout_loss = FlowMatchingLoss(policy)
-        rollout_loss.set_keys(target=target_key, state=K.STATE_NORM_KEY)
-        value = None
-    else:
-        a = cfg.awr
-        value = make_value_operator(policy, hidden=int(a.value_hidden))
-        rollout_loss = AdvantageWeightedFlowLoss(policy, value, beta=float(a.beta), max_weight=float(a.max_weight),
-                                                 gamma=float(a.gamma), reward_scale=float(a.reward_scale),
-                                                 target_tau=float(a.target_tau))
-        rollout_loss.set_keys(target=target_key)
-        rollout_loss.make_value_estimator(str(a.value_estimator))
-    loss_fn = MixedFinetuneLoss(rollout_loss, demo_loss)
-
-    def next_batch(demos: bool = True) -> TensorDict:
-        parts = {}
-        if n_roll:
-            parts[ROLLOUT_BATCH_KEY] = rollout_rb.sample(n_roll)
-        if n_demo and demos:
-            parts[DEMO_BATCH_KEY] = targets(sample_batch(ds, agent.context, n_demo, gen))
-        return TensorDict(parts, batch_size=[])
-
-    model = nn.ModuleDict({"policy": policy})
-    if value is not None:
-        # the target critic is training state too: a resumed run continues from the same one
-        model.update({"value": value, "value_target": rollout_loss.target_value_network})
-    generators = {"data": gen}
-    if value is not None and n_roll and int(cfg.awr.critic_warmup) > 0:
-        # The advantages of an untrained critic are noise: fit V first, the actor untouched.
-        steps = int(cfg.awr.critic_warmup)
-        critic_optim = torch.optim.AdamW(value.parameters(), lr=float(o.critic_lr))
-        Trainer(
-            model=value, loss_fn=lambda batch: rollout_loss.value_loss(batch[ROLLOUT_BATCH_KEY]),
-            optimizer=critic_optim, scheduler=torch.optim.lr_scheduler.ConstantLR(critic_optim, 1.0, steps),
-            next_batch=lambda: next_batch(demos=False), steps=steps, out_dir=out_dir / "critic_warmup",
-            generators=generators, desc="finetune[critic warm-up]", grad_clip=1.0, **logger_kwargs(cfg.logger),
-        ).train()
-    groups = [{"params": list(policy.parameters()), "lr": float(o.lr)}]
-    if value is not None:
-        groups.append({"params": list(value.parameters()), "lr": float(o.critic_lr)})
-    optim = torch.optim.AdamW(groups, betas=tuple(o.betas), weight_decay=float(o.weight_decay))
-    sched = torch.optim.lr_scheduler.CosineAnnealingLR(optim, T_max=max(int(o.steps), 1), eta_min=float(o.final_lr))
-    last = Trainer(
-        model=model, loss_fn=loss_fn, optimizer=optim, scheduler=sched, next_batch=next_batch,
-        steps=int(o.steps), out_dir=out_dir, generators=generators, desc=f"finetune[{method}]", grad_clip=1.0,
-        **logger_kwargs(cfg.logger),
-    ).train()
-    policy.eval()
-
-    # 3. the new agent
-    policy.metadata["finetune"] = {
-        "method": method,
-        "from_agent": str(agent_dir.resolve()),
-        "demo_ratio": float(cfg.demo_ratio),
-        "rollout_samples_per_batch": n_roll,
-        "steps": int(o.steps),
-        "rollout_tasks": manifest["tasks"],
-    }
-    new_dir = agent.save_pretrained(out_dir / "agent")
-    summary: dict[str, Any] = {
-        "agent_dir": str(new_dir),
-        "method": method,
-        "rollouts": per_task,
-        "rollout_transitions": int(data.batch_size.numel()),
-        "train_transitions": int(train_data.batch_size.numel()),
-        "rollout_per_batch": n_roll,
-        "demo_per_batch": n_demo,
-        **last,
-    }
+    summary = finetune_from_rollouts(
+        agent, buffer[:], manifest, method=method, out_dir=out_dir,
+        data_dir=cfg.data.get("dir") or None, seed=int(cfg.seed), demo_ratio=float(cfg.demo_ratio),
+        steps=int(o.steps), batch_size=int(o.batch_size), lr=float(o.lr), final_lr=float(o.final_lr),
+        critic_lr=float(o.critic_lr), betas=tuple(o.betas), weight_decay=float(o.weight_decay),
+        awr=AWROptions(**to_container(cfg.awr)), source_dir=agent_dir, **logger_kwargs(cfg.logger),
+    )
     if bool(cfg.eval.get("enabled", False)):
         summary["eval"] = {
             "start": _evaluate(cfg, agent_dir, out_dir / "eval_start"),
-            "finetuned": _evaluate(cfg, new_dir, out_dir / "eval_finetuned"),
+            "finetuned": _evaluate(cfg, Path(summary["agent_dir"]), out_dir / "eval_finetuned"),
         }
         (out_dir / "results.md").write_text(results_markdown(summary, list(to_container(cfg.eval)["tasks"])))
     write_json(out_dir / "summary.json", summary)

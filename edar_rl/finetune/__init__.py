@@ -6,6 +6,8 @@
 * :mod:`~edar_rl.finetune.awr`: the RL option, advantage-weighted flow matching in
   latent space with a TorchRL value estimator (:class:`AdvantageWeightedFlowLoss`);
 * :mod:`~edar_rl.finetune.mixing`: batches that mix rollouts with the demonstrations;
+* :mod:`~edar_rl.finetune.offline`: :func:`finetune_from_rollouts`, self-imitation or AWR on
+  collected rollouts mixed with the demonstrations (what ``edar-rl finetune`` runs);
 * :mod:`~edar_rl.finetune.latent_sac`: online SAC that steers the frozen flow policy through its
   initial noise or a bounded latent residual (DSRL, issue 17), on TorchRL's ``SACLoss``.
 """
@@ -28,6 +30,7 @@ from edar_rl.finetune.mixing import (
     sampling_buffer,
     split_batch_size,
 )
+from edar_rl.finetune.offline import AWROptions, finetune_from_rollouts
 from edar_rl.finetune.rollouts import (
     ROLLOUT_OBSERVATION_KEYS,
     collect_rollouts,
@@ -48,6 +51,8 @@ __all__ = [
     "MixedFinetuneLoss",
     "sampling_buffer",
     "split_batch_size",
+    "AWROptions",
+    "finetune_from_rollouts",
     "ROLLOUT_OBSERVATION_KEYS",
     "collect_rollouts",
     "episode_success",
