@@ -9,7 +9,10 @@ thread and the spinning threads take the core the other process needs. So:
 * :func:`usable_cores` counts the cores this process may run on (CPU affinity and a
   cgroup CPU quota, not the machine's core count);
 * :func:`threads_per_process` splits them over the processes a command runs at once
-  (training ranks, evaluation or collection workers), at least one each;
+  (training ranks, evaluation or collection workers), at least one each, leaving out the cores
+  other jobs keep busy (the 1-minute load average when the command starts): on these 2 cores a
+  2-thread step beside one busy process took 285 ms with passive waiting against 200 ms with one
+  thread (``benchmarks/bench_threads.py``);
 * :func:`passive_openmp_defaults` turns OpenMP's spin-waiting off
   (``OMP_WAIT_POLICY=PASSIVE``); it must run before ``torch`` is imported, since the
   OpenMP runtime reads its environment once, when it loads;
@@ -24,6 +27,8 @@ Examples:
     1
     >>> threads_per_process(processes=1, cores=16)
     16
+    >>> threads_per_process(processes=1, cores=2, busy=1.0)  # another job keeps one core busy
+    1
 """
 
 from __future__ import annotations
@@ -74,22 +79,25 @@ def usable_cores(*, cgroup_root: str | Path = "/sys/fs/cgroup") -> int:
     return max(1, cores)
 
 
-def threads_per_process(*, processes: int = 1, cores: int | None = None) -> int:
+def threads_per_process(*, processes: int = 1, cores: int | None = None, busy: float = 0.0) -> int:
     """Intra-op threads for each of ``processes`` processes sharing ``cores`` (at least 1).
 
     Args:
         processes: processes of the command that compute at the same time.
         cores: cores to share (default :func:`usable_cores`).
+        busy: cores other jobs keep busy (e.g. the load average before the command starts).
 
     Returns:
-        ``max(1, cores // processes)``.
+        ``max(1, free // processes)`` with ``free = min(cores, round(cores - busy))``.
 
     Raises:
-        ValueError: if ``processes < 1``.
+        ValueError: if ``processes < 1`` or ``busy < 0``.
     """
-    if processes < 1:
-        raise ValueError(f"processes must be >= 1, got {processes}.")
-    return max(1, (usable_cores() if cores is None else cores) // processes)
+    if processes < 1 or busy < 0:
+        raise ValueError(f"processes must be >= 1 and busy >= 0, got processes={processes}, busy={busy}.")
+    cores = usable_cores() if cores is None else cores
+    free = min(cores, math.floor(cores - busy + 0.5))
+    return max(1, free // processes)
 
 
 def passive_openmp_defaults() -> None:
@@ -102,7 +110,7 @@ def passive_openmp_defaults() -> None:
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 
-def configure_threads(*, processes: int = 1, cores: int | None = None) -> int:
+def configure_threads(*, processes: int = 1, cores: int | None = None, busy: float | None = None) -> int:
     """Sets torch's intra-op thread count for a command running ``processes`` processes at once.
 
     ``OMP_NUM_THREADS``, when set, is the user's choice and is applied as it is.
@@ -110,18 +118,25 @@ def configure_threads(*, processes: int = 1, cores: int | None = None) -> int:
     Args:
         processes: computing processes of the command (e.g. evaluation workers, training ranks).
         cores: cores to share (default :func:`usable_cores`).
+        busy: cores other jobs keep busy (default: the 1-minute load average, capped at ``cores``).
 
     Returns:
         The thread count now in effect.
     """
     import torch
 
+    cores = usable_cores() if cores is None else cores
+    if busy is None:
+        try:
+            busy = min(float(cores), os.getloadavg()[0])
+        except OSError:  # no load average on this platform
+            busy = 0.0
     explicit = os.environ.get("OMP_NUM_THREADS", "").strip()
     if explicit.isdigit() and int(explicit) > 0:
         threads = int(explicit)
     else:
-        threads = threads_per_process(processes=processes, cores=cores)
+        threads = threads_per_process(processes=processes, cores=cores, busy=busy)
     torch.set_num_threads(threads)
-    logger.info("torch threads: %d (%d process(es) over %d usable core(s)%s)", threads, processes,
-                usable_cores() if cores is None else cores, ", OMP_NUM_THREADS" if explicit else "")
+    logger.info("torch threads: %d (%d process(es), %d usable core(s), %.1f busy%s)", threads, processes, cores, busy,
+                ", from OMP_NUM_THREADS" if explicit else "")
     return threads

@@ -36,19 +36,26 @@ class TestUsableCores:
         assert usable_cores(cgroup_root=tmp_path) == len(os.sched_getaffinity(0))
 
 
-def test_threads_per_process_splits_the_cores():
+def test_threads_per_process_splits_the_free_cores():
     assert threads_per_process(processes=1, cores=8) == 8
     assert threads_per_process(processes=3, cores=8) == 2
     assert threads_per_process(processes=16, cores=2) == 1
+    assert threads_per_process(processes=1, cores=2, busy=0.3) == 2
+    assert threads_per_process(processes=1, cores=2, busy=0.8) == 1  # another job keeps a core busy
+    assert threads_per_process(processes=1, cores=2, busy=5.0) == 1
+    assert threads_per_process(processes=2, cores=8, busy=2.0) == 3
     with pytest.raises(ValueError, match="processes must be >= 1"):
         threads_per_process(processes=0, cores=2)
 
 
 def test_configure_threads_and_the_user_override(monkeypatch, _restore_threads):
     monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
-    assert configure_threads(processes=2, cores=4) == 2 == torch.get_num_threads()
-    monkeypatch.setenv("OMP_NUM_THREADS", "1")
-    assert configure_threads(processes=1, cores=4) == 1 == torch.get_num_threads()
+    assert configure_threads(processes=2, cores=4, busy=0.0) == 2 == torch.get_num_threads()
+    assert configure_threads(processes=1, cores=4, busy=2.0) == 2 == torch.get_num_threads()
+    monkeypatch.setattr(os, "getloadavg", lambda: (9.0, 9.0, 9.0))  # default: the load average, capped
+    assert configure_threads(processes=1, cores=4) == 1
+    monkeypatch.setenv("OMP_NUM_THREADS", "3")
+    assert configure_threads(processes=1, cores=4) == 3 == torch.get_num_threads()
 
 
 def test_passive_openmp_is_a_default(monkeypatch):
