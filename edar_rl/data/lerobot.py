@@ -26,7 +26,7 @@ LeRobot's task strings (which are the instructions). Normalisation statistics ar
 from the converted frames (``meta/stats.json`` is not read), so every dataset's statistics come
 from one code path, :class:`~edar_rl.normalization.NormalizationStats`.
 
-Install: ``pip install "edar-rl[lerobot]"`` (``pyarrow``, ``av``).
+Install: ``pip install "torch==2.13.0" -e ".[lerobot]"`` from the checkout (``pyarrow``, ``av``).
 """
 
 from __future__ import annotations
@@ -52,7 +52,7 @@ logger = logging.getLogger(__name__)
 
 _has_pyarrow = importlib.util.find_spec("pyarrow") is not None
 _has_av = importlib.util.find_spec("av") is not None
-_INSTALL = 'pip install "edar-rl[lerobot]"  (or: pip install pyarrow av)'
+_INSTALL = 'pip install "torch==2.13.0" -e ".[lerobot]" from the edar_rl checkout (or: pip install pyarrow av)'
 
 
 def _require(flag: bool, what: str) -> None:

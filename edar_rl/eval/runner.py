@@ -306,7 +306,7 @@ def run_episodes(
             enforcement, useful for debugging and unpicklable policies).
         backend: ``"process"`` (spawned processes) or ``"ray"`` (one Ray task per
             item, at most ``num_workers`` at once, with the same retries and records; needs
-            ``pip install "edar-rl[ray]"``). Ray is started locally with ``num_workers`` CPUs
+            ``pip install "torch==2.13.0" -e ".[ray]"``). Ray is started locally with ``num_workers`` CPUs
             unless it is already initialised, or ``ray_address`` / ``RAY_ADDRESS`` names a cluster.
         out_dir: where ``episodes.jsonl``, ``run.json`` and ``videos/`` go;
             ``None`` keeps results in memory only (no resume).
@@ -537,7 +537,7 @@ def _run_ray(todo, job, num_workers, timeout, max_retries, finish, fail, address
         from edar_rl.errors import UserValueError
 
         raise UserValueError("backend='ray' needs Ray, which is not installed",
-                             hint='pip install "edar-rl[ray]" (or use backend=process)')
+                             hint='pip install "torch==2.13.0" -e ".[ray]" from the edar_rl checkout (or use backend=process)')
     import ray
 
     _init_ray(num_workers, address)

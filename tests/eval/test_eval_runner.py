@@ -146,5 +146,5 @@ class TestRunEpisodes:
         with pytest.raises(ValueError, match="Duplicate"):
             run_episodes(SPECS + SPECS[:1], StandInFactory(), policy=GoalSeeker())
         monkeypatch.setattr(runner, "_has_ray", False)  # as on an install without the [ray] extra
-        with pytest.raises(ValueError, match=r'needs Ray.*pip install "edar-rl\[ray\]"'):
+        with pytest.raises(ValueError, match=r'needs Ray.*pip install "torch==2\.13\.0" -e "\.\[ray\]"'):
             run_episodes(SPECS[:1], StandInFactory(), policy=GoalSeeker(), backend="ray")

@@ -77,7 +77,7 @@ __all__ = [
     "NUM_GOALS",
 ]
 
-_INSTALL_LINE = 'pip install "edar-rl[metaworld]"  (or: pip install metaworld==3.1.1)'
+_INSTALL_LINE = 'pip install "torch==2.13.0" -e ".[metaworld]" from the edar_rl checkout (or: pip install metaworld==3.1.1)'
 
 #: The two corner cameras used by default (the views of the paper's multi-view setting).
 DEFAULT_CAMERAS: tuple[str, ...] = ("corner", "corner2")
