@@ -83,12 +83,12 @@ def starting_agent(a: argparse.Namespace, work: Path) -> tuple[Path, Path]:
 def evaluate(agent_dir: Path, out: Path, a: argparse.Namespace) -> dict:
     from omegaconf import OmegaConf
 
-    from edar_rl.recipes import evaluate as ev
+    from edar_rl.cli import recipe_main
 
     cfg = OmegaConf.create({"agent_dir": str(agent_dir), "tasks": list(a.tasks), "episodes_per_task": a.eval_episodes,
                             "seed": 1000, "max_episode_steps": a.max_steps, "num_workers": a.workers,
                             "out_dir": str(out), "overwrite": False, "video_episodes": [], "progress": False})
-    summary = ev.main(cfg)
+    summary = recipe_main("evaluate")(cfg)
     return {t: v for t, v in summary["per_task"].items()}
 
 

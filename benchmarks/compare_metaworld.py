@@ -176,21 +176,23 @@ def train_mlp(cfg, *, hidden_dim: int, depth: int) -> dict[str, Any]:
     Returns:
         ``{"agent_dir", "steps", "train/..."}``; the agent folder loads with :class:`MLPAgent`.
     """
-    from edar_rl.pipeline import make_chunk_dataset
-    from edar_rl.recipes.utils import logger_kwargs, make_context_spec, make_instruction_config
+    from omegaconf import OmegaConf
+
+    from edar_rl.pipeline import ContextSpec, make_chunk_dataset
     from edar_rl.trainer import seed_everything
     from edar_rl.trainer import train_mlp as _train_mlp
 
     seed_everything(int(cfg.seed))
-    spec = make_context_spec(cfg.context)
+    spec = ContextSpec.from_config(OmegaConf.to_container(cfg.context, resolve=True))
     ds = make_chunk_dataset(cfg.data.dir, spec, chunk_size=int(cfg.data.chunk_size), seed=int(cfg.seed),
                             progress=False)
     o = cfg.policy_optim
     return _train_mlp(ds, context=spec, out_dir=cfg.out_dir, hidden_dim=hidden_dim, depth=depth,
-                      instruction=make_instruction_config(cfg.policy), n_exec=int(cfg.policy.n_exec),
+                      instruction=OmegaConf.to_container(cfg.policy, resolve=True).get("instruction"),
+                      n_exec=int(cfg.policy.n_exec),
                       steps=int(o.steps), batch_size=int(o.batch_size), lr=float(o.lr), final_lr=float(o.final_lr),
                       betas=tuple(o.betas), weight_decay=float(o.weight_decay), seed=int(cfg.seed),
-                      **logger_kwargs(cfg.logger))
+                      **OmegaConf.to_container(cfg.logger, resolve=True))  # log_every, checkpoint_every, ...
 
 
 # ----------------------------------------------------------------------------------------------
@@ -231,8 +233,7 @@ def _write(path: Path, obj: Any) -> None:
 def _train_cell(plan: _Plan, variant: str, seed: int) -> dict[str, Any]:
     """Stage 1 (if any) and stage 2 of one cell; each step skipped when its summary exists."""
     torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")))
-    from edar_rl.cli import compose_config
-    from edar_rl.recipes import train_edar, train_policy
+    from edar_rl.cli import compose_config, recipe_main
 
     v = VARIANTS[variant]
     cell = plan.cell_dir(variant, seed)
@@ -245,7 +246,7 @@ def _train_cell(plan: _Plan, variant: str, seed: int) -> dict[str, Any]:
             cfg = compose_config("train_edar", [*SCALES[plan.scale]["edar"], *plan.common(seed),
                                                 f"model.variant={v.edar_variant}", f"out_dir={run}",
                                                 *plan.edar_overrides])
-            train_edar.main(cfg)
+            recipe_main("train-edar")(cfg)
             timings["train_edar_s"] = time.perf_counter() - t0
         edar_dir = str(run / "edar")
     run = cell / "policy"
@@ -260,7 +261,7 @@ def _train_cell(plan: _Plan, variant: str, seed: int) -> dict[str, Any]:
         if v.interface == "mlp":
             train_mlp(cfg, hidden_dim=SCALES[plan.scale]["mlp_hidden"], depth=SCALES[plan.scale]["mlp_depth"])
         else:
-            train_policy.main(cfg)
+            recipe_main("train-policy")(cfg)
         timings["train_policy_s"] = time.perf_counter() - t0
     _write(cell / "train_timings.json", {**_read_or(cell / "train_timings.json"), **timings})
     return timings
@@ -304,13 +305,15 @@ def _build_feature_cache(plan: _Plan) -> float:
     Every cell reads the same cache; building it here keeps parallel cells from all waiting on
     one builder (``build_feature_cache`` also locks, so a cell started elsewhere stays safe).
     """
+    from omegaconf import OmegaConf
+
     from edar_rl.cli import compose_config
-    from edar_rl.pipeline import make_chunk_dataset
-    from edar_rl.recipes.utils import make_context_spec
+    from edar_rl.pipeline import ContextSpec, make_chunk_dataset
 
     t0 = time.perf_counter()
     cfg = compose_config("train_edar", [*SCALES[plan.scale]["edar"], *plan.common(0)])
-    make_chunk_dataset(plan.data_dir, make_context_spec(cfg.context), chunk_size=int(cfg.data.chunk_size), seed=0)
+    spec = ContextSpec.from_config(OmegaConf.to_container(cfg.context, resolve=True))
+    make_chunk_dataset(plan.data_dir, spec, chunk_size=int(cfg.data.chunk_size), seed=0)
     return time.perf_counter() - t0
 
 

@@ -33,6 +33,7 @@ import logging
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
+from collections.abc import Mapping
 from typing import TYPE_CHECKING, Any, Literal
 
 import torch
@@ -107,6 +108,22 @@ class ContextSpec:
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> ContextSpec:
         return cls(**values)
+
+    @classmethod
+    def from_config(cls, values: Mapping[str, Any], data_dir: str | Path | None = None) -> ContextSpec:
+        """A spec from a plain ``context`` mapping (e.g. a recipe config section), unset fields at their defaults.
+
+        With ``data_dir``, the state segments of the benchmark that dataset comes from
+        (:meth:`for_dataset`); otherwise Meta-World's.
+        """
+        fields = dict(
+            kind=values.get("kind", "sim_state"),
+            camera_names=tuple(values.get("camera_names", ("corner", "corner2"))),
+            image_size=int(values.get("image_size", 64)),
+            encoder=values.get("encoder", "offline"),
+            encoder_kwargs=dict(values.get("encoder_kwargs") or {}),
+        )
+        return cls.for_dataset(data_dir, **fields) if data_dir is not None else cls(**fields)
 
     @classmethod
     def for_dataset(cls, data_dir: str | Path, **kwargs: Any) -> ContextSpec:

@@ -33,15 +33,7 @@ def to_container(cfg: DictConfig | dict) -> dict[str, Any]:
 def make_context_spec(cfg: DictConfig, data_dir: str | Path | None = None) -> ContextSpec:
     """The ``context`` config as a :class:`ContextSpec`; with ``data_dir``, the state segments of its
     benchmark (CALVIN's 39-d state is cut into other entities than Meta-World's)."""
-    c = to_container(cfg)
-    fields = dict(
-        kind=c.get("kind", "sim_state"),
-        camera_names=tuple(c.get("camera_names", ("corner", "corner2"))),
-        image_size=int(c.get("image_size", 64)),
-        encoder=c.get("encoder", "offline"),
-        encoder_kwargs=dict(c.get("encoder_kwargs") or {}),
-    )
-    return ContextSpec.for_dataset(data_dir, **fields) if data_dir is not None else ContextSpec(**fields)
+    return ContextSpec.from_config(to_container(cfg), data_dir)
 
 
 def make_edar(model_cfg: DictConfig, *, action_dim: int, chunk_size: int, context_tokens: tuple[int, int]) -> EDAR:
