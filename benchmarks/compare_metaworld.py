@@ -483,6 +483,7 @@ def run_comparison(
     policy_overrides: Sequence[str] = (),
     data_dir: str | Path | None = None,
     report_only: bool = False,
+    teleop_noise: float = 0.0,
 ) -> dict[str, Any]:
     """Collect once, train and evaluate every (variant, seed) cell, write the reports.
 
@@ -500,6 +501,9 @@ def run_comparison(
         floor: stop if the raw-chunk baseline's easy-group success is below this (``None``: never).
         context_overrides / edar_overrides / policy_overrides: extra Hydra overrides.
         data_dir: an existing dataset to use instead of collecting into ``out/data``.
+        teleop_noise: collect "noisy demonstrations": the scripted experts with teleoperation-style
+            perturbations at this scale (:class:`edar_rl.data.demo_noise.TeleopNoise`), only successful
+            episodes kept, up to ``5 * demos_per_task`` attempts per task. ``0``: the clean experts.
         report_only: train and evaluate nothing: rebuild the reports from the finished cells among
             ``variants`` x ``seeds`` (a variant may then have fewer seeds than another; the table says so).
 
@@ -537,7 +541,9 @@ def run_comparison(
         collect_metaworld_demos(list(task_list), demos, data_dir, render=setting == "images",
                                 image_size=int(ctx.get("image_size", 64)),
                                 camera_names=tuple(ctx.get("camera_names", ("corner", "corner2"))),
-                                num_workers=max(1, eval_workers), seed=0, progress=False)
+                                num_workers=max(1, eval_workers), seed=0, progress=False,
+                                teleop_noise_scale=teleop_noise,
+                                max_attempts_per_task=5 * demos if teleop_noise > 0 else None)
         timings["collect_s"] = time.perf_counter() - t0
     plan = _Plan(out=str(out), setting=setting, scale=scale, data_dir=str(Path(data_dir).resolve()),
                  tasks=tuple(task_list), episodes_per_task=int(episodes_per_task or sc["episodes_per_task"]),
@@ -545,7 +551,8 @@ def run_comparison(
                  edar_overrides=tuple(edar_overrides), policy_overrides=tuple(policy_overrides))
     config = {"setting": setting, "scale": scale, "tasks": list(task_list), "seeds": list(seeds),
               "variants": list(variants), "demos_per_task": demos, "episodes_per_task": plan.episodes_per_task,
-              "eval_seed": plan.eval_seed, "collect_seed": 0, "eval_workers": eval_workers, "jobs": jobs,
+              "eval_seed": plan.eval_seed, "collect_seed": 0, "teleop_noise": teleop_noise,
+              "eval_workers": eval_workers, "jobs": jobs,
               "context_overrides": list(context_overrides), "edar_overrides": list(edar_overrides),
               "policy_overrides": list(policy_overrides), "data_dir": plan.data_dir, "scale_sizes": sc}
     ordered = [v for v in VARIANTS if v in variants]
@@ -578,10 +585,18 @@ def run_comparison(
         ordered.remove("raw_chunk")
     records += _run_cells(plan, [(v, s) for v in ordered for s in seeds], jobs)
     timings["total_s"] = time.perf_counter() - t_start
+    if (Path(plan.data_dir) / "meta.json").exists():  # what the data is, also for a reused --data-dir
+        from edar_rl.data.format import EdarDataset
+
+        teleop_noise = float(EdarDataset(plan.data_dir).meta.collection.get("teleop_noise_scale", 0.0))
+        config["teleop_noise"] = teleop_noise
     agg = aggregate_cells(records)
     machine = f"{os.uname().machine}, {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f} at the end"
     notes = (f"Setting `{setting}`, scale `{scale}`: {len(task_list)} tasks, {demos} scripted demonstrations per "
-             f"task (collection seed 0, shared by every variant), {plan.episodes_per_task} evaluation episodes "
+             f"task (collection seed 0, shared by every variant"
+             + (f"; noisy demonstrations: teleoperation-style perturbations at scale {teleop_noise}, only successful "
+                "episodes kept" if teleop_noise > 0 else "")
+             + f"), {plan.episodes_per_task} evaluation episodes "
              f"per task and seed (episode i: goal i, seed {plan.eval_seed}+i), training seeds {list(seeds)}. "
              f"Machine: {machine}. "
              + ("Report rebuilt from finished cells (--report-only): the wall time of the runs that made them is "
@@ -630,6 +645,8 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
     p.add_argument("--floor", type=float, default=0.5)
     p.add_argument("--no-floor", action="store_true", help="do not stop when the raw baseline fails the floor")
     p.add_argument("--data-dir", default=None, help="reuse an existing dataset instead of collecting")
+    p.add_argument("--teleop-noise", type=float, default=0.0,
+                   help="noisy demonstrations: teleoperation-style perturbations of the experts at this scale")
     p.add_argument("--report-only", action="store_true", help="only rebuild the reports from finished cells")
     p.add_argument("--context-override", nargs="*", default=[], help="Hydra overrides for both stages")
     p.add_argument("--edar-override", nargs="*", default=[], help="Hydra overrides for stage 1")
@@ -647,7 +664,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
                           demos_per_task=args.demos_per_task, eval_workers=args.eval_workers, jobs=args.jobs,
                           floor=None if args.no_floor else args.floor, context_overrides=args.context_override,
                           edar_overrides=args.edar_override, policy_overrides=args.policy_override,
-                          data_dir=args.data_dir, report_only=args.report_only)
+                          data_dir=args.data_dir, report_only=args.report_only, teleop_noise=args.teleop_noise)
 
 
 if __name__ == "__main__":

@@ -6,7 +6,9 @@ Command::
 
 Parallel over processes by task, a progress bar, resumable (a rerun skips finished task
 shards), reproducible (same seed -> identical data); only successful episodes are kept by
-default and the number dropped is logged and stored in ``meta.json``.
+default and the number dropped is logged and stored in ``meta.json``. ``teleop_noise_scale=1.0``
+perturbs the experts like a human operator (correlated drift, pauses, corrective detours;
+:mod:`edar_rl.data.demo_noise`); raise ``max_attempts_per_task`` with it.
 """
 
 from __future__ import annotations
@@ -33,6 +35,8 @@ def main(cfg: DictConfig) -> dict[str, Any]:
         num_workers=int(c["num_workers"]),
         seed=int(c["seed"]),
         keep_failed=bool(c.get("keep_failed", False)),
+        max_attempts_per_task=c.get("max_attempts_per_task"),
+        teleop_noise_scale=float(c.get("teleop_noise_scale", 0.0)),
         max_episode_steps=int(c.get("max_episode_steps", 500)),
         progress=bool(c.get("progress", True)),
     )

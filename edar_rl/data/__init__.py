@@ -9,6 +9,8 @@
   v2.1 / v3.0 directories), :func:`convert_calvin` (CALVIN splits), :func:`convert_libero_hdf5`
   (LIBERO's original ``*_demo.hdf5`` files),
   :func:`write_synthetic_dataset` (tests, toy configs);
+- :class:`TeleopNoise` (:mod:`~edar_rl.data.demo_noise`): teleoperation-style perturbations of a
+  scripted expert (correlated drift, pauses, corrective detours), for "noisy demonstrations";
 - ``python -m edar_rl.data.summary DIR``: a readable summary.
 """
 
@@ -16,6 +18,7 @@ from __future__ import annotations
 
 from edar_rl.data.calvin import CalvinReader, convert_calvin, load_calvin_language_annotations
 from edar_rl.data.chunks import ChunkDataset, ContextSource
+from edar_rl.data.demo_noise import TeleopNoise
 from edar_rl.data.format import (
     DatasetMeta,
     DatasetWriter,
@@ -43,6 +46,7 @@ __all__ = [
     "LiberoHDF5Reader",
     "NormalizationMode",
     "NormalizationStats",
+    "TeleopNoise",
     "collect_metaworld_demos",
     "convert_calvin",
     "convert_lerobot",

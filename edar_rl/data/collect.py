@@ -42,6 +42,7 @@ import torch
 from tensordict import TensorDict
 from torchrl.envs.utils import step_mdp
 
+from edar_rl.data.demo_noise import TeleopNoise
 from edar_rl.data.format import EdarDataset, merge_datasets
 from edar_rl.errors import UserFileExistsError, UserValueError
 from edar_rl.keys import ACTION_KEY, IMAGE_KEY, SIM_STATE_KEY, STATE_KEY, SUCCESS_KEY, TRUNCATED_KEY
@@ -69,6 +70,7 @@ class CollectConfig:
     steps_after_success: int = 8
     max_episode_steps: int = 500
     noise_std: float = 0.0
+    teleop_noise_scale: float = 0.0
 
     @property
     def attempts(self) -> int:
@@ -94,14 +96,16 @@ def _run_episode(env, task: str, attempt: int, cfg: CollectConfig) -> tuple[Tens
     ep_seed = _episode_seed(cfg.seed, task, attempt)
     env.set_seed(ep_seed)
     g = torch.Generator().manual_seed(ep_seed)
+    teleop = TeleopNoise(scale=cfg.teleop_noise_scale)
     traj = run_expert_episode(
-        env, episode_index=attempt, stop_on_success=True, noise_std=cfg.noise_std, generator=g
+        env, episode_index=attempt, stop_on_success=True, noise_std=cfg.noise_std, generator=g, teleop_noise=teleop
     )
     success = bool(traj["next", SUCCESS_KEY].any())
     keys = [STATE_KEY, SIM_STATE_KEY, ACTION_KEY, SUCCESS_KEY] + ([IMAGE_KEY] if cfg.render else [])
     parts = [traj.select(*keys)]
     if success and cfg.steps_after_success > 0 and not bool(traj["next", TRUNCATED_KEY][-1]):
         # the rollout stopped at the success step with terminated=True; carry on from its next state
+        # the clean expert: the frames after success show the solved scene, not a detour away from it
         policy = MetaWorldExpertPolicy(task, noise_std=cfg.noise_std, generator=g)
         start = step_mdp(traj[-1].exclude(("next", "language_instruction")))
         start.update(env.full_done_spec.zero())
@@ -203,6 +207,7 @@ def collect_metaworld_demos(
     steps_after_success: int = 8,
     max_episode_steps: int = 500,
     noise_std: float = 0.0,
+    teleop_noise_scale: float = 0.0,
     keep_shards: bool = False,
     overwrite: bool = False,
     progress: bool = True,
@@ -223,6 +228,11 @@ def collect_metaworld_demos(
         steps_after_success: expert steps recorded after the first success.
         max_episode_steps: Meta-World's horizon.
         noise_std: Gaussian noise on the expert actions (diverse demonstrations).
+        teleop_noise_scale: teleoperation-style perturbations of the expert (correlated drift,
+            pauses, corrective detours; :class:`~edar_rl.data.demo_noise.TeleopNoise` at this scale,
+            its other parameters at their defaults), a stand-in for human demonstrations. ``0``: clean.
+            Only successful episodes are kept unless ``keep_failed``; noisier experts fail more, so
+            raise ``max_attempts_per_task`` with it.
         keep_shards: keep ``<out_dir>.shards`` after the merge.
         overwrite: replace an existing ``out_dir``.
         progress: show a tqdm progress bar over kept episodes.
@@ -254,7 +264,9 @@ def collect_metaworld_demos(
         steps_after_success=int(steps_after_success),
         max_episode_steps=int(max_episode_steps),
         noise_std=float(noise_std),
+        teleop_noise_scale=float(teleop_noise_scale),
     )
+    TeleopNoise(scale=cfg.teleop_noise_scale)  # a bad value fails here, before any worker starts
     shards_root = out_dir.with_name(out_dir.name + ".shards")
     shards_root.mkdir(parents=True, exist_ok=True)
     for stale in shards_root.glob(".*.tmp-*"):
@@ -338,6 +350,8 @@ def main(argv: Sequence[str] | None = None) -> Path:
     p.add_argument("--max-attempts-per-task", type=int, default=None)
     p.add_argument("--steps-after-success", type=int, default=8)
     p.add_argument("--noise-std", type=float, default=0.0)
+    p.add_argument("--teleop-noise", type=float, default=0.0,
+                   help="scale of teleoperation-style perturbations (drift, pauses, detours); 0: clean")
     p.add_argument("--keep-shards", action="store_true")
     p.add_argument("--overwrite", action="store_true")
     args = p.parse_args(argv)
@@ -355,6 +369,7 @@ def main(argv: Sequence[str] | None = None) -> Path:
         max_attempts_per_task=args.max_attempts_per_task,
         steps_after_success=args.steps_after_success,
         noise_std=args.noise_std,
+        teleop_noise_scale=args.teleop_noise,
         keep_shards=args.keep_shards,
         overwrite=args.overwrite,
     )

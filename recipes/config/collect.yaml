@@ -8,5 +8,7 @@ render: true
 num_workers: 2
 seed: 0
 keep_failed: false
+max_attempts_per_task: null   # default 2 x episodes_per_task
+teleop_noise_scale: 0.0       # > 0: teleoperation-style perturbations of the experts (edar_rl.data.demo_noise)
 max_episode_steps: 500
 progress: true

@@ -91,6 +91,22 @@ class TestCollectMetaWorldDemos:
         assert "reach-v3" in text and "action statistics" in text and "episodes  1" in text
         assert "dropped   0" in summarize(out)
 
+    def test_noisy_demonstrations_seeded_successful_only(self, tmp_path):
+        kw = KW | {"render": False, "teleop_noise_scale": 1.0, "max_attempts_per_task": 8}
+        noisy = EdarDataset(collect_metaworld_demos(["reach-v3"], 2, tmp_path / "n1", **kw))
+        again = EdarDataset(collect_metaworld_demos(["reach-v3"], 2, tmp_path / "n2", **kw))
+        clean = EdarDataset(collect_metaworld_demos(["reach-v3"], 2, tmp_path / "c", **(kw | {"teleop_noise_scale": 0.0})))
+        assert (noisy.frames == again.frames).all()  # same seed -> identical noisy data
+        assert all(e.success for e in noisy.meta.episodes) and len(noisy.meta.episodes) == 2
+        assert noisy.meta.collection["teleop_noise_scale"] == 1.0
+        # the perturbation shows: longer episodes, and translation pauses the clean expert never makes
+        assert len(noisy) > len(clean)
+        still = (noisy.frames[ACTION_KEY][:, :3] == 0).all(-1)
+        assert still.any() and not (clean.frames[ACTION_KEY][:, :3] == 0).all(-1).any()
+        # only successful episodes are kept: a horizon too short for the noisy expert drops them all
+        with pytest.raises(RuntimeError, match="failed all 8 attempts"):
+            collect_metaworld_demos(["reach-v3"], 1, tmp_path / "short", max_episode_steps=20, **kw)
+
     @pytest.mark.slow
     def test_parallel_workers_match_serial(self, tmp_path):
         serial = EdarDataset(collect_metaworld_demos(TASKS, 1, tmp_path / "s", **KW))

@@ -18,6 +18,7 @@ from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 
 from edar_rl._errors import missing_key_error
+from edar_rl.data.demo_noise import TeleopNoise
 from edar_rl.envs.libs.metaworld import MetaWorldEnv, MetaWorldWrapper, _require_metaworld  # noqa: F401 - MetaWorldEnv: the examples
 from edar_rl.envs.libs.metaworld_tasks import check_task
 from edar_rl.keys import ACTION_KEY, SIM_STATE_KEY
@@ -70,6 +71,10 @@ class MetaWorldExpertPolicy(TensorDictModuleBase):
         noise_std: std of Gaussian noise added to the expert action (then clipped to [-1, 1]),
             for diverse demonstrations. ``0`` gives the plain expert.
         generator: the noise generator (seed it for reproducible noisy demos).
+        teleop_noise: teleoperation-style perturbations (:class:`~edar_rl.data.demo_noise.TeleopNoise`:
+            correlated drift, pauses, corrective detours), applied after ``noise_std``. The process
+            keeps per-episode state: call :meth:`reset` between episodes (a new policy per episode,
+            as :func:`run_expert_episode` does, is the same).
         sim_state_key: where the 39-d observation is read.
         action_key: where the action is written.
 
@@ -86,6 +91,7 @@ class MetaWorldExpertPolicy(TensorDictModuleBase):
         *,
         noise_std: float = 0.0,
         generator: torch.Generator | None = None,
+        teleop_noise: TeleopNoise | None = None,
         sim_state_key: NestedKey = SIM_STATE_KEY,
         action_key: NestedKey = ACTION_KEY,
     ):
@@ -94,10 +100,16 @@ class MetaWorldExpertPolicy(TensorDictModuleBase):
         self._experts = [scripted_expert(t) for t in self.tasks]
         self.noise_std = float(noise_std)
         self.generator = generator
+        self.teleop_noise = teleop_noise
+        self._teleop = None
         self.sim_state_key = sim_state_key
         self.action_key = action_key
         self.in_keys = [sim_state_key]
         self.out_keys = [action_key]
+
+    def reset(self) -> None:
+        """Start a new episode's teleoperation-noise process (pauses, drift and detours end)."""
+        self._teleop = None
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         sim = tensordict.get(self.sim_state_key, None)
@@ -114,6 +126,10 @@ class MetaWorldExpertPolicy(TensorDictModuleBase):
         if self.noise_std > 0:
             noise = torch.randn(action.shape, generator=self.generator) * self.noise_std
             action = (action + noise).clamp(-1.0, 1.0)
+        if self.teleop_noise is not None and self.teleop_noise.active:
+            if self._teleop is None:
+                self._teleop = self.teleop_noise.start(self.generator)
+            action = self._teleop(action)
         tensordict.set(self.action_key, action.reshape(*sim.shape[:-1], 4).to(sim.device))
         return tensordict
 
@@ -126,6 +142,7 @@ def run_expert_episode(
     stop_on_success: bool = True,
     noise_std: float = 0.0,
     generator: torch.Generator | None = None,
+    teleop_noise: TeleopNoise | None = None,
 ) -> TensorDictBase:
     """Run one scripted-expert episode in ``env`` and return the trajectory.
 
@@ -137,6 +154,7 @@ def run_expert_episode(
             ``terminated=True``), as demonstrations usually do.
         noise_std: Gaussian action noise (see :class:`MetaWorldExpertPolicy`).
         generator: noise generator.
+        teleop_noise: teleoperation-style perturbations (see :class:`MetaWorldExpertPolicy`).
 
     Returns:
         A TorchRL rollout ``[T]`` (TED layout, ``("next", ...)`` entries).
@@ -149,7 +167,8 @@ def run_expert_episode(
     """
     if env.batch_size != torch.Size([]):
         raise ValueError(f"run_expert_episode needs an unbatched env, got batch size {tuple(env.batch_size)}.")
-    policy = MetaWorldExpertPolicy(env.task, noise_std=noise_std, generator=generator, sim_state_key=env.sim_state_key)
+    policy = MetaWorldExpertPolicy(env.task, noise_std=noise_std, generator=generator, teleop_noise=teleop_noise,
+                                   sim_state_key=env.sim_state_key)
     horizon = env.max_episode_steps if max_steps is None else min(int(max_steps), env.max_episode_steps)
     td = env.reset(episode_index=episode_index) if episode_index is not None else env.reset()
     previous = env.terminate_on_success
