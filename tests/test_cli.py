@@ -160,6 +160,11 @@ class TestDatasetChecks:
         rc, err = run(capsys, "collect", "tasks=[reach-v4]", f"out_dir={tmp_path / 'd'}")
         assert_one_line_error(rc, err, "collect", "Unknown Meta-World task 'reach-v4'", "Did you mean 'reach-v3'")
 
+    def test_bad_teleop_noise_scale(self, capsys, tmp_path):
+        rc, err = run(capsys, "collect", "tasks=[reach-v3]", "teleop_noise_scale=-0.5", f"out_dir={tmp_path / 'd'}")
+        assert_one_line_error(rc, err, "collect", "teleop noise scale must be >= 0", "pass 0 for clean demos")
+        assert not list(tmp_path.iterdir())  # nothing collected, no shard folder
+
 
 class TestDebugAndUnexpected:
     def test_debug_shows_the_traceback(self, monkeypatch):
