@@ -95,7 +95,8 @@ def check_overrides(
     (``context=images``, ``+paper=metaworld``, ``optim@policy_optim=policy``), so a ``+`` on a
     key the config does not have is refused like a plain typo. Keys under :data:`OPEN_NODES`
     are rewritten to ``++key=value`` (add or set) and ``+key`` on a key that exists to
-    ``key``, so both spellings work.
+    ``key``, so both spellings work. Beside ``+paper=...``, a size chosen on the command line
+    (``model=cpu_small``) keeps its preset (:func:`_presets_beside_paper`).
 
     Args:
         config_dir: the recipes' config folder (a sub-folder per config group).
@@ -138,7 +139,7 @@ def check_overrides(
         else:
             keyed.append(o)
     schema = compose(groups)
-    out = list(groups)
+    out = list(groups) + _presets_beside_paper(config_dir, parsed)
     for o in keyed:
         key, line = o.key_or_group, o.input_line
         bare = line.lstrip("+~")
@@ -154,6 +155,29 @@ def check_overrides(
             out.append(bare)  # "+key" on a key the config has: Hydra would refuse to append it
         else:
             out.append(line)
+    return out
+
+
+def _presets_beside_paper(config_dir: Path, parsed: Sequence[Any]) -> list[str]:
+    """``group.preset=<the option's preset>`` for each ``group=option`` chosen beside ``+paper=...``.
+
+    A paper recipe is a ``_global_`` config merged after the groups: its ``model.preset`` /
+    ``policy.preset`` (``paper``) would silently undo ``model=cpu_small``. The size chosen on the
+    command line wins; the recipe's other values (``latent_dim``, ``n_exec``...) stay. An explicit
+    ``model.preset=...`` is left to decide.
+    """
+    if not any(o.key_or_group == "paper" for o in parsed):
+        return []
+    named = {o.key_or_group for o in parsed}
+    out = []
+    for o in parsed:
+        value = o.value()
+        if o.key_or_group == "paper" or o.package or o.is_delete() or not isinstance(value, str):
+            continue
+        option = config_dir / o.key_or_group / f"{value}.yaml"
+        preset = OmegaConf.load(option).get("preset") if option.is_file() else None
+        if preset is not None and f"{o.key_or_group}.preset" not in named:
+            out.append(f"{o.key_or_group}.preset={preset}")
     return out
 
 

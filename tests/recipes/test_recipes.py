@@ -33,6 +33,19 @@ class TestConfigs:
         assert cfg.model.preset == "paper" and cfg.optim.steps == 100_000
         assert tuple(cfg.optim.betas) == (0.9, 0.99)
 
+    @pytest.mark.parametrize("overrides", [["+paper=calvin", "model=cpu_tiny", "policy=cpu_small"],
+                                           ["model=cpu_tiny", "policy=cpu_small", "+paper=calvin"]])
+    def test_a_size_chosen_beside_a_paper_recipe_is_kept(self, overrides):
+        cfg = compose_config("train_policy", overrides)
+        assert (cfg.model.preset, cfg.policy.preset) == ("cpu_tiny", "cpu_small")
+        # the recipe's other values stay (CALVIN's lambda 0.1 and 7-d latents, execute 8 of 16)
+        assert (cfg.model.effect_weight, cfg.model.latent_dim, cfg.policy.n_exec, cfg.optim.steps) == (0.1, 7, 8, 100_000)
+        assert compose_config("train_edar", ["+paper=libero", "model=cpu_small"]).model.preset == "cpu_small"
+        # an explicit preset still decides; without a size choice the recipe's paper preset
+        assert compose_config("train_edar", ["+paper=libero", "model=cpu_small", "model.preset=cpu_tiny"]).model.preset == "cpu_tiny"
+        assert compose_config("train_policy", ["+paper=libero"]).policy.preset == "paper"
+        assert compose_config("train_edar", ["model=cpu_tiny"]).model.preset == "cpu_tiny"
+
     def test_every_recipe_has_a_toy_config(self):
         for _, config in COMMANDS.values():
             assert (config_dir() / f"{config}_toy.yaml").exists(), config
