@@ -164,7 +164,8 @@ def _presets_beside_paper(config_dir: Path, parsed: Sequence[Any]) -> list[str]:
     A paper recipe is a ``_global_`` config merged after the groups: its ``model.preset`` /
     ``policy.preset`` (``paper``) would silently undo ``model=cpu_small``. The size chosen on the
     command line wins; the recipe's other values (``latent_dim``, ``n_exec``...) stay. An explicit
-    ``model.preset=...`` is left to decide.
+    ``model.preset=...`` is left to decide. A ``context=...`` option wins whole (every key it sets),
+    since a recipe's encoder kwargs do not fit another encoder.
     """
     if not any(o.key_or_group == "paper" for o in parsed):
         return []
@@ -175,10 +176,37 @@ def _presets_beside_paper(config_dir: Path, parsed: Sequence[Any]) -> list[str]:
         if o.key_or_group == "paper" or o.package or o.is_delete() or not isinstance(value, str):
             continue
         option = config_dir / o.key_or_group / f"{value}.yaml"
-        preset = OmegaConf.load(option).get("preset") if option.is_file() else None
+        if not option.is_file():
+            continue
+        chosen = OmegaConf.load(option)
+        if o.key_or_group == "context":
+            # a context option is one whole input setting (kind, views, encoder and its kwargs): the recipe's
+            # context keys would mix into it (e.g. random-conv with the EfficientNet kwargs), so all of it wins
+            for key, val in chosen.items():
+                if f"context.{key}" in named:
+                    continue
+                if OmegaConf.is_dict(val):
+                    out += [f"~context.{key}", f"+context.{key}={_hydra_literal(val)}"]
+                else:
+                    out.append(f"context.{key}={_hydra_literal(val)}")
+            continue
+        preset = chosen.get("preset")
         if preset is not None and f"{o.key_or_group}.preset" not in named:
             out.append(f"{o.key_or_group}.preset={preset}")
     return out
+
+
+def _hydra_literal(value: Any) -> str:
+    """A YAML value as Hydra override syntax (``{a:1,b:[x,y]}``)."""
+    if OmegaConf.is_dict(value) or isinstance(value, dict):
+        return "{" + ",".join(f"{k}:{_hydra_literal(v)}" for k, v in value.items()) + "}"
+    if OmegaConf.is_list(value) or isinstance(value, (list, tuple)):
+        return "[" + ",".join(_hydra_literal(v) for v in value) + "]"
+    if value is None:
+        return "null"
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    return str(value)
 
 
 # ----------------------------------------------------------------------------- values

@@ -11,6 +11,7 @@ import time
 from pathlib import Path
 
 import pytest
+from omegaconf import OmegaConf
 import torch
 from safetensors.torch import load_file
 
@@ -45,6 +46,16 @@ class TestConfigs:
         assert compose_config("train_edar", ["+paper=libero", "model=cpu_small", "model.preset=cpu_tiny"]).model.preset == "cpu_tiny"
         assert compose_config("train_policy", ["+paper=libero"]).policy.preset == "paper"
         assert compose_config("train_edar", ["model=cpu_tiny"]).model.preset == "cpu_tiny"
+
+    def test_a_context_chosen_beside_a_paper_recipe_is_kept_whole(self):
+        ctx = compose_config("train_edar", ["+paper=libero", "context=images_random_conv"]).context
+        # the option's encoder with the option's kwargs only (not EfficientNet's stage/token_norm mixed in)
+        assert (ctx.kind, ctx.encoder, ctx.image_size) == ("images", "offline", 64)
+        assert OmegaConf.to_container(ctx.encoder_kwargs) == {"token_grid": 2}
+        assert compose_config("train_edar", ["+paper=libero"]).context.encoder == "efficientnet_lite0"
+        # a key given explicitly still decides
+        assert compose_config("train_edar", ["+paper=libero", "context=images_random_conv",
+                                             "context.image_size=32"]).context.image_size == 32
 
     def test_every_recipe_has_a_toy_config(self):
         for _, config in COMMANDS.values():
