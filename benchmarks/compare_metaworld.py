@@ -529,7 +529,8 @@ def run_comparison(
     demos = int(demos_per_task or sc["demos_per_task"])
     t_start = time.perf_counter()
     timings: dict[str, float] = {}
-    if data_dir is None and report_only:
+    if data_dir is None and (report_only or (out / "data" / "meta.json").exists()):
+        # a rerun in the same folder resumes on the dataset it collected (meta.json is written last)
         data_dir = out / "data"
     elif data_dir is None:
         data_dir = out / "data"

@@ -77,6 +77,11 @@ def test_toy_comparison_end_to_end_and_resume(tmp_path):
     before = cell.stat().st_mtime_ns
     cm.run_comparison(**kwargs, data_dir=out / "data")
     assert cell.stat().st_mtime_ns == before
+    # the same command again (no --data-dir) resumes on the dataset it collected instead of refusing it
+    data_meta = out / "data" / "meta.json"
+    data_before = data_meta.stat().st_mtime_ns
+    cm.run_comparison(**kwargs)
+    assert cell.stat().st_mtime_ns == before and data_meta.stat().st_mtime_ns == data_before
     # a report-only rebuild does not pass its own (tiny) wall time off as the run's
     cm.run_comparison(**kwargs, report_only=True)
     assert "Report rebuilt from finished cells" in (out / "results.md").read_text()
