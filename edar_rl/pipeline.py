@@ -577,7 +577,9 @@ class Agent:
             episode_index: the initial state.
             seed: the env's seed.
             max_episode_steps: the truncation horizon (default: the suite's protocol limit).
-            **env_kwargs: forwarded to :class:`~edar_rl.envs.libs.libero.LiberoEnv`.
+            **env_kwargs: forwarded to :class:`~edar_rl.envs.libs.libero.LiberoEnv`; ``render_quality``
+                defaults to ``"default"`` here (robosuite's settings, those of LIBERO's datasets), not to
+                the env's faster ``"fast"``.
 
         Raises:
             ValueError: a ``"sim_state"`` agent (LIBERO's MuJoCo state differs in size per task).
@@ -592,6 +594,9 @@ class Agent:
             )
         suite, task_id = parse_libero_task(task)
         cameras = tuple(LIBERO_VIEW_ALIASES.get(c, c) for c in self.context.camera_names)
+        # LIBERO's datasets were rendered with robosuite's own settings (MSAA, shadows, reflections): the agent is
+        # evaluated on the pixels it was trained on unless the caller asks for the 2x faster "fast" renders
+        env_kwargs.setdefault("render_quality", "default")
         base = LiberoEnv(suite, task_id, camera_names=cameras, image_size=self.context.image_size,
                          episode_index=episode_index, max_episode_steps=max_episode_steps, **env_kwargs)
         base.set_seed(seed)

@@ -303,6 +303,30 @@ class TestAgentBenchmarks:
 
         assert pickle.loads(pickle.dumps(factory)) == factory  # workers receive it
 
+    def test_libero_env_renders_like_libero_datasets(self, monkeypatch):
+        import edar_rl.envs.libs.libero as libero_mod
+
+        made = {}
+
+        class Stop(Exception):
+            pass
+
+        def fake_env(suite, task_id, **kwargs):  # stands in for the simulator: records what the agent asks for
+            made.update(kwargs, suite=suite, task_id=task_id)
+            raise Stop
+
+        monkeypatch.setattr(libero_mod, "LiberoEnv", fake_env)
+        spec = ContextSpec(kind="images", camera_names=("image", "wrist_image"), image_size=32,
+                           encoder="offline", encoder_kwargs={"token_grid": 2})
+        agent = _seven_dof_agent(spec, (8, 128), 8)
+        with pytest.raises(Stop):
+            agent.make_env("libero", "libero_spatial/3")
+        assert made["render_quality"] == "default" and made["camera_names"] == ("agentview", "robot0_eye_in_hand")
+        assert (made["suite"], made["task_id"], made["image_size"]) == ("libero_spatial", 3, 32)
+        with pytest.raises(Stop):
+            agent.make_libero_env("libero_spatial/3", render_quality="fast")
+        assert made["render_quality"] == "fast"
+
     @pytest.mark.calvin
     @pytest.mark.slow
     @pytest.mark.skipif(importlib.util.find_spec("calvin_env") is None, reason="needs calvin_env (README)")
