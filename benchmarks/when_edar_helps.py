@@ -109,7 +109,9 @@ def _diagnostic(cond: Condition, data_dir: Path, out: Path, seeds: list[int]) ->
         ao_dir = cond.cells["action_only"] / f"seed{s}" / "edar" / "edar"
         if not (edar_dir.exists() and ao_dir.exists()):
             continue
-        folder = out / "diagnostic" / f"{cond.axis.replace(' ', '_').replace('λ', 'lambda')}_{cond.value}_seed{s}"
+        # named by the checkpoints' run folder: conditions that share a stage 1 share its diagnostic
+        run = cond.cells["edar"].parent.parent.name  # <run>/cells/<variant>
+        folder = out / "diagnostic" / f"{run}_{cond.cells['edar'].name}_seed{s}"
         path = folder / "diagnostic.json"
         res = json.loads(path.read_text()) if path.exists() else run_diagnostic(
             data_dir=data_dir, edar_dir=edar_dir, action_only_dir=ao_dir, out=folder, seed=s)
