@@ -77,7 +77,9 @@ def conditions(root: Path) -> list[Condition]:
                                                           "action_only": f / "action_only", "edar": f / "edar"},
                          diagnostic=True))
     for lam in (0.0, 0.05, 0.2, 1.0):
-        edar = {0.0: default / "no_future", 0.2: default / "edar"}.get(lam, root / f"sim_state_lambda{lam:g}" / "cells" / "edar")
+        named = [root / f"sim_state_lambda{name}" / "cells" / "edar" for name in (f"{lam:g}", f"{lam}")]  # 1 or 1.0
+        edar = {0.0: default / "no_future", 0.2: default / "edar"}.get(
+            lam, next((p for p in named if p.exists()), named[0]))
         out.append(Condition("λ", lam, f"λ = {lam:g}", {**base, "edar": edar}, diagnostic=True))
     out.append(Condition("demonstrations", "clean", "scripted experts (clean)", dict(base)))
     f = root / "sim_state_teleop0.5" / "cells"
@@ -154,8 +156,8 @@ def evaluate_condition(cond: Condition, *, tasks: list[str], episodes_per_task: 
     return entry
 
 
-def _fmt(ms: dict[str, Any]) -> str:
-    return "–" if ms["mean"] is None else f"{ms['mean']:.1f} ± {ms['std']:.1f}"
+def _fmt(ms: dict[str, Any], digits: int = 1) -> str:
+    return "–" if ms["mean"] is None else f"{ms['mean']:.{digits}f} ± {ms['std']:.{digits}f}"
 
 
 def report_markdown(entries: list[dict[str, Any]]) -> str:
@@ -181,7 +183,7 @@ def report_markdown(entries: list[dict[str, Any]]) -> str:
                      f"{format_interval(vs.get('raw_chunk', {}).get('groups_mean'))} | "
                      f"{format_interval(vs.get('action_only', {}).get('groups_mean'))} | "
                      f"{min(len(x['seeds']) for x in r.values())} | "
-                     f"{'–' if not diag else _fmt(diag['ratio'])} |")
+                     f"{'–' if not diag else _fmt(diag['ratio'], 2)} |")
     lines += ["", "## EDAR − raw chunks per difficulty group", "",
               "| axis | condition | " + " | ".join(GROUPS) + " |", "|---|---|" + "---:|" * len(GROUPS)]
     for e in entries:

@@ -33,6 +33,7 @@ def root(tmp_path):
         _cell(default, "action_only", s, [1, 1, 0, 0], [1, 0, 1, 0])
         _cell(default, "edar", s, [0, 1, 0, 0], [1, 1, 1, 1])
         _cell(default, "no_future", s, [1, 1, 1, 1], [0, 0, 0, 0])
+    _cell(tmp_path / "sim_state_lambda1.0" / "cells", "edar", 0, [1, 1, 1, 1], [1, 1, 1, 1])  # "1.0" as the shell wrote it
     short = tmp_path / "sim_state_policy1000" / "cells"
     for v in w.ROWS:
         _cell(short, v, 0, [1, 0, 0, 0], [0, 0, 0, 0])
@@ -57,6 +58,7 @@ def test_report_rows_pairs_and_missing_conditions(root, tmp_path, capsys):
     # conditions without folders are reported as not run, and a one-seed condition says so
     assert by[("stage-2 steps", 10000)]["missing"] == list(w.ROWS)
     assert by[("λ", 0.05)]["missing"] == ["edar"]
+    assert by[("λ", 1.0)]["rows"]["edar"]["groups_mean"]["mean"] == pytest.approx(100.0)
     one = by[("stage-2 steps", 1000)]
     assert one["rows"]["edar"]["groups_mean"] == {"mean": pytest.approx(12.5), "std": 0.0, "n": 1}
     md = (tmp_path / "out" / "when_edar_helps.md").read_text()
