@@ -17,6 +17,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from _quick_path import cli, smooth_actions, train_tiny_paper_agent
+
 pytestmark = [
     pytest.mark.calvin,
     pytest.mark.slow,
@@ -25,17 +27,6 @@ pytestmark = [
 
 FIRST = 360575  # CALVIN frame ids are global, not 0-based
 SUBTASKS = ["open_drawer", "move_slider_left"]
-
-
-def smooth_actions(rng: np.random.Generator, steps: int, scale: float = 0.5) -> np.ndarray:
-    """``(steps, 7)`` relative actions: a low-pass random walk in [-scale, scale], the gripper open or closed."""
-    noise = rng.uniform(-1, 1, (steps, 6))
-    arm = np.zeros_like(noise)
-    for t in range(steps):
-        arm[t] = (0.8 * arm[t - 1] if t else 0) + 0.2 * noise[t]
-    arm = scale * arm / max(1e-6, float(np.abs(arm).max()))
-    gripper = np.where(np.cumsum(rng.uniform(-1, 1, steps)) > 0, 1.0, -1.0)
-    return np.concatenate([arm, gripper[:, None]], 1)
 
 
 def record_calvin_split(root: str | Path, *, steps: int = 48, window: int = 32, seed: int = 0) -> Path:
@@ -90,12 +81,6 @@ def record_calvin_split(root: str | Path, *, steps: int = 48, window: int = 32, 
     return root
 
 
-def cli(*argv: str) -> None:
-    from edar_rl.cli import main
-
-    assert main(list(argv)) == 0, argv
-
-
 def test_quick_path_from_a_recording_to_a_score(tmp_path):
     import torch
 
@@ -103,13 +88,10 @@ def test_quick_path_from_a_recording_to_a_score(tmp_path):
     from edar_rl.envs.libs.calvin import CALVIN_INSTRUCTIONS, CALVIN_MAX_SUBTASK_STEPS
     from edar_rl.eval.calvin import calvin_chain_specs
     from edar_rl.keys import ACTION_KEY, IMAGE_KEY, SIM_STATE_KEY
-    from edar_rl.modules import EDAR
-    from edar_rl.pipeline import Agent
 
     steps, window, size = 48, 32, 64
     root = record_calvin_split(tmp_path / "task_D_D", steps=steps, window=window)
     data, edar, pol, ev = (tmp_path / name for name in ("data", "edar", "policy", "eval"))
-    tiny = ["model=cpu_tiny", "logger.progress=false", "logger.tensorboard=false", "logger.log_every=2"]
 
     cli("convert", f"src={root}", f"out_dir={data}", f"image_size={size}")  # the dataset root: its training/ split
     ds = EdarDataset(data)
@@ -125,19 +107,7 @@ def test_quick_path_from_a_recording_to_a_score(tmp_path):
                                torch.from_numpy(np.concatenate([last["robot_obs"], last["scene_obs"]])),
                                atol=1e-4, rtol=1e-6)
 
-    cli("train-edar", "+paper=calvin", f"data.dir={data}", f"out_dir={edar}", "optim.steps=4", "optim.batch_size=8",
-        *tiny)
-    model = EDAR.from_pretrained(edar / "edar")
-    # model=cpu_tiny beside +paper=calvin is the size trained; the paper's latent size stays
-    assert model.config.preset == "cpu_tiny" and model.config.latent_dim == 7
-
-    cli("train-policy", "+paper=calvin", f"data.dir={data}", f"edar_dir={edar}/edar", f"out_dir={pol}",
-        "policy=cpu_tiny", "policy_optim.steps=4", "policy_optim.batch_size=8", "policy.stats_samples=16", *tiny)
-    agent = Agent.from_pretrained(pol / "agent")
-    # the views and their size come from the converted dataset; the paper's chunking
-    assert agent.context.kind == "images" and list(agent.context.camera_names) == ds.meta.views
-    assert agent.context.image_size == size and (agent.chunk_size, agent.n_exec, agent.action_dim) == (16, 8, 7)
-    assert agent.policy.backbone_config.hidden_dim == 32 and agent.edar.config.preset == "cpu_tiny"  # policy=cpu_tiny
+    train_tiny_paper_agent("calvin", data, edar, pol, views=ds.meta.views, size=size)
 
     # the evaluation's env from the dataset's merged_config.yaml; the protocol's 360 steps per subtask
     # (evaluate has no shorter limit for CALVIN)

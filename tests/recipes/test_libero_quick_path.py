@@ -15,6 +15,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from _quick_path import cli, smooth_actions, train_tiny_paper_agent
+
 pytestmark = [
     pytest.mark.libero,
     pytest.mark.slow,
@@ -22,17 +24,6 @@ pytestmark = [
 ]
 
 SUITE, TASK_ID = "libero_spatial", 0
-
-
-def smooth_actions(rng: np.random.Generator, steps: int, scale: float = 0.5) -> np.ndarray:
-    """``(steps, 7)`` delta actions: a low-pass random walk in [-scale, scale], the gripper open or closed."""
-    noise = rng.uniform(-1, 1, (steps, 6))
-    arm = np.zeros_like(noise)
-    for t in range(steps):
-        arm[t] = (0.8 * arm[t - 1] if t else 0) + 0.2 * noise[t]
-    arm = scale * arm / max(1e-6, float(np.abs(arm).max()))
-    gripper = np.where(np.cumsum(rng.uniform(-1, 1, steps)) > 0, 1.0, -1.0)
-    return np.concatenate([arm, gripper[:, None]], 1)
 
 
 def record_libero_demos(out_dir: str | Path, *, demos: int = 2, steps: int = 12, size: int = 64,
@@ -96,25 +87,16 @@ def record_libero_demos(out_dir: str | Path, *, demos: int = 2, steps: int = 12,
     return path
 
 
-def cli(*argv: str) -> None:
-    from edar_rl.cli import main
-
-    assert main(list(argv)) == 0, argv
-
-
 def test_quick_path_from_a_recording_to_a_score(tmp_path):
     from libero.libero import benchmark
 
     from edar_rl.data.format import EdarDataset
     from edar_rl.keys import IMAGE_KEY
-    from edar_rl.modules import EDAR
-    from edar_rl.pipeline import Agent
 
     demos, steps, size, horizon = 2, 12, 64, 16
     task = benchmark.get_benchmark_dict()[SUITE]().get_task(TASK_ID)
     record_libero_demos(tmp_path / "hdf5", demos=demos, steps=steps, size=size)
     data, edar, pol, ev = (tmp_path / name for name in ("data", "edar", "policy", "eval"))
-    tiny = ["model=cpu_tiny", "logger.progress=false", "logger.tensorboard=false", "logger.log_every=2"]
 
     cli("convert", f"src={tmp_path / 'hdf5'}", f"out_dir={data}")
     ds = EdarDataset(data)
@@ -124,19 +106,7 @@ def test_quick_path_from_a_recording_to_a_score(tmp_path):
     assert [e.length for e in ds.meta.episodes] == [steps - 1] * demos and ds.meta.image_size == [size, size]
     assert tuple(ds.episode(0)[IMAGE_KEY].shape) == (steps - 1, 2, 3, size, size)
 
-    cli("train-edar", "+paper=libero", f"data.dir={data}", f"out_dir={edar}", "optim.steps=4", "optim.batch_size=8",
-        *tiny)
-    model = EDAR.from_pretrained(edar / "edar")
-    # model=cpu_tiny beside +paper=libero is the size trained; the paper's latent size stays
-    assert model.config.preset == "cpu_tiny" and model.config.latent_dim == 7
-
-    cli("train-policy", "+paper=libero", f"data.dir={data}", f"edar_dir={edar}/edar", f"out_dir={pol}",
-        "policy=cpu_tiny", "policy_optim.steps=4", "policy_optim.batch_size=8", "policy.stats_samples=16", *tiny)
-    agent = Agent.from_pretrained(pol / "agent")
-    # the views and their size come from the converted dataset; the paper's chunking
-    assert agent.context.kind == "images" and list(agent.context.camera_names) == ds.meta.views
-    assert agent.context.image_size == size and (agent.chunk_size, agent.n_exec, agent.action_dim) == (16, 8, 7)
-    assert agent.policy.backbone_config.hidden_dim == 32 and agent.edar.config.preset == "cpu_tiny"  # policy=cpu_tiny
+    train_tiny_paper_agent("libero", data, edar, pol, views=ds.meta.views, size=size)
 
     cli("evaluate", "benchmark=libero", f"agent_dir={pol}/agent", f"out_dir={ev}", f"libero.suites=[{SUITE}]",
         f"libero.task_ids=[{TASK_ID}]", "libero.num_init_states=2", f"libero.max_episode_steps={horizon}",
