@@ -546,6 +546,10 @@ def run_comparison(
                                 teleop_noise_scale=teleop_noise,
                                 max_attempts_per_task=5 * demos if teleop_noise > 0 else None)
         timings["collect_s"] = time.perf_counter() - t0
+    if (Path(data_dir) / "meta.json").exists():  # what the data is, also for a reused --data-dir
+        from edar_rl.data.format import EdarDataset
+
+        teleop_noise = float(EdarDataset(data_dir).meta.collection.get("teleop_noise_scale", 0.0))
     plan = _Plan(out=str(out), setting=setting, scale=scale, data_dir=str(Path(data_dir).resolve()),
                  tasks=tuple(task_list), episodes_per_task=int(episodes_per_task or sc["episodes_per_task"]),
                  eval_seed=1000, eval_workers=int(eval_workers), context_overrides=tuple(context_overrides),
@@ -586,11 +590,6 @@ def run_comparison(
         ordered.remove("raw_chunk")
     records += _run_cells(plan, [(v, s) for v in ordered for s in seeds], jobs)
     timings["total_s"] = time.perf_counter() - t_start
-    if (Path(plan.data_dir) / "meta.json").exists():  # what the data is, also for a reused --data-dir
-        from edar_rl.data.format import EdarDataset
-
-        teleop_noise = float(EdarDataset(plan.data_dir).meta.collection.get("teleop_noise_scale", 0.0))
-        config["teleop_noise"] = teleop_noise
     agg = aggregate_cells(records)
     machine = f"{os.uname().machine}, {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f} at the end"
     notes = (f"Setting `{setting}`, scale `{scale}`: {len(task_list)} tasks, {demos} scripted demonstrations per "

@@ -72,6 +72,14 @@ class CollectConfig:
     noise_std: float = 0.0
     teleop_noise_scale: float = 0.0
 
+    def __post_init__(self):
+        self.teleop_noise  # noqa: B018 - built to check the scale before any worker starts
+
+    @property
+    def teleop_noise(self) -> TeleopNoise:
+        """The expert's teleoperation-style perturbation (inactive at scale 0); the dataclass keeps only its scale."""
+        return TeleopNoise(scale=self.teleop_noise_scale)
+
     @property
     def attempts(self) -> int:
         if self.max_attempts_per_task is not None:
@@ -96,9 +104,9 @@ def _run_episode(env, task: str, attempt: int, cfg: CollectConfig) -> tuple[Tens
     ep_seed = _episode_seed(cfg.seed, task, attempt)
     env.set_seed(ep_seed)
     g = torch.Generator().manual_seed(ep_seed)
-    teleop = TeleopNoise(scale=cfg.teleop_noise_scale)
     traj = run_expert_episode(
-        env, episode_index=attempt, stop_on_success=True, noise_std=cfg.noise_std, generator=g, teleop_noise=teleop
+        env, episode_index=attempt, stop_on_success=True, noise_std=cfg.noise_std, generator=g,
+        teleop_noise=cfg.teleop_noise,
     )
     success = bool(traj["next", SUCCESS_KEY].any())
     keys = [STATE_KEY, SIM_STATE_KEY, ACTION_KEY, SUCCESS_KEY] + ([IMAGE_KEY] if cfg.render else [])
@@ -266,7 +274,6 @@ def collect_metaworld_demos(
         noise_std=float(noise_std),
         teleop_noise_scale=float(teleop_noise_scale),
     )
-    TeleopNoise(scale=cfg.teleop_noise_scale)  # a bad value fails here, before any worker starts
     shards_root = out_dir.with_name(out_dir.name + ".shards")
     shards_root.mkdir(parents=True, exist_ok=True)
     for stale in shards_root.glob(".*.tmp-*"):

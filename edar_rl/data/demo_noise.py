@@ -25,7 +25,7 @@ successful episodes.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import torch
 
@@ -39,7 +39,8 @@ TRANSLATION_DIMS = 3
 
 @dataclass(frozen=True)
 class TeleopNoise:
-    """The perturbation's parameters (stored in a dataset's ``meta.json`` by the collector).
+    """The perturbation's parameters (the collector stores ``scale`` in a dataset's ``meta.json``; the rest are
+    these defaults there).
 
     Args:
         scale: the one knob: multiplies the noise std, the pause and detour rates and the detour
@@ -82,11 +83,6 @@ class TeleopNoise:
     @property
     def active(self) -> bool:
         return self.scale > 0
-
-    def to_dict(self) -> dict:
-        d = asdict(self)
-        d["pause_steps"], d["detour_steps"] = list(self.pause_steps), list(self.detour_steps)
-        return d
 
     def start(self, generator: torch.Generator | None = None) -> TeleopNoiseState:
         """A fresh per-episode state drawing from ``generator``."""
