@@ -234,10 +234,14 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     out.mkdir(parents=True, exist_ok=True)
     data_dir = root / "sim_state" / "data"
     entries = []
+    done: dict[tuple, dict[str, Any]] = {}  # the default folder stands in several axes: bootstrap it once
     for cond in conditions(root):
         logger.info("%s: %s", cond.axis, cond.label)
-        entries.append(evaluate_condition(cond, tasks=list(DEFAULT_TASKS), episodes_per_task=args.episodes_per_task,
-                                          data_dir=data_dir, out=out))
+        key = (tuple(sorted((r, str(f)) for r, f in cond.cells.items())), cond.diagnostic)
+        if key not in done:
+            done[key] = evaluate_condition(cond, tasks=list(DEFAULT_TASKS), episodes_per_task=args.episodes_per_task,
+                                           data_dir=data_dir, out=out)
+        entries.append({**done[key], "axis": cond.axis, "value": cond.value, "label": cond.label})
     (out / "when_edar_helps.json").write_text(json.dumps(entries, indent=2, default=str))
     (out / "when_edar_helps.md").write_text(report_markdown(entries))
     _plot(entries, "stage-2 steps", out / "budget.png", xlabel="stage-2 (policy) training steps", log_x=True)
