@@ -141,12 +141,21 @@ VARIANTS: dict[str, Variant] = {
     "mlp": Variant("MLP chunked BC (peer)", None, "mlp"),
 }
 
+#: Stage-1 steps of the ``default`` scale. 1500 (the demo's size, recipes/config/demo.yaml) left both
+#: autoencoders under-fit: the training action MSE at 1500 steps is 9-11x its 6000-step value (still falling
+#: steeply), and that reconstruction floor, not the latent interface, cost the latent rows their success on
+#: tasks with millimetre success margins (benchmarks/RESULTS.md §1g). The paper trains 100k steps; 6000 is the
+#: longest stage 1 that keeps a cell inside ~10 min on one core. Pass ``--edar-override optim.steps=1500`` for
+#: the earlier budget (every result folder records its overrides).
+DEFAULT_STAGE1_STEPS = 6000
+
 #: Sizes: demos per task, stage-1 / stage-2 overrides (Hydra syntax), evaluation horizon.
-#: ``default`` are the 2-core sizes measured for recipes/config/demo.yaml.
+#: ``default`` are 2-core sizes: the demo's model presets and stage 2 (recipes/config/demo.yaml) with the longer
+#: stage 1 above.
 SCALES: dict[str, dict[str, Any]] = {
     "default": dict(
         demos_per_task=20, max_episode_steps=500, episodes_per_task=10,
-        edar=["model=cpu_small", "optim.steps=1500", "optim.batch_size=64", "data.chunk_size=16"],
+        edar=["model=cpu_small", f"optim.steps={DEFAULT_STAGE1_STEPS}", "optim.batch_size=64", "data.chunk_size=16"],
         policy=["policy=cpu_small", "+policy.backbone={hidden_dim:64,depth:3}", "policy_optim.steps=2500",
                 "policy_optim.batch_size=64", "policy.n_exec=8", "data.chunk_size=16"],
         mlp_hidden=256, mlp_depth=3,
@@ -219,6 +228,18 @@ class _Plan:
         return [f"context={self.setting}", *self.context_overrides, f"data.dir={self.data_dir}", f"seed={seed}",
                 "logger.tensorboard=false", "logger.progress=false"]
 
+    def stage1_overrides(self, edar_variant: str, seed: int, run: Path) -> list[str]:
+        """The ``train_edar`` overrides of one cell: the scale's, then the cell's, then the user's (which win)."""
+        return [*SCALES[self.scale]["edar"], *self.common(seed), f"model.variant={edar_variant}", f"out_dir={run}",
+                *self.edar_overrides]
+
+    def stage2_overrides(self, variant: str, seed: int, run: Path, edar_dir: str | None) -> list[str]:
+        """The ``train_policy`` overrides of one cell (the MLP peer reads the same config)."""
+        interface = VARIANTS[variant].interface
+        return [*SCALES[self.scale]["policy"], *self.common(seed),
+                f"policy.interface={'raw_chunk' if interface == 'mlp' else interface}", f"out_dir={run}",
+                *self.policy_overrides, *([f"edar_dir={edar_dir}"] if edar_dir is not None else [])]
+
 
 def _read(path: Path) -> Any:
     return json.loads(path.read_text())
@@ -243,21 +264,14 @@ def _train_cell(plan: _Plan, variant: str, seed: int) -> dict[str, Any]:
         run = cell / "edar"
         if not (run / "summary.json").exists():
             t0 = time.perf_counter()
-            cfg = compose_config("train_edar", [*SCALES[plan.scale]["edar"], *plan.common(seed),
-                                                f"model.variant={v.edar_variant}", f"out_dir={run}",
-                                                *plan.edar_overrides])
+            cfg = compose_config("train_edar", plan.stage1_overrides(v.edar_variant, seed, run))
             recipe_main("train-edar")(cfg)
             timings["train_edar_s"] = time.perf_counter() - t0
         edar_dir = str(run / "edar")
     run = cell / "policy"
     if not (run / "summary.json").exists():
         t0 = time.perf_counter()
-        interface = "raw_chunk" if v.interface == "mlp" else v.interface
-        over = [*SCALES[plan.scale]["policy"], *plan.common(seed), f"policy.interface={interface}",
-                f"out_dir={run}", *plan.policy_overrides]
-        if edar_dir is not None:
-            over.append(f"edar_dir={edar_dir}")
-        cfg = compose_config("train_policy", over)
+        cfg = compose_config("train_policy", plan.stage2_overrides(variant, seed, run, edar_dir))
         if v.interface == "mlp":
             train_mlp(cfg, hidden_dim=SCALES[plan.scale]["mlp_hidden"], depth=SCALES[plan.scale]["mlp_depth"])
         else:
@@ -317,7 +331,34 @@ def _build_feature_cache(plan: _Plan) -> float:
     return time.perf_counter() - t0
 
 
+def check_resumed_budgets(plan: _Plan, variant: str, seed: int) -> None:
+    """Refuse to resume a cell whose finished stage was trained for other steps than this run asks for.
+
+    A rerun skips finished stages by folder; without this a changed budget (``--edar-override optim.steps=N``,
+    or the default's stage 1 moving from 1500 to 6000 steps) would silently report the old checkpoints.
+    """
+    from edar_rl.cli import compose_config
+    from edar_rl.errors import ConfigError
+
+    cell = plan.cell_dir(variant, seed)
+    stages = []
+    if VARIANTS[variant].edar_variant is not None:
+        cfg = compose_config("train_edar", plan.stage1_overrides(VARIANTS[variant].edar_variant, seed, cell / "edar"))
+        stages.append(("stage 1", cell / "edar", int(cfg.optim.steps), "--edar-override optim.steps"))
+    cfg = compose_config("train_policy", plan.stage2_overrides(variant, seed, cell / "policy", None))
+    stages.append(("stage 2", cell / "policy", int(cfg.policy_optim.steps), "--policy-override policy_optim.steps"))
+    for stage, run, asked, flag in stages:
+        done = _read(run / "summary.json").get("steps") if (run / "summary.json").exists() else None
+        if done is not None and int(done) != asked:
+            raise ConfigError(
+                f"{run} holds a finished {stage} of {done} steps, but this run asks for {asked}: a rerun resumes by "
+                f"folder and would report the old checkpoints. Use a new --out, or pass {flag}={done} to resume "
+                f"that budget.")
+
+
 def _run_cells(plan: _Plan, cells: list[tuple[str, int]], jobs: int) -> list[dict[str, Any]]:
+    for c in cells:
+        check_resumed_budgets(plan, *c)
     todo = [c for c in cells if not (plan.cell_dir(*c) / "cell.json").exists()]
     for c in cells:
         if c not in todo:

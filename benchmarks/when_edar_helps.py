@@ -11,7 +11,8 @@ The folders, under ``--root`` (``benchmarks/results/compare``), and the commands
 (``PY="OMP_NUM_THREADS=1 MUJOCO_GL=egl .venv/bin/python benchmarks/compare_metaworld.py"``,
 ``D=--data-dir benchmarks/results/compare/sim_state/data``)::
 
-    sim_state                 $PY --seeds 0 1 2 --variants raw_chunk action_only edar no_future mlp --out .../sim_state
+    sim_state                 $PY --seeds 0 1 2 --variants raw_chunk action_only edar no_future mlp \\
+                                  --edar-override optim.steps=1500 --out .../sim_state
     sim_state_policy<N>       stage 2 at N steps (1000, 10000) on the default's stage-1 checkpoints (copied into
                               cells/<variant>/seed<k>/edar first, so only stage 2 retrains):
                               $PY --seeds 0 1 2 --variants raw_chunk action_only edar --no-floor $D \\
@@ -19,16 +20,20 @@ The folders, under ``--root`` (``benchmarks/results/compare``), and the commands
     sim_state_lambda<L>       $PY --seeds 0 1 2 --variants edar --no-floor $D --edar-override model.effect_weight=L
                               (λ = 0 is the default folder's ``no_future`` row, λ = 0.2 its ``edar`` row)
     sim_state_stage1_<N>      $PY --seeds 0 1 2 --variants edar action_only --no-floor $D --edar-override optim.steps=N
+                              (N = 6000, the comparison's default stage 1 since issue 20, and 10000)
     sim_state_teleop<S>       $PY --seeds 0 1 2 --variants raw_chunk action_only edar --teleop-noise S (its own data)
     images_effnet             $PY --setting images --seeds 0 1 2 --variants raw_chunk action_only edar mlp
 
+``sim_state`` was made with the earlier 1500-step stage 1 (the demo's; its rerun today needs
+``--edar-override optim.steps=1500``), and every condition but the stage-1 axis is measured on it: the
+stage-2, λ, demonstration and context axes vary one thing from that baseline.
 Rows a condition does not retrain come from the default folder (e.g. raw chunks for the λ runs: raw
 chunks have no stage 1); those pairs are on the same episodes and training seeds. A folder that is
 missing is reported as not run. Command::
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/when_edar_helps.py --out benchmarks/results/when_edar_helps
 
-Writes ``when_edar_helps.{json,md}``, ``budget.png`` and ``lambda.png``; the diagnostics under
+Writes ``when_edar_helps.{json,md}``, ``budget.png``, ``stage1.png`` and ``lambda.png``; the diagnostics under
 ``diagnostic/`` (skipped on a rerun when present).
 """
 
@@ -71,11 +76,12 @@ def conditions(root: Path) -> list[Condition]:
     for steps in (1000, 10000):
         f = root / f"sim_state_policy{steps}" / "cells"
         out.append(Condition("stage-2 steps", steps, f"{steps / 1000:g}k", {r: f / r for r in ROWS}))
-    out.append(Condition("stage-1 steps", 1500, "default (1.5k)", dict(base), diagnostic=True))
-    f = root / "sim_state_stage1_10000" / "cells"
-    out.append(Condition("stage-1 steps", 10000, "10k", {"raw_chunk": default / "raw_chunk",
-                                                          "action_only": f / "action_only", "edar": f / "edar"},
-                         diagnostic=True))
+    out.append(Condition("stage-1 steps", 1500, "1.5k (earlier default)", dict(base), diagnostic=True))
+    for steps, label in ((6000, "6k (default)"), (10000, "10k")):
+        f = root / f"sim_state_stage1_{steps}" / "cells"
+        out.append(Condition("stage-1 steps", steps, label, {"raw_chunk": default / "raw_chunk",
+                                                             "action_only": f / "action_only", "edar": f / "edar"},
+                             diagnostic=True))
     for lam in (0.0, 0.05, 0.2, 1.0):
         named = [root / f"sim_state_lambda{name}" / "cells" / "edar" for name in (f"{lam:g}", f"{lam}")]  # 1 or 1.0
         edar = {0.0: default / "no_future", 0.2: default / "edar"}.get(
@@ -168,7 +174,8 @@ def report_markdown(entries: list[dict[str, Any]]) -> str:
              "paired difference (points, 95% bootstrap interval over (seed, episode) units within tasks) against "
              "raw chunks and action-only latents, and, where stage 1 changes, the environment-dependence "
              "diagnostic (EDAR / action-only median matched-pair distance, mean ± std over seeds; > 1: EDAR "
-             "separates same-action pairs by scene).", "",
+             "separates same-action pairs by scene). Every condition but the stage-1 axis is measured on the "
+             "1.5k-step stage 1 (the comparison's default before it moved to 6k).", "",
              "| axis | condition | raw chunks | action-only | EDAR | EDAR − raw | EDAR − action-only | seeds | diagnostic |",
              "|---|---|---:|---:|---:|---:|---:|---:|---:|"]
     for e in entries:
@@ -245,6 +252,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     (out / "when_edar_helps.json").write_text(json.dumps(entries, indent=2, default=str))
     (out / "when_edar_helps.md").write_text(report_markdown(entries))
     _plot(entries, "stage-2 steps", out / "budget.png", xlabel="stage-2 (policy) training steps", log_x=True)
+    _plot(entries, "stage-1 steps", out / "stage1.png", xlabel="stage-1 (autoencoder) training steps; raw chunks: "
+          "no stage 1", log_x=True)
     _plot(entries, "λ", out / "lambda.png", xlabel="λ (future-prediction weight; raw chunks and action-only: no λ)",
           log_x=False)
     sys.stdout.write(report_markdown(entries))

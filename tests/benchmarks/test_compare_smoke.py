@@ -128,6 +128,42 @@ def test_toy_images_comparison_with_parallel_cells(tmp_path):
     assert "feature cache" in (out / "results.md").read_text()
 
 
+@pytest.mark.parametrize(("user", "steps"), [((), 6000), (("optim.steps=1500",), 1500)])
+def test_default_stage1_budget_and_user_override(user, steps, tmp_path):
+    """The default comparison trains stage 1 for 6000 steps (1500 left both autoencoders 9-11x above their
+    reconstruction error at 6000, RESULTS §1g); ``--edar-override optim.steps=...`` still wins."""
+    from edar_rl.cli import compose_config
+
+    plan = cm._Plan(out=str(tmp_path), setting="sim_state", scale="default", data_dir="/nonexistent",
+                    tasks=("reach-v3",), episodes_per_task=1, eval_seed=1000, eval_workers=1,
+                    context_overrides=(), edar_overrides=user, policy_overrides=())
+    for variant in ("action_only", "edar"):
+        cfg = compose_config("train_edar", plan.stage1_overrides(variant, 0, tmp_path / "edar"))
+        assert cfg.optim.steps == steps and cfg.model.variant == variant and cfg.model.preset == "cpu_small"
+
+
+def test_resume_refuses_a_cell_trained_for_another_budget(tmp_path):
+    """A rerun in a folder made with the earlier 1500-step stage 1 must not report those checkpoints as 6000."""
+    from edar_rl.errors import ConfigError
+
+    def plan(edar=(), policy=()):
+        return cm._Plan(out=str(tmp_path), setting="sim_state", scale="default", data_dir="/nonexistent",
+                        tasks=("reach-v3",), episodes_per_task=1, eval_seed=1000, eval_workers=1,
+                        context_overrides=(), edar_overrides=edar, policy_overrides=policy)
+
+    cell = tmp_path / "cells" / "edar" / "seed0"
+    (cell / "edar").mkdir(parents=True)
+    (cell / "edar" / "summary.json").write_text(json.dumps({"steps": 1500}))
+    with pytest.raises(ConfigError, match=r"1500 steps, but this run asks for 6000.*optim\.steps=1500"):
+        cm.check_resumed_budgets(plan(), "edar", 0)
+    cm.check_resumed_budgets(plan(edar=("optim.steps=1500",)), "edar", 0)  # the same budget resumes
+    cm.check_resumed_budgets(plan(), "raw_chunk", 0)  # nothing finished there: nothing to check
+    (cell / "policy").mkdir()
+    (cell / "policy" / "summary.json").write_text(json.dumps({"steps": 2500}))
+    with pytest.raises(ConfigError, match="stage 2 of 2500 steps, but this run asks for 1000"):
+        cm.check_resumed_budgets(plan(edar=("optim.steps=1500",), policy=("policy_optim.steps=1000",)), "edar", 0)
+
+
 @pytest.mark.parametrize("scale", sorted(cm.SCALES))
 @pytest.mark.parametrize("setting", ["sim_state", "images"])
 def test_scale_overrides_compose(scale, setting):

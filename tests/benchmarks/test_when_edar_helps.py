@@ -34,6 +34,9 @@ def root(tmp_path):
         _cell(default, "edar", s, [0, 1, 0, 0], [1, 1, 1, 1])
         _cell(default, "no_future", s, [1, 1, 1, 1], [0, 0, 0, 0])
     _cell(tmp_path / "sim_state_lambda1.0" / "cells", "edar", 0, [1, 1, 1, 1], [1, 1, 1, 1])  # "1.0" as the shell wrote it
+    longer = tmp_path / "sim_state_stage1_6000" / "cells"
+    for v in ("action_only", "edar"):
+        _cell(longer, v, 0, [1, 1, 1, 1], [1, 1, 0, 0])
     short = tmp_path / "sim_state_policy1000" / "cells"
     for v in w.ROWS:
         _cell(short, v, 0, [1, 0, 0, 0], [0, 0, 0, 0])
@@ -57,6 +60,11 @@ def test_report_rows_pairs_and_missing_conditions(root, tmp_path, capsys):
     assert by[("λ", 0.2)]["rows"]["edar"]["groups_mean"]["mean"] == pytest.approx(62.5)
     # conditions without folders are reported as not run, and a one-seed condition says so
     assert by[("stage-2 steps", 10000)]["missing"] == list(w.ROWS)
+    # a longer stage 1 retrains both autoencoders; raw chunks (no stage 1) come from the default folder
+    six = by[("stage-1 steps", 6000)]
+    assert six["label"] == "6k (default)" and six["rows"]["edar"]["groups_mean"]["mean"] == pytest.approx(75.0)
+    assert six["rows"]["raw_chunk"]["seeds"] == [0, 1] and six["cells"]["raw_chunk"].endswith("sim_state/cells/raw_chunk")
+    assert by[("stage-1 steps", 10000)]["missing"] == ["action_only", "edar"]
     assert by[("λ", 0.05)]["missing"] == ["edar"]
     assert by[("λ", 1.0)]["rows"]["edar"]["groups_mean"]["mean"] == pytest.approx(100.0)
     one = by[("stage-2 steps", 1000)]
@@ -65,6 +73,7 @@ def test_report_rows_pairs_and_missing_conditions(root, tmp_path, capsys):
     assert "| λ | λ = 0.05 | not run (edar missing) |" in md
     assert "| stage-2 steps | default (2.5k) | 62.5 ± 0.0 | 50.0 ± 0.0 | 62.5 ± 0.0 | +0.0 [" in md
     assert (tmp_path / "out" / "budget.png").stat().st_size > 0 and (tmp_path / "out" / "lambda.png").exists()
+    assert (tmp_path / "out" / "stage1.png").stat().st_size > 0
     assert json.loads((tmp_path / "out" / "when_edar_helps.json").read_text())[0]["label"] == "default (2.5k)"
     # no stage-1 checkpoints in these cells: no diagnostic, not a crash
     assert by[("λ", 0.2)]["diagnostic"] is None
