@@ -5,7 +5,7 @@ seed 0), the same context (``--setting``), the same policy backbone, the same tr
 and the same evaluation episodes (episode ``i`` of a task: goal ``i``, seed ``1000 + i``).
 Training seeds vary the initialisation and the minibatch order only.
 
-Variants (``--variants``, default all):
+Variants (``--variants``; default ``raw_chunk action_only edar no_future mlp``, the other ablations by name):
 
 =================  ===========================================================================
 ``raw_chunk``      flow policy predicting the raw normalised ``[H, A]`` chunk (the paper's
@@ -24,7 +24,7 @@ Variants (``--variants``, default all):
 
 Commands::
 
-    # the default comparison (privileged state, 10 tasks, 3 seeds, all variants)
+    # the default comparison (privileged state, 10 tasks, 3 seeds, the five default rows; ~1 h on 2 cores)
     OMP_NUM_THREADS=1 MUJOCO_GL=egl .venv/bin/python benchmarks/compare_metaworld.py \\
         --setting sim_state --seeds 0 1 2 --out benchmarks/results/compare/sim_state
     # the paper's observation setting (two corner views through the frozen ImageNet EfficientNet-Lite0 + proprio;
@@ -79,6 +79,8 @@ __all__ = [
     "TASK_SET_RATIONALE",
     "VARIANTS",
     "SCALES",
+    "DEFAULT_VARIANTS",
+    "DEFAULT_STAGE1_STEPS",
     "Variant",
     "MLPChunkPolicy",
     "MLPAgent",
@@ -140,6 +142,10 @@ VARIANTS: dict[str, Variant] = {
     "two_decoders": Variant("EDAR, two decoders", "two_decoders", "latent"),
     "mlp": Variant("MLP chunked BC (peer)", None, "mlp"),
 }
+
+#: What ``--variants`` runs when not given: the three interfaces, the λ = 0 ablation and the peer. The other
+#: three ablations are named explicitly: with the 6000-step stage 1 all eight rows take ~1.6 h on two cores.
+DEFAULT_VARIANTS: tuple[str, ...] = ("raw_chunk", "action_only", "edar", "no_future", "mlp")
 
 #: Stage-1 steps of the ``default`` scale. 1500 (the demo's size, recipes/config/demo.yaml) left both
 #: autoencoders under-fit: the training action MSE at 1500 steps is 9-11x its 6000-step value (still falling
@@ -512,7 +518,7 @@ def run_comparison(
     setting: str = "sim_state",
     tasks: Sequence[str] | str = DEFAULT_TASKS,
     seeds: Sequence[int] = (0, 1, 2),
-    variants: Sequence[str] = tuple(VARIANTS),
+    variants: Sequence[str] = DEFAULT_VARIANTS,
     scale: str = "default",
     episodes_per_task: int | None = None,
     demos_per_task: int | None = None,
@@ -676,7 +682,8 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
     p.add_argument("--tasks", nargs="+", default=list(DEFAULT_TASKS),
                    help="task names or one set name (MT10, MT50, easy, ...); default: DEFAULT_TASKS")
     p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
-    p.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
+    p.add_argument("--variants", nargs="+", default=list(DEFAULT_VARIANTS), choices=list(VARIANTS),
+                   help=f"rows to run (default: {' '.join(DEFAULT_VARIANTS)})")
     p.add_argument("--scale", choices=list(SCALES), default="default")
     p.add_argument("--episodes-per-task", type=int, default=None)
     p.add_argument("--demos-per-task", type=int, default=None)
