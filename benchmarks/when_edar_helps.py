@@ -11,23 +11,25 @@ The folders, under ``--root`` (``benchmarks/results/compare``), and the commands
 (``PY="OMP_NUM_THREADS=1 MUJOCO_GL=egl .venv/bin/python benchmarks/compare_metaworld.py"``,
 ``D=--data-dir benchmarks/results/compare/sim_state/data``)::
 
-    sim_state                 $PY --seeds 0 1 2 --variants raw_chunk action_only edar no_future mlp \\
-                                  --edar-override optim.steps=1500 --out .../sim_state
-    sim_state_policy<N>       stage 2 at N steps (1000, 10000) on the default's stage-1 checkpoints (copied into
+    sim_state                 the default comparison (stage 1 6000 steps):
+                              $PY --seeds 0 1 2 --out .../sim_state (its data/ is every condition's dataset)
+    sim_state_stage1_1500     the same with the earlier 1500-step stage 1, the baseline of every other axis:
+                              $PY --seeds 0 1 2 $D --edar-override optim.steps=1500 --out .../sim_state_stage1_1500
+    sim_state_policy<N>       stage 2 at N steps (1000, 10000) on the baseline's stage-1 checkpoints (copied into
                               cells/<variant>/seed<k>/edar first, so only stage 2 retrains):
                               $PY --seeds 0 1 2 --variants raw_chunk action_only edar --no-floor $D \\
-                                  --policy-override policy_optim.steps=N --out .../sim_state_policyN
-    sim_state_lambda<L>       $PY --seeds 0 1 2 --variants edar --no-floor $D --edar-override model.effect_weight=L
-                              (λ = 0 is the default folder's ``no_future`` row, λ = 0.2 its ``edar`` row)
-    sim_state_stage1_<N>      $PY --seeds 0 1 2 --variants edar action_only --no-floor $D --edar-override optim.steps=N
-                              (N = 6000, the comparison's default stage 1 since issue 20, and 10000)
-    sim_state_teleop<S>       $PY --seeds 0 1 2 --variants raw_chunk action_only edar --teleop-noise S (its own data)
-    images_effnet             $PY --setting images --seeds 0 1 2 --variants raw_chunk action_only edar mlp
+                                  --edar-override optim.steps=1500 --policy-override policy_optim.steps=N
+    sim_state_lambda<L>       $PY --seeds 0 1 2 --variants edar --no-floor $D \\
+                                  --edar-override optim.steps=1500 model.effect_weight=L
+                              (λ = 0 is the baseline's ``no_future`` row, λ = 0.2 its ``edar`` row)
+    sim_state_stage1_10000    $PY --seeds 0 1 2 --variants edar action_only --no-floor $D --edar-override optim.steps=10000
+                              (6000 is the default folder, 1500 the baseline)
+    sim_state_teleop<S>       $PY --seeds 0 1 2 --variants raw_chunk action_only edar --teleop-noise S \\
+                                  --edar-override optim.steps=1500 (its own data)
+    images_effnet             $PY --setting images --seeds 0 1 2 --variants raw_chunk action_only edar mlp \\
+                                  --edar-override optim.steps=1500
 
-``sim_state`` was made with the earlier 1500-step stage 1 (the demo's; its rerun today needs
-``--edar-override optim.steps=1500``), and every condition but the stage-1 axis is measured on it: the
-stage-2, λ, demonstration and context axes vary one thing from that baseline.
-Rows a condition does not retrain come from the default folder (e.g. raw chunks for the λ runs: raw
+Rows a condition does not retrain come from the baseline folder (e.g. raw chunks for the λ runs: raw
 chunks have no stage 1); those pairs are on the same episodes and training seeds. A folder that is
 missing is reported as not run. Command::
 
@@ -56,6 +58,8 @@ logger = logging.getLogger(__name__)
 ROWS = ("raw_chunk", "action_only", "edar")
 LABELS = {"raw_chunk": "raw chunks", "action_only": "action-only", "edar": "EDAR"}
 GROUPS = ("easy", "medium", "hard", "very_hard")
+#: The folder of the comparison with its earlier 1500-step stage 1 (``sim_state`` is today's default, 6000).
+BASELINE = "sim_state_stage1_1500"
 
 
 @dataclass
@@ -70,15 +74,16 @@ class Condition:
 
 
 def conditions(root: Path) -> list[Condition]:
-    default = root / "sim_state" / "cells"
+    # the baseline every axis but stage 1 varies from: the comparison as it was with the 1500-step stage 1
+    default = root / BASELINE / "cells"
     base = {r: default / r for r in ROWS}
     out = [Condition("stage-2 steps", 2500, "default (2.5k)", dict(base))]
     for steps in (1000, 10000):
         f = root / f"sim_state_policy{steps}" / "cells"
         out.append(Condition("stage-2 steps", steps, f"{steps / 1000:g}k", {r: f / r for r in ROWS}))
     out.append(Condition("stage-1 steps", 1500, "1.5k (earlier default)", dict(base), diagnostic=True))
-    for steps, label in ((6000, "6k (default)"), (10000, "10k")):
-        f = root / f"sim_state_stage1_{steps}" / "cells"
+    for steps, folder, label in ((6000, "sim_state", "6k (default)"), (10000, "sim_state_stage1_10000", "10k")):
+        f = root / folder / "cells"
         out.append(Condition("stage-1 steps", steps, label, {"raw_chunk": default / "raw_chunk",
                                                              "action_only": f / "action_only", "edar": f / "edar"},
                              diagnostic=True))
@@ -241,7 +246,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     out.mkdir(parents=True, exist_ok=True)
     data_dir = root / "sim_state" / "data"
     entries = []
-    done: dict[tuple, dict[str, Any]] = {}  # the default folder stands in several axes: bootstrap it once
+    done: dict[tuple, dict[str, Any]] = {}  # the baseline folder stands in several axes: bootstrap it once
     for cond in conditions(root):
         logger.info("%s: %s", cond.axis, cond.label)
         key = (tuple(sorted((r, str(f)) for r, f in cond.cells.items())), cond.diagnostic)

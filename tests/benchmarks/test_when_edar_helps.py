@@ -27,14 +27,14 @@ def _cell(cells: Path, variant: str, seed: int, reach: list[int], push: list[int
 
 @pytest.fixture()
 def root(tmp_path):
-    default = tmp_path / "sim_state" / "cells"
+    default = tmp_path / w.BASELINE / "cells"  # the 1500-step stage 1 every axis but stage 1 varies from
     for s in (0, 1):
         _cell(default, "raw_chunk", s, [1, 1, 1, 0], [1, 0, 1, 0])
         _cell(default, "action_only", s, [1, 1, 0, 0], [1, 0, 1, 0])
         _cell(default, "edar", s, [0, 1, 0, 0], [1, 1, 1, 1])
         _cell(default, "no_future", s, [1, 1, 1, 1], [0, 0, 0, 0])
     _cell(tmp_path / "sim_state_lambda1.0" / "cells", "edar", 0, [1, 1, 1, 1], [1, 1, 1, 1])  # "1.0" as the shell wrote it
-    longer = tmp_path / "sim_state_stage1_6000" / "cells"
+    longer = tmp_path / "sim_state" / "cells"  # today's default: stage 1 at 6000 steps
     for v in ("action_only", "edar"):
         _cell(longer, v, 0, [1, 1, 1, 1], [1, 1, 0, 0])
     short = tmp_path / "sim_state_policy1000" / "cells"
@@ -63,7 +63,7 @@ def test_report_rows_pairs_and_missing_conditions(root, tmp_path, capsys):
     # a longer stage 1 retrains both autoencoders; raw chunks (no stage 1) come from the default folder
     six = by[("stage-1 steps", 6000)]
     assert six["label"] == "6k (default)" and six["rows"]["edar"]["groups_mean"]["mean"] == pytest.approx(75.0)
-    assert six["rows"]["raw_chunk"]["seeds"] == [0, 1] and six["cells"]["raw_chunk"].endswith("sim_state/cells/raw_chunk")
+    assert six["rows"]["raw_chunk"]["seeds"] == [0, 1] and six["cells"]["raw_chunk"].endswith(f"{w.BASELINE}/cells/raw_chunk")
     assert by[("stage-1 steps", 10000)]["missing"] == ["action_only", "edar"]
     assert by[("λ", 0.05)]["missing"] == ["edar"]
     assert by[("λ", 1.0)]["rows"]["edar"]["groups_mean"]["mean"] == pytest.approx(100.0)
