@@ -24,7 +24,7 @@ Variants (``--variants``; default ``raw_chunk action_only edar no_future mlp``, 
 
 Commands::
 
-    # the default comparison (privileged state, 10 tasks, 3 seeds, the five default rows; ~1 h on 2 cores)
+    # the default comparison (privileged state, 10 tasks, 3 seeds, the five default rows; about 50 min on 2 cores)
     OMP_NUM_THREADS=1 MUJOCO_GL=egl .venv/bin/python benchmarks/compare_metaworld.py \\
         --setting sim_state --seeds 0 1 2 --out benchmarks/results/compare/sim_state
     # the paper's observation setting (two corner views through the frozen ImageNet EfficientNet-Lite0 + proprio;
