@@ -148,7 +148,7 @@ VARIANTS: dict[str, Variant] = {
 DEFAULT_VARIANTS: tuple[str, ...] = ("raw_chunk", "action_only", "edar", "no_future", "mlp")
 
 #: Stage-1 steps of the ``default`` scale. 1500 (the demo's size, recipes/config/demo.yaml) left both
-#: autoencoders under-fit: the training action MSE at 1500 steps is 9-11x its 6000-step value (still falling
+#: autoencoders under-fit: the training action MSE at 1500 steps is ~6x its 6000-step value (still falling
 #: steeply), and that reconstruction floor, not the latent interface, cost the latent rows their success on
 #: tasks with millimetre success margins (benchmarks/RESULTS.md §1g). The paper trains 100k steps; 6000 is the
 #: longest stage 1 that keeps a cell inside ~10 min on one core. Pass ``--edar-override optim.steps=1500`` for

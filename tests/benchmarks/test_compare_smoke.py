@@ -130,7 +130,7 @@ def test_toy_images_comparison_with_parallel_cells(tmp_path):
 
 @pytest.mark.parametrize(("user", "steps"), [((), 6000), (("optim.steps=1500",), 1500)])
 def test_default_stage1_budget_and_user_override(user, steps, tmp_path):
-    """The default comparison trains stage 1 for 6000 steps (1500 left both autoencoders 9-11x above their
+    """The default comparison trains stage 1 for 6000 steps (1500 left both autoencoders ~6x above their
     reconstruction error at 6000, RESULTS §1g); ``--edar-override optim.steps=...`` still wins."""
     from edar_rl.cli import compose_config
 
