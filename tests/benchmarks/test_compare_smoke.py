@@ -118,11 +118,13 @@ def test_toy_images_comparison_with_parallel_cells(tmp_path):
                             variants=["raw_chunk", "edar", "no_future"], eval_workers=0, jobs=2, floor=None)
     assert [c["variant"] for c in res["cells"]] == ["raw_chunk", "edar", "no_future"]  # the last two in a pool
     assert res["timings"]["feature_cache_s"] > 0
-    from edar_rl.cli import compose_config
-    from edar_rl.pipeline import feature_cache_dir
-    from edar_rl.recipes.utils import make_context_spec
+    from omegaconf import OmegaConf
 
-    spec = make_context_spec(compose_config("train_edar", [*cm.SCALES["toy"]["edar"], "context=images"]).context)
+    from edar_rl.cli import compose_config
+    from edar_rl.pipeline import ContextSpec, feature_cache_dir
+
+    cfg = compose_config("train_edar", [*cm.SCALES["toy"]["edar"], "context=images"])
+    spec = ContextSpec.from_config(OmegaConf.to_container(cfg.context, resolve=True))  # the library, as the harness
     manifest = json.loads((feature_cache_dir(out / "data", spec) / "manifest.json").read_text())
     assert manifest["complete"] and manifest["frames_done"] == manifest["num_frames"]
     assert "feature cache" in (out / "results.md").read_text()
