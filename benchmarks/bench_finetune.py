@@ -20,7 +20,7 @@ worth that budget, and SAC from scratch on raw actions; success against env step
 evaluation episodes; writes ``bench_finetune_rl.{json,md,png}``::
 
     OMP_NUM_THREADS=1 MUJOCO_GL=egl .venv/bin/python benchmarks/bench_finetune.py --rl --work-dir /tmp/bench_ft_rl \
-        --seeds 0 1 2 --env-steps 50000       # the full run: 3 tasks x 3 seeds x 5 methods
+        --seeds 0 1 2 --env-steps 50000 --jobs 2 --workers 1   # the full run: 3 tasks x 3 seeds x 5 methods
 
 Every stage reuses its output in ``--work-dir`` (a rerun resumes); the numbers are the
 evaluation's, nothing is timed except the wall clock of each stage.
@@ -35,10 +35,13 @@ import os
 import platform
 import sys
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from tqdm import tqdm  # noqa: E402
 
 from edar_rl.cli import main as cli  # noqa: E402
 
@@ -142,7 +145,7 @@ RL_TASK_RATIONALE = (
     "0/40%, while at the default budget only reach (30%) and shelf-place (57%) are (every other task >= 90%). "
     "The tasks are then chosen by a fixed rule on the starting agent's own 10-episode evaluation (500-step "
     "horizon), before any RL: the three whose success is in [10%, 60%], nearest to 35% (the middle of the band), "
-    "ties in the comparison's task order."
+    "ties in the order of the evaluation's per-task table (alphabetical)."
 )
 
 
@@ -216,10 +219,130 @@ def _rollout_run(a: argparse.Namespace, agent_dir: Path, data_dir: Path, task: s
             "wall_s": time.perf_counter() - t0}
 
 
+def _run_dir(work: Path, task: str, method: str, seed: int) -> Path:
+    return work / "rl" / task / method / f"seed{seed}"
+
+
+def _depends_on(method: str, methods: Sequence[str]) -> list[str]:
+    """The runs of the same task and seed that ``method`` must wait for.
+
+    Self-imitation and AWR read the starting policy's evaluation (success, mean episode length)
+    from the noise run's record at env step 0, and AWR reuses the rollouts self-imitation collects
+    (one rollout folder per task and seed): run in parallel, they would race on it.
+    """
+    needs = {"self_imitation": ["latent_sac_noise"], "awr": ["latent_sac_noise", "self_imitation"]}
+    return [m for m in needs.get(method, []) if m in methods]
+
+
+def rl_run(a: argparse.Namespace, agent_dir: Path, data_dir: Path, task: str, method: str, seed: int, work: Path,
+           agent=None) -> dict:
+    """One (task, method, seed) run of the --rl comparison; its record is written to ``bench_run.json``.
+
+    Top-level (picklable) so that ``--jobs`` can run it in a spawned process; a finished run is read back.
+    """
+    run = _run_dir(work, task, method, seed)
+    done = run / "bench_run.json"
+    if done.exists():
+        return json.loads(done.read_text())
+    if method in ("self_imitation", "awr"):
+        # the starting policy's evaluation: the noise run's at env step 0 (a = 0 is z_0 = 0)
+        noise = _run_dir(work, task, "latent_sac_noise", seed) / "bench_run.json"
+        first = json.loads(noise.read_text())["evals"][0] if noise.exists() else {}
+        start, length = first.get("success_rate"), first.get("env_steps_mean", a.max_steps)
+        if start is None:
+            b = argparse.Namespace(**{**vars(a), "tasks": [task]})
+            start = evaluate(agent_dir, work / "rl" / task / "eval_start", b)[task]["success_rate"]
+        record = _rollout_run(a, agent_dir, data_dir, task, method, seed, run, start, length)
+    else:
+        if agent is None and method != "sac_raw":
+            from edar_rl.pipeline import Agent
+
+            agent = Agent.from_pretrained(agent_dir)
+        s = _sac_run(a, agent, task, method, seed, run)
+        record = {"env_steps": s["env_steps"], "updates": s["updates"], "evals": s["evals"], "wall_s": s["wall_s"]}
+    record["load_after"] = _load()
+    done.parent.mkdir(parents=True, exist_ok=True)
+    done.write_text(json.dumps(record, indent=2))
+    return record
+
+
+def _run_all(a: argparse.Namespace, agent_dir: Path, data_dir: Path, work: Path) -> None:
+    """Every (task, method, seed) run not finished yet: in order, or ``--jobs`` at a time in spawned processes.
+
+    The records do not depend on the schedule: each run is seeded on its own, and the runs that
+    read another's output (:func:`_depends_on`) start only once it is written.
+    """
+    todo = [(t, m, s) for t in a.tasks for m in a.rl_methods for s in a.seeds
+            if not (_run_dir(work, t, m, s) / "bench_run.json").exists()]
+    if a.jobs <= 1 or len(todo) <= 1:
+        from edar_rl.pipeline import Agent
+
+        agent = Agent.from_pretrained(agent_dir)
+        for task, method, seed in tqdm(todo, desc="runs", unit="run", disable=not todo):
+            rl_run(a, agent_dir, data_dir, task, method, seed, work, agent=agent)
+        return
+    import multiprocessing as mp
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+
+    pending, running = list(todo), {}
+    finished = {(t, m, s) for t in a.tasks for m in a.rl_methods for s in a.seeds} - set(todo)
+    with ProcessPoolExecutor(max_workers=a.jobs, mp_context=mp.get_context("spawn")) as pool, \
+            tqdm(total=len(todo), desc=f"runs ({a.jobs} jobs)", unit="run") as bar:
+        while pending or running:
+            ready = [i for i in pending if all((i[0], m, i[2]) in finished for m in _depends_on(i[1], a.rl_methods))]
+            for item in ready:
+                if len(running) >= a.jobs:
+                    break
+                pending.remove(item)
+                running[pool.submit(rl_run, a, agent_dir, data_dir, *item, work)] = item
+            done, _ = wait(running, return_when=FIRST_COMPLETED)
+            for fut in done:
+                item = running.pop(fut)
+                fut.result()
+                finished.add(item)
+                bar.set_postfix_str("{} {} seed {}".format(*item))
+                bar.update()
+
+
+def _scalar_log(run: Path, name: str) -> list[tuple[int, float]]:
+    """``(env step, value)`` rows of one of a SAC run's CSV scalars (``logs/scalars/train/<name>.csv``)."""
+    path = run / "logs" / "scalars" / "train" / f"{name}.csv"
+    if not path.exists():
+        return []
+    rows = [line.split(",") for line in path.read_text().splitlines() if line.strip()]
+    return [(int(float(r[0])), float(r[1])) for r in rows if r[0][:1].isdigit()]
+
+
+def sac_diagnostics(run: Path) -> dict:
+    """What a SAC run's own logs say about where it stands at its end (read after the run, nothing re-run).
+
+    ``alpha`` and ``entropy`` (of the stochastic actor's sampled actions, nats, against the target
+    ``-A``), from the last update, say how far the temperature has come down, i.e. whether the actor is still exploring
+    near-uniformly; ``train_success_*`` is the success of the training episodes (stochastic actor)
+    in the first and last quarter of them, beside the deterministic evaluation.
+    """
+    out: dict = {}
+    summary, actor = run / "summary.json", run / "actor" / "config.json"
+    last = json.loads(summary.read_text()).get("train", {}) if summary.exists() else {}  # the last update's losses
+    for name in ("alpha", "entropy", "loss_qvalue"):
+        if name in last:
+            out[f"{name}_final"] = last[name]
+    episodes = [v for _, v in _scalar_log(run, "episode_success")]
+    if len(episodes) >= 4:
+        q = len(episodes) // 4
+        out["train_episodes"] = len(episodes)
+        out["train_success_first_quarter"] = sum(episodes[:q]) / q
+        out["train_success_last_quarter"] = sum(episodes[-q:]) / q
+    if summary.exists() and actor.exists():
+        target = json.loads(summary.read_text())["config"]["target_entropy"]
+        dim = len(json.loads(actor.read_text())["config"]["high"])
+        out["action_dim"] = dim
+        out["target_entropy"] = -float(dim) if target == "auto" else float(target)  # SACLoss's "auto": -A
+    return out
+
+
 def rl_comparison(a: argparse.Namespace, work: Path) -> dict:
     import statistics
-
-    from edar_rl.pipeline import Agent
 
     t0 = time.perf_counter()
     if a.agent_dir:
@@ -232,31 +355,14 @@ def rl_comparison(a: argparse.Namespace, work: Path) -> dict:
         a.tasks = pick_tasks(start_eval)
         logger.info("tasks (starting success in %s, nearest its middle): %s", RL_TASK_BAND, a.tasks)
     seconds = {"starting agent": time.perf_counter() - t0}
-    agent = Agent.from_pretrained(agent_dir)
+    _run_all(a, agent_dir, data_dir, work)
     runs: dict[str, dict[str, dict[str, dict]]] = {}
     for task in a.tasks:
         for method in a.rl_methods:
             for seed in a.seeds:
-                run = work / "rl" / task / method / f"seed{seed}"
-                done = run / "bench_run.json"
-                if done.exists():
-                    record = json.loads(done.read_text())
-                else:
-                    if method in ("self_imitation", "awr"):
-                        # the starting policy's evaluation: the noise run's at env step 0 (a = 0 is z_0 = 0)
-                        first = runs.get(task, {}).get("latent_sac_noise", {}).get(str(seed), {}).get("evals", [{}])[0]
-                        start, length = first.get("success_rate"), first.get("env_steps_mean", a.max_steps)
-                        if start is None:
-                            b = argparse.Namespace(**{**vars(a), "tasks": [task]})
-                            start = evaluate(agent_dir, work / "rl" / task / "eval_start", b)[task]["success_rate"]
-                        record = _rollout_run(a, agent_dir, data_dir, task, method, seed, run, start, length)
-                    else:
-                        s = _sac_run(a, agent, task, method, seed, run)
-                        record = {"env_steps": s["env_steps"], "updates": s["updates"], "evals": s["evals"],
-                                  "wall_s": s["wall_s"]}
-                    record["load_after"] = _load()
-                    done.parent.mkdir(parents=True, exist_ok=True)
-                    done.write_text(json.dumps(record, indent=2))
+                record = json.loads((_run_dir(work, task, method, seed) / "bench_run.json").read_text())
+                if method not in ("self_imitation", "awr"):
+                    record["diagnostics"] = sac_diagnostics(_run_dir(work, task, method, seed))
                 runs.setdefault(task, {}).setdefault(method, {})[str(seed)] = record
                 logger.info("%s %s seed %d: %s -> %s (%d env steps)", task, method, seed,
                             record["evals"][0]["success_rate"], record["evals"][-1]["success_rate"],
@@ -308,6 +414,40 @@ def rl_markdown(result: dict) -> str:
     for method, pairs in means.items():
         st, fi = sum(p[0] for p in pairs) / len(pairs), sum(p[1] for p in pairs) / len(pairs)
         lines.append(f"| {RL_METHODS.get(method, method)} | {100 * st:.1f}% | {100 * fi:.1f}% | {100 * (fi - st):+.1f} |")
+    raw = means.get("sac_raw")
+    raw_final = sum(p[1] for p in raw) / len(raw) if raw else None
+    lines += ["", "Issue 17's target: +25 points of mean success over the tasks, and above SAC from scratch at the "
+              "same env steps."]
+    for method in ("latent_sac_noise", "latent_sac_latent"):
+        if method in means:
+            pairs = means[method]
+            st, fi = sum(p[0] for p in pairs) / len(pairs), sum(p[1] for p in pairs) / len(pairs)
+            verdict = "met" if 100 * (fi - st) >= 25 and (raw_final is None or fi > raw_final) else "not met"
+            vs_raw = f", {100 * (fi - raw_final):+.1f} vs SAC from scratch" if raw_final is not None else ""
+            lines.append(f"- {RL_METHODS[method]}: {100 * (fi - st):+.1f} points{vs_raw}: **{verdict}** "
+                         f"at {s['env_steps']} env steps.")
+    diag = [(task, m, r["diagnostics"]) for task, per_method in result["runs"].items()
+            for m, per_seed in per_method.items() for r in per_seed.values() if r.get("diagnostics")]
+    if diag:
+        lines += ["", "Where the SAC runs stand at their end (their own logs, mean over tasks and seeds): the "
+                  "temperature, the stochastic actor's entropy against SACLoss's target (-A), and the success of the training "
+                  "episodes (stochastic actor) in their first and last quarter.", "",
+                  "| method | A | alpha | entropy (target) | critic loss | train success, first -> last quarter |",
+                  "|---|---:|---:|---:|---:|---:|"]
+        for method in RL_METHODS:
+            ds = [d for _, m, d in diag if m == method and "alpha_final" in d]
+            if not ds:
+                continue
+
+            def mean(key, ds=ds):
+                vals = [d[key] for d in ds if key in d]
+                return sum(vals) / len(vals) if vals else float("nan")
+
+            lines.append(f"| {RL_METHODS[method]} | {ds[0].get('action_dim', '?')} | {mean('alpha_final'):.3f} | "
+                         f"{mean('entropy_final'):.1f} ({mean('target_entropy'):.0f}) | "
+                         f"{mean('loss_qvalue_final'):.3g} | "
+                         f"{100 * mean('train_success_first_quarter'):.0f}% -> "
+                         f"{100 * mean('train_success_last_quarter'):.0f}% |")
     lines += ["", "Curves: `" + result["png"] + "`.", ""]
     if result.get("notes"):
         lines += [f"- {n}" for n in result["notes"]] + [""]
@@ -387,6 +527,8 @@ def main(argv: list[str] | None = None) -> int:
     rl.add_argument("--agent-scale", choices=("reduced", "default"), default="reduced",
                     help="the comparison's EDAR cell the runs start from (without --agent-dir)")
     rl.add_argument("--agent-seed", type=int, default=0)
+    rl.add_argument("--jobs", type=int, default=1,
+                    help="runs at once (spawned processes; give each one torch thread: OMP_NUM_THREADS=1)")
     rl.add_argument("--utd", type=int, default=4, help="SAC updates per chunk (latent runs)")
     rl.add_argument("--raw-utd", type=int, default=1, help="SAC updates per env step (raw-action run)")
     rl.add_argument("--sac-batch", type=int, default=256)
@@ -512,4 +654,7 @@ def _main_rl(a: argparse.Namespace, argv: list[str] | None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    # Run through the importable module so that --jobs' spawned workers unpickle `benchmarks.bench_finetune.*`.
+    from benchmarks import bench_finetune as _self
+
+    raise SystemExit(_self.main())

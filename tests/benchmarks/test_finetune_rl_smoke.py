@@ -52,6 +52,11 @@ def test_rl_comparison_toy(tmp_path):
         assert runs[method]["0"]["rollout_episodes"] == 2 and runs[method]["0"]["env_steps"] <= 48
     md = (out / "bench_finetune_rl.md").read_text()
     assert "| reach-v3 | latent SAC on the noise z0 (DSRL) |" in md and "mean final" in md
+    # each SAC run's end state is read back from its own logs: the temperature, the entropy against -A
+    diag = runs["latent_sac_noise"]["0"]["diagnostics"]
+    assert diag["target_entropy"] == -diag["action_dim"] and diag["alpha_final"] > 0
+    assert runs["sac_raw"]["0"]["diagnostics"]["action_dim"] == 4 and "diagnostics" not in runs["awr"]["0"]
+    assert "Issue 17's target" in md and "| SAC from scratch, raw actions | 4 |" in md
     assert (out / "bench_finetune_rl.png").stat().st_size > 0
     # finished runs are reused on a rerun; --render rewrites the markdown from the JSON
     assert bf.main(args) == 0
@@ -60,3 +65,21 @@ def test_rl_comparison_toy(tmp_path):
     (out / "bench_finetune_rl.md").unlink()
     assert bf.main(["--render", str(out / "bench_finetune_rl.json")]) == 0
     assert (out / "bench_finetune_rl.md").read_text() == md
+    # --jobs 2 (spawned runs, the dependent ones started once their inputs exist) gives the same records
+    out2 = tmp_path / "out2"
+    jobs = [*args, "--jobs", "2"]
+    jobs[jobs.index("--work-dir") + 1], jobs[jobs.index("--out") + 1] = str(tmp_path / "work2"), str(out2)
+    assert bf.main(jobs) == 0
+    parallel = json.loads((out2 / "bench_finetune_rl.json").read_text())["runs"]["reach-v3"]
+
+    def summary(r):
+        return r["env_steps"], r.get("updates"), [(e["env_steps"], e["success_rate"]) for e in r["evals"]]
+
+    assert {m: summary(r["0"]) for m, r in parallel.items()} == {m: summary(r["0"]) for m, r in runs.items()}
+
+
+def test_dependent_runs_wait_for_their_inputs():
+    assert bf._depends_on("awr", list(bf.RL_METHODS)) == ["latent_sac_noise", "self_imitation"]
+    assert bf._depends_on("self_imitation", list(bf.RL_METHODS)) == ["latent_sac_noise"]
+    assert bf._depends_on("awr", ["awr", "sac_raw"]) == []  # it evaluates the start itself
+    assert bf._depends_on("sac_raw", list(bf.RL_METHODS)) == []
