@@ -317,9 +317,10 @@ def sac_diagnostics(run: Path) -> dict:
     """What a SAC run's own logs say about where it stands at its end (read after the run, nothing re-run).
 
     ``alpha`` and ``entropy`` (of the stochastic actor's sampled actions, nats, against the target
-    ``-A``), from the last update, say how far the temperature has come down, i.e. whether the actor is still exploring
-    near-uniformly; ``train_success_*`` is the success of the training episodes (stochastic actor)
-    in the first and last quarter of them, beside the deterministic evaluation.
+    ``-A``), from the last update, say how far the temperature has come down, i.e. whether the
+    actor still explores near-uniformly; ``train_success_*`` is the success of the training
+    episodes (stochastic actor) in the first and last quarter of them, beside the deterministic
+    evaluation.
     """
     out: dict = {}
     summary, actor = run / "summary.json", run / "actor" / "config.json"
