@@ -385,11 +385,15 @@ def rl_comparison(a: argparse.Namespace, work: Path) -> dict:
 
 def rl_markdown(result: dict) -> str:
     s = result["settings"]
+    # a rerun that only reads finished runs writes the report again: its load is not the runs' load
+    loads = [r["load_after"] for pm in result["runs"].values() for ps in pm.values() for r in ps.values()
+             if "load_after" in r]
+    run_load = f"; the runs ended at 1-min load {min(loads):.1f}-{max(loads):.1f}" if loads else ""
     lines = [
         "# Online RL in EDAR's latent space vs rollout fine-tuning vs SAC from scratch (issue 17)", "",
         f"Machine: {result['machine']}; 1-min load average {result['load_before']:.1f} before, "
-        f"{result['load_after']:.1f} after (shared machine: wall times are not idle-machine numbers). "
-        f"Command: `{result['command']}`.", "",
+        f"{result['load_after']:.1f} after this command{run_load} (shared machine: wall times are not idle-machine "
+        f"numbers). Command: `{result['command']}`.", "",
         result["task_rationale"], "",
         *([f"Starting agent's success per task (its 10-episode evaluation): "
            + ", ".join(f"{t} {100 * v:.0f}%" for t, v in result["start_eval_500_steps"].items())
