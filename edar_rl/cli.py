@@ -15,7 +15,7 @@ Usage::
 
 Arguments after the command are Hydra overrides of the recipe's config
 (``recipes/config/<command>.yaml``, installed as ``edar_rl/recipes/config``). They are checked
-before any work starts (:mod:`edar_rl.recipes.validation`): an unknown key is refused, with or
+before any work starts (:mod:`edar_rl.config_validation`): an unknown key is refused, with or
 without ``+``, and the closest keys are suggested; numbers out of range are named by their key.
 
 Expected mistakes (:class:`edar_rl.errors.UserError`: a bad config, a missing or damaged file, an
@@ -84,7 +84,7 @@ def recipe_main(command: str) -> Callable[[Any], Any]:
 def compose_config(config_name: str, overrides: list[str] | None = None, *, command: str | None = None):
     """Compose ``recipes/config/<config_name>.yaml`` with Hydra overrides (no working-dir change).
 
-    Every override is checked first (:func:`edar_rl.recipes.validation.check_overrides`): an
+    Every override is checked first (:func:`edar_rl.config_validation.check_overrides`): an
     unknown key is refused even with ``+``.
 
     Raises:
@@ -95,7 +95,7 @@ def compose_config(config_name: str, overrides: list[str] | None = None, *, comm
     from hydra.errors import HydraException
     from omegaconf.errors import OmegaConfBaseException
 
-    from edar_rl.recipes.validation import check_overrides
+    from edar_rl.config_validation import check_overrides
 
     root = config_dir()
     if not (root / f"{config_name}.yaml").is_file():
@@ -191,7 +191,7 @@ def _run(args: argparse.Namespace) -> int:
 
         return int(summary_main(args.overrides) or 0)
 
-    from edar_rl.recipes.validation import check_config, context_from_dataset
+    from edar_rl.config_validation import check_config, context_from_dataset
 
     cfg = compose_config(args.config or COMMANDS[args.command][1], args.overrides, command=args.command)
     check_config(cfg, command=args.command)

@@ -13,7 +13,7 @@ from edar_rl import cli
 from edar_rl.checkpoint import CheckpointError
 from edar_rl.data.synthetic import write_synthetic_dataset
 from edar_rl.errors import ConfigError, UserError, UserKeyError, UserValueError, format_user_error
-from edar_rl.recipes.validation import check_config, context_from_dataset, usable_cpus
+from edar_rl.config_validation import check_config, context_from_dataset, usable_cpus
 
 
 @pytest.fixture(scope="module")

@@ -1,5 +1,9 @@
 """Recipe configs checked before any work starts: keys, ranges, names, worker counts.
 
+Library code (the CLI and the benchmarks compose configs through it), not a recipe: it lives in
+``edar_rl`` so nothing outside ``recipes/`` imports from there but the CLI's dispatch to each
+recipe's ``main``.
+
 ``edar-rl`` composes a command's config through :func:`check_overrides` (every override must
 name a key of the config, or a config group option that exists; ``+`` does not make a typo
 valid) and then runs :func:`check_config` on the result (numbers in range, names among the
@@ -404,9 +408,7 @@ def context_from_dataset(cfg: DictConfig, *, explicit: Iterable[str] = ()) -> Di
     if not data_dir or context is None or interface not in (None, "raw_chunk"):
         return cfg
     from edar_rl.data.format import EdarDataset
-    from edar_rl.pipeline import check_context
-
-    from .utils import make_context_spec
+    from edar_rl.pipeline import ContextSpec, check_context
 
     meta = EdarDataset(data_dir).meta  # a missing or damaged dataset is reported here, before any work
     explicit = set(explicit)
@@ -423,5 +425,6 @@ def context_from_dataset(cfg: DictConfig, *, explicit: Iterable[str] = ()) -> Di
             with open_dict(cfg):
                 for k, v in taken.items():
                     OmegaConf.update(cfg, f"context.{k}", v)
-    check_context(make_context_spec(cfg.context, data_dir), meta, where=str(data_dir))
+    spec = ContextSpec.from_config(OmegaConf.to_container(cfg.context, resolve=True), data_dir)
+    check_context(spec, meta, where=str(data_dir))
     return cfg
