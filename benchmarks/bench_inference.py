@@ -18,11 +18,12 @@ Groups (shapes of the default comparison, one torch thread, batch 1):
 * ``sample`` — one observation, 10 Euler steps, the comparison's 64 x 3 flow backbone over EDAR
   latents (4 x 4) and over raw chunks (16 x 4): ``full`` (bidirectional, the whole backbone at
   every step: before issue 19), ``prefix`` (conditions encoded once, the default), ``prefix bf16``,
-  ``prefix compiled``; the outputs of ``prefix`` against ``full`` are not the same model (see
+  ``prefix compiled, Python wrapper`` (TorchInductor's default wrapper: before the C++ wrapper of
+  :data:`edar_rl.compilation.INFERENCE_OPTIONS`), ``prefix compiled``; the outputs of ``prefix`` against ``full`` are not the same model (see
   :mod:`edar_rl.policies.backbone`), the others are checked against ``prefix``.
 * ``decode`` — EDAR ``cpu_small`` (privileged state) decoding one chunk: ``16 actions`` (before),
   ``8 actions`` (the executed ones, what :class:`~edar_rl.envs.transforms.LatentActionTransform`
-  decodes now), ``8 actions bf16``, ``8 actions compiled``.
+  decodes now), ``8 actions bf16``, ``8 actions compiled, Python wrapper``, ``8 actions compiled``.
 
 Writes ``benchmarks/results/inference/bench_inference.{json,md}``.
 """
@@ -30,6 +31,7 @@ Writes ``benchmarks/results/inference/bench_inference.{json,md}``.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import statistics
@@ -46,9 +48,10 @@ if __package__ in (None, ""):
 
 from benchmarks.bench_training import synthetic_batch  # noqa: E402
 from edar_rl import keys as K  # noqa: E402
+from edar_rl.compilation import CompiledFunction  # noqa: E402
 from edar_rl.envs.transforms import _compiled_decode, _decode_actions  # noqa: E402
 from edar_rl.modules import EDAR, EDARConfig  # noqa: E402
-from edar_rl.policies import FlowBackboneConfig, LatentFlowPolicy  # noqa: E402
+from edar_rl.policies import FlowBackboneConfig, LatentFlowPolicy, latent_flow  # noqa: E402
 from edar_rl.precision import autocast  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
@@ -78,19 +81,36 @@ def _policy(interface: str, attention: str, precision: str, compiled: bool) -> L
     return policy
 
 
+def _with_integrate(integrate: CompiledFunction, sample: Callable[[], torch.Tensor]) -> torch.Tensor:
+    saved = latent_flow._compiled_integrate()
+    latent_flow._COMPILED["integrate"] = integrate
+    try:
+        return sample()
+    finally:
+        latent_flow._COMPILED["integrate"] = saved
+
+
 def sample_group(interface: str, calls: int) -> dict[str, Any]:
     ctx, state, instr = torch.randn(1, N, D), torch.randn(1, 4), torch.randn(1, 32)
     variants = {"full": ("full", "fp32", False), "prefix": ("prefix", "fp32", False),
-                "prefix bf16": ("prefix", "bf16", False), "prefix compiled": ("prefix", "fp32", True)}
+                "prefix bf16": ("prefix", "bf16", False),
+                "prefix compiled, Python wrapper": ("prefix", "fp32", True),
+                "prefix compiled": ("prefix", "fp32", True)}
+    # the compiled function the policies share, with Inductor's default (Python) wrapper instead of
+    # the library's INFERENCE_OPTIONS: swapped in for that variant's calls only
+    python_wrapper = CompiledFunction(latent_flow._integrate)
     fns, compile_s, outs = {}, {}, {}
     with torch.inference_mode():
         for name, (attention, precision, compiled) in variants.items():
             policy = _policy(interface, attention, precision, compiled)
+            sample = functools.partial(policy.sample, ctx, state, instr, deterministic=True)
+            if "Python wrapper" in name:
+                sample = functools.partial(_with_integrate, python_wrapper, sample)
             t0 = time.perf_counter()
-            outs[name] = policy.sample(ctx, state, instr, deterministic=True)
+            outs[name] = sample()
             if compiled:
                 compile_s[name] = time.perf_counter() - t0
-            fns[name] = lambda p=policy: p.sample(ctx, state, instr, deterministic=True)
+            fns[name] = sample
         timing = _interleave(fns, calls)
     return _finish(timing, compile_s, outs, reference="prefix", before="full")
 
@@ -101,6 +121,7 @@ def decode_group(calls: int) -> dict[str, Any]:
                                        num_context_tokens=N)).eval().requires_grad_(False)
     batch = synthetic_batch(1, H, A, (N, D), torch.Generator().manual_seed(0))
     compiled = _compiled_decode()
+    python_wrapper = CompiledFunction(_decode_actions, options={"freezing": True})  # before INFERENCE_OPTIONS
 
     def call(decode: Callable, num: int, precision: str) -> torch.Tensor:
         with autocast(precision):
@@ -108,6 +129,7 @@ def decode_group(calls: int) -> dict[str, Any]:
 
     fns = {"16 actions": lambda: call(_decode_actions, H, "fp32"), "8 actions": lambda: call(_decode_actions, 8, "fp32"),
            "8 actions bf16": lambda: call(_decode_actions, 8, "bf16"),
+           "8 actions compiled, Python wrapper": lambda: call(python_wrapper, 8, "fp32"),
            "8 actions compiled": lambda: call(compiled, 8, "fp32")}
     with torch.inference_mode():
         z = edar.encode(batch.get(K.ACTION_CHUNK_KEY), batch.get(K.VISUAL_TOKENS_KEY))

@@ -22,7 +22,9 @@ Settings:
 Without rendering, ``--compiled`` adds a ``latent_compiled`` row
 (``LatentActionTransform(compile=True)``: the decode through ``torch.compile`` with the frozen
 weights folded in, compiled in the warm-up outside the timing) and ``--bf16`` a ``latent_bf16``
-row (bf16 autocast decode). Since issue 19 the transform decodes only the ``n_exec`` executed
+row (bf16 autocast decode), and ``--batched N`` rows with ``N`` envs in a
+:class:`~torchrl.envs.SerialEnv` inside the transform (one decode call per step for all of them),
+each against plain ``MultiAction`` on the same batched env. Since issue 19 the transform decodes only the ``n_exec`` executed
 actions (``EDAR.decode_actions(num_actions=)``).
 
 Each configuration runs ``--repeats`` times, interleaved with its baseline (the 2 CPU cores
@@ -40,6 +42,7 @@ Writes ``bench_transform.json`` and ``bench_transform.md`` under ``--out``.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import logging
 import os
@@ -54,7 +57,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.collectors import Collector
-from torchrl.envs import TransformedEnv
+from torchrl.envs import SerialEnv, TransformedEnv
 from torchrl.envs.transforms import MultiAction
 
 from edar_rl.normalization import NormalizationStats
@@ -110,6 +113,7 @@ def _collect(env: TransformedEnv, policy: ReplayPolicy, frames: int) -> dict[str
         dt, cpu = time.perf_counter() - t0, time.process_time() - c0
     finally:
         collector.shutdown()
+    frames = batch.numel()  # a batched env's collector rounds frames_per_batch to its batch size
     key = ("next", *EXECUTED_STEPS_KEY)
     steps = int(batch[key].sum()) if key in batch.keys(True, True) else None
     return {
@@ -149,7 +153,12 @@ def run(args: argparse.Namespace) -> dict:
             chunks = decoder.inv(TensorDict({LATENT_KEY: latents}, [64]))[("edar", "executed_chunk")].clamp(-1, 1)
 
             def make(kind: str) -> tuple[TransformedEnv, ReplayPolicy]:
-                env = TransformedEnv(_base(render))
+                if kind.endswith("_batched"):
+                    # n envs stepped in one process, one decode call for all their chunks
+                    env = TransformedEnv(SerialEnv(args.batched, functools.partial(_base, render)))
+                    kind = kind.removesuffix("_batched")
+                else:
+                    env = TransformedEnv(_base(render))
                 if kind == "baseline":
                     env.append_transform(MultiAction(action_key="action", chunk_key=ACTION_CHUNK_KEY, reward_aggregation="sum"))
                     policy = ReplayPolicy(chunks, ACTION_CHUNK_KEY)
@@ -167,6 +176,8 @@ def run(args: argparse.Namespace) -> dict:
                 return env, policy
 
             extra = (["latent_compiled"] if args.compiled else []) + (["latent_bf16"] if args.bf16 else [])
+            if args.batched > 1:
+                extra += ["baseline_batched", "latent_batched"] + (["latent_compiled_batched"] if args.compiled else [])
             kinds = ["baseline", "latent_same_render", "latent"] if render else ["baseline", "raw_transform", "latent", *extra]
             runs: dict[str, list[dict]] = {k: [] for k in kinds}
             for r in range(args.repeats):
@@ -197,6 +208,11 @@ def run(args: argparse.Namespace) -> dict:
                 if kind in med:
                     cfg[f"ratio_{kind}_vs_baseline"] = med[kind] / med["baseline"]
                     cfg[f"cpu_ratio_{kind}_vs_baseline"] = med_cpu[kind] / med_cpu["baseline"]
+            for kind in ("latent_batched", "latent_compiled_batched"):
+                if kind in med:  # against the baseline on the same batched env
+                    cfg["batched_envs"] = args.batched
+                    cfg[f"ratio_{kind}_vs_baseline_batched"] = med[kind] / med["baseline_batched"]
+                    cfg[f"cpu_ratio_{kind}_vs_baseline_batched"] = med_cpu[kind] / med_cpu["baseline_batched"]
             if render:
                 cfg["ratio_latent_same_render_vs_baseline"] = med["latent_same_render"] / med["baseline"]
                 cfg["cpu_ratio_latent_same_render_vs_baseline"] = med_cpu["latent_same_render"] / med_cpu["baseline"]
@@ -258,6 +274,15 @@ def to_markdown(res: dict) -> str:
                         f"({c['median_frames_per_s'][kind]:.1f} wall), ratio {c[f'cpu_ratio_{kind}_vs_baseline']:.3f} "
                         f"({c[f'ratio_{kind}_vs_baseline']:.3f}); decoding in the loop "
                         f"{1e3 / mc[kind] - per_chunk['raw_transform']:.2f} ms per chunk.")
+            for kind, label in (("latent_batched", "eager decode"), ("latent_compiled_batched", "compiled decode")):
+                if kind in mc:
+                    n = c["batched_envs"]
+                    lines.append(
+                        f"Batched, `SerialEnv({n})` inside the transform ({c['edar_preset']}, {label}; one decode call "
+                        f"for the {n} envs' chunks): MultiAction {mc['baseline_batched']:.1f} chunks per CPU-s, "
+                        f"LatentActionTransform {mc[kind]:.1f}, ratio {c[f'cpu_ratio_{kind}_vs_baseline_batched']:.3f} "
+                        f"({c[f'ratio_{kind}_vs_baseline_batched']:.3f} wall); the transform's cost "
+                        f"{1e3 / mc[kind] - 1e3 / mc['baseline_batched']:.2f} ms per chunk.")
     lines.append("")
     return "\n".join(lines)
 
@@ -272,6 +297,8 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="smoke run: few frames, one repeat")
     parser.add_argument("--compiled", action="store_true", help="add a compiled-decode row (no rendering)")
     parser.add_argument("--bf16", action="store_true", help="add a bf16-decode row (no rendering)")
+    parser.add_argument("--batched", type=int, default=1, metavar="N",
+                        help="add rows with N envs in a SerialEnv inside the transform (no rendering; N > 1)")
     args = parser.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     if args.quick:

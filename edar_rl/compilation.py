@@ -29,9 +29,17 @@ from typing import Any
 
 import torch
 
-__all__ = ["CompiledFunction", "maybe_compile"]
+__all__ = ["INFERENCE_OPTIONS", "CompiledFunction", "maybe_compile"]
 
 logger = logging.getLogger(__name__)
+
+#: TorchInductor options of the batch-1 inference paths (the flow policy's sampling, the decode in
+#: ``LatentActionTransform``). Their graphs are hundreds of small kernels whose launch from Inductor's
+#: Python wrapper is most of their time; ``cpp_wrapper`` launches them from generated C++ instead
+#: (flow sampling 3.5 -> 2.0 ms, decode 0.50 -> 0.38 ms per call on one core: ``benchmarks/bench_inference.py``
+#: rows "Python wrapper" vs the default; RESULTS section 3.7). It does not pay for training steps, which
+#: are compute-bound (``cpu_small`` step 57.5 vs 57.1 ms), so the trainer compiles without it.
+INFERENCE_OPTIONS: dict[str, Any] = {"cpp_wrapper": True}
 
 
 class CompiledFunction:

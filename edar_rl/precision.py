@@ -10,8 +10,11 @@ promoted back to fp32, and the losses' reductions (``mse_loss``, ``sum``,
 autocast. So a ``"bf16"`` model saves the same fp32 checkpoint and can be
 evaluated in either precision.
 
-Where it pays: wide matrices (training batches, the ``paper`` preset). For a
-batch-1 decode of a 128-wide model the per-call cast and oneDNN dispatch cost
+Where it pays: wide matrices (training batches, the ``paper`` preset) on a CPU
+with bf16 matrix units. A CPU without AMX-BF16 or AVX512-BF16 computes bf16
+products in emulation, slower than fp32 (a 1024² ``torch.mm`` on one core of such a
+Xeon: 31 GFLOP/s in bf16 against 144 in fp32), so :func:`autocast` warns once there
+(:func:`cpu_has_bf16_matmul`). For a batch-1 decode of a 128-wide model the per-call cast and oneDNN dispatch cost
 more than the products save, which ``benchmarks/bench_transform.py`` and
 ``benchmarks/bench_micro.py`` measure; hence the option, off by default.
 
@@ -30,12 +33,16 @@ Examples:
 from __future__ import annotations
 
 import contextlib
+import functools
+import logging
 from typing import Literal, cast
 
 import torch
 from torch import nn
 
-__all__ = ["PRECISIONS", "Precision", "autocast", "check_precision", "module_device"]
+__all__ = ["PRECISIONS", "Precision", "autocast", "check_precision", "cpu_has_bf16_matmul", "module_device"]
+
+logger = logging.getLogger(__name__)
 
 Precision = Literal["fp32", "bf16"]
 PRECISIONS: tuple[Precision, ...] = ("fp32", "bf16")
@@ -76,6 +83,34 @@ def module_device(module: nn.Module) -> torch.device:
     return torch.device("cpu")
 
 
+@functools.cache
+def cpu_has_bf16_matmul() -> bool:
+    """Whether this CPU multiplies bf16 matrices in hardware (AMX-BF16 tiles or AVX512-BF16).
+
+    Read through PyTorch's own CPU-capability checks (the ones oneDNN's kernel choice follows);
+    ``True`` when this PyTorch cannot tell, so that nothing warns on a guess.
+    """
+    checks = [getattr(torch.cpu, name, None) for name in ("_is_amx_tile_supported", "_is_avx512_bf16_supported")]
+    if not all(callable(check) for check in checks):
+        return True
+    return any(check() for check in checks)
+
+
+_warned_emulated_bf16 = False
+
+
+def _warn_if_emulated_bf16() -> None:
+    global _warned_emulated_bf16
+    if _warned_emulated_bf16 or cpu_has_bf16_matmul():
+        return
+    _warned_emulated_bf16 = True
+    logger.warning(
+        "precision='bf16' on a CPU without bf16 matrix units (neither AMX-BF16 nor AVX512-BF16; `lscpu` lists "
+        "its flags): bf16 products are emulated here and run several times slower than fp32. Use "
+        "precision='fp32' on this machine (bf16 pays on CPUs with amx_bf16 or avx512_bf16, and on CUDA)."
+    )
+
+
 def autocast(precision: str, *, device: torch.device | str = "cpu") -> contextlib.AbstractContextManager:
     """The context a forward pass of ``precision`` runs under.
 
@@ -96,4 +131,6 @@ def autocast(precision: str, *, device: torch.device | str = "cpu") -> contextli
         raise ValueError(
             f"precision='bf16' autocasts on 'cpu' or 'cuda', not on {device_type!r}; use precision='fp32' there."
         )
+    if device_type == "cpu":
+        _warn_if_emulated_bf16()
     return torch.autocast(device_type=device_type, dtype=torch.bfloat16)

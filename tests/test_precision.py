@@ -12,6 +12,7 @@ from edar_rl.modules import EDAR, EDARConfig
 from edar_rl.normalization import NormalizationStats
 from edar_rl.objectives import EDARLoss
 from edar_rl.policies import FlowBackboneConfig, LatentFlowPolicy
+from edar_rl import precision
 from edar_rl.precision import autocast, check_precision, module_device
 
 H, A, N, D = 8, 3, 4, 6
@@ -46,6 +47,31 @@ class TestAutocast:
             y = layer(x)
         assert y.dtype == torch.bfloat16 and layer.weight.dtype == torch.float32
         assert _rel(y.float(), layer(x)) < 2e-2
+
+    @pytest.mark.parametrize("has_units", [False, True])
+    def test_bf16_warns_once_on_a_cpu_without_bf16_units(self, monkeypatch, caplog, has_units):
+        monkeypatch.setattr(precision, "cpu_has_bf16_matmul", lambda: has_units)
+        monkeypatch.setattr(precision, "_warned_emulated_bf16", False)
+        with caplog.at_level("WARNING", logger="edar_rl.precision"):
+            for _ in range(3):
+                with autocast("bf16", device="cpu"):
+                    pass
+            with autocast("fp32", device="cpu"):
+                pass
+        warnings = [r for r in caplog.records if "without bf16 matrix units" in r.getMessage()]
+        assert len(warnings) == (0 if has_units else 1)
+        if not has_units:
+            assert "precision='fp32'" in warnings[0].getMessage()
+
+    def test_bf16_capability_reads_torch_cpu_checks(self, monkeypatch):
+        precision.cpu_has_bf16_matmul.cache_clear()
+        monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: False, raising=False)
+        monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: True, raising=False)
+        assert precision.cpu_has_bf16_matmul()
+        precision.cpu_has_bf16_matmul.cache_clear()
+        monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: False, raising=False)
+        assert not precision.cpu_has_bf16_matmul()
+        precision.cpu_has_bf16_matmul.cache_clear()
 
 
 class TestInference:

@@ -73,7 +73,7 @@ from torchrl.envs.transforms import Compose, MultiAction, Transform, Transformed
 
 from edar_rl._errors import keys_present, missing_key_error
 from edar_rl.normalization import NormalizationStats
-from edar_rl.compilation import CompiledFunction
+from edar_rl.compilation import INFERENCE_OPTIONS, CompiledFunction
 from edar_rl.precision import Precision, autocast, check_precision
 from edar_rl.keys import (
     ACTION_CHUNK_KEY,
@@ -393,7 +393,7 @@ def _compiled_decode() -> CompiledFunction:
     if "decode" not in _COMPILED:
         # freezing: the decoder is frozen (eval, no grad), so Inductor may fold its weights into the
         # graph and pre-pack them for oneDNN/MKL (3-5x faster small linears than eager addmm on CPU).
-        _COMPILED["decode"] = CompiledFunction(_decode_actions, options={"freezing": True})
+        _COMPILED["decode"] = CompiledFunction(_decode_actions, options={"freezing": True, **INFERENCE_OPTIONS})
     return _COMPILED["decode"]
 
 

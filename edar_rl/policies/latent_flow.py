@@ -45,7 +45,7 @@ from torch import nn
 from torchrl.envs.utils import ExplorationType, exploration_type
 
 from edar_rl.checkpoint import load_checkpoint, save_checkpoint
-from edar_rl.compilation import CompiledFunction
+from edar_rl.compilation import INFERENCE_OPTIONS, CompiledFunction
 from edar_rl.keys import (
     ACTION_CHUNK_KEY,
     INSTRUCTION_EMBEDDING_KEY,
@@ -89,7 +89,7 @@ def _compiled_integrate() -> CompiledFunction:
     # One compiled function for every policy (Dynamo guards on the module it is given, so each policy
     # and input shape gets its own graph); kept out of the module so copies of a policy stay plain.
     if "integrate" not in _COMPILED:
-        _COMPILED["integrate"] = CompiledFunction(_integrate)
+        _COMPILED["integrate"] = CompiledFunction(_integrate, options=INFERENCE_OPTIONS)
     return _COMPILED["integrate"]
 
 
