@@ -54,7 +54,7 @@ from edar_rl import keys as K  # noqa: E402
 from edar_rl.compilation import maybe_compile  # noqa: E402
 from edar_rl.modules import EDAR, EDARConfig  # noqa: E402
 from edar_rl.objectives import EDARLoss, make_edar_optimizer  # noqa: E402
-from edar_rl.precision import autocast  # noqa: E402
+from edar_rl.precision import autocast, cpu_has_bf16_matmul  # noqa: E402
 
 __all__ = ["VARIANTS", "matmul_peak", "context_shapes", "synthetic_batch", "bench_preset", "main"]
 
@@ -204,7 +204,10 @@ def _markdown(res: dict[str, Any]) -> str:
         f"Command: `{res['command']}`.", "",
         f"Matmul peaks (`torch.mm`, {pk['n']}x{pk['n']}, same run, same threads): fp32 "
         f"**{pk['gflops_best']:.1f} GFLOP/s** best wall / {pk['gflops_per_cpu_s']:.1f} per CPU-second; bf16 "
-        f"**{pk16['gflops_best']:.1f} GFLOP/s** best wall / {pk16['gflops_per_cpu_s']:.1f} per CPU-second.", "",
+        f"**{pk16['gflops_best']:.1f} GFLOP/s** best wall / {pk16['gflops_per_cpu_s']:.1f} per CPU-second "
+        + ("(the CPU has bf16 matrix units: AMX-BF16 or AVX512-BF16)." if res.get("cpu_bf16_matmul_units", True)
+           else "(**this CPU has no bf16 matrix units**: bf16 is emulated, so its rows say nothing of a CPU that has them)."),
+        "",
         "| preset | context (N x D) | batch | variant | GFLOP/step | step ms (best / median / CPU) "
         "| samples/s (median / per CPU-s) | x before (CPU) | GFLOP/s per CPU-s | % fp32 peak | % bf16 peak "
         "| first step s | break-even steps |",
@@ -259,6 +262,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         res = {
             "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
             "machine": f"{platform.machine()}, {os.cpu_count()} CPUs", "torch": torch.__version__,
+            # bf16 ratios mean nothing on a CPU that emulates bf16: say which kind of CPU this was
+            "cpu_bf16_matmul_units": cpu_has_bf16_matmul(),
             "load_before": load_before, "load_after": os.getloadavg()[0],
             "command": "OMP_NUM_THREADS=" + os.environ.get("OMP_NUM_THREADS", "") + " python benchmarks/bench_training.py "
                        + " ".join(argv if argv is not None else sys.argv[1:]),

@@ -226,6 +226,7 @@ class _Plan:
     context_overrides: tuple[str, ...]
     edar_overrides: tuple[str, ...]
     policy_overrides: tuple[str, ...]
+    eval_compile: bool = False
 
     def cell_dir(self, variant: str, seed: int) -> Path:
         return Path(self.out) / "cells" / variant / f"seed{seed}"
@@ -301,8 +302,9 @@ def _eval_cell(plan: _Plan, variant: str, seed: int) -> dict[str, Any]:
     horizon = int(SCALES[plan.scale]["max_episode_steps"])
     agent_cls = MLPAgent if VARIANTS[variant].interface == "mlp" else None
     n_exec = load_agent_cached(agent_dir, agent_cls).n_exec
-    env_f = AgentEnvFactory(agent_dir, max_episode_steps=horizon, agent_cls=agent_cls)
-    pol_f = AgentPolicyFactory(agent_dir, agent_cls=agent_cls)
+    # eval_compile: the agent's inference options (sampling and decoding through torch.compile)
+    env_f = AgentEnvFactory(agent_dir, max_episode_steps=horizon, agent_cls=agent_cls, compile=plan.eval_compile)
+    pol_f = AgentPolicyFactory(agent_dir, agent_cls=agent_cls, compile=plan.eval_compile)
     t0 = time.perf_counter()
     summary = evaluate_metaworld(env_f, policy_factory=pol_f, tasks=list(plan.tasks),
                                  episodes_per_task=plan.episodes_per_task, seed=plan.eval_seed,
@@ -531,6 +533,7 @@ def run_comparison(
     data_dir: str | Path | None = None,
     report_only: bool = False,
     teleop_noise: float = 0.0,
+    eval_compile: bool = False,
 ) -> dict[str, Any]:
     """Collect once, train and evaluate every (variant, seed) cell, write the reports.
 
@@ -551,6 +554,9 @@ def run_comparison(
         teleop_noise: collect "noisy demonstrations": the scripted experts with teleoperation-style
             perturbations at this scale (:class:`edar_rl.data.demo_noise.TeleopNoise`), only successful
             episodes kept, up to ``5 * demos_per_task`` attempts per task. ``0``: the clean experts.
+        eval_compile: evaluate with the agents' sampling and decoding compiled (``compile=True`` of
+            :class:`~edar_rl.pipeline.Agent`; each evaluation worker compiles once). Same actions
+            within float tolerance; changes the evaluation's wall time only.
         report_only: train and evaluate nothing: rebuild the reports from the finished cells among
             ``variants`` x ``seeds`` (a variant may then have fewer seeds than another; the table says so).
 
@@ -600,11 +606,12 @@ def run_comparison(
     plan = _Plan(out=str(out), setting=setting, scale=scale, data_dir=str(Path(data_dir).resolve()),
                  tasks=tuple(task_list), episodes_per_task=int(episodes_per_task or sc["episodes_per_task"]),
                  eval_seed=1000, eval_workers=int(eval_workers), context_overrides=tuple(context_overrides),
-                 edar_overrides=tuple(edar_overrides), policy_overrides=tuple(policy_overrides))
+                 edar_overrides=tuple(edar_overrides), policy_overrides=tuple(policy_overrides),
+                 eval_compile=bool(eval_compile))
     config = {"setting": setting, "scale": scale, "tasks": list(task_list), "seeds": list(seeds),
               "variants": list(variants), "demos_per_task": demos, "episodes_per_task": plan.episodes_per_task,
               "eval_seed": plan.eval_seed, "collect_seed": 0, "teleop_noise": teleop_noise,
-              "eval_workers": eval_workers, "jobs": jobs,
+              "eval_workers": eval_workers, "eval_compile": bool(eval_compile), "jobs": jobs,
               "context_overrides": list(context_overrides), "edar_overrides": list(edar_overrides),
               "policy_overrides": list(policy_overrides), "data_dir": plan.data_dir, "scale_sizes": sc}
     ordered = [v for v in VARIANTS if v in variants]
@@ -699,6 +706,8 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
     p.add_argument("--context-override", nargs="*", default=[], help="Hydra overrides for both stages")
     p.add_argument("--edar-override", nargs="*", default=[], help="Hydra overrides for stage 1")
     p.add_argument("--policy-override", nargs="*", default=[], help="Hydra overrides for stage 2")
+    p.add_argument("--eval-compile", action="store_true",
+                   help="evaluate with the agents' sampling and decoding compiled (torch.compile)")
     p.add_argument("--out", default=None, help="default: benchmarks/results/compare/<setting>")
     return p.parse_args(argv)
 
@@ -712,7 +721,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
                           demos_per_task=args.demos_per_task, eval_workers=args.eval_workers, jobs=args.jobs,
                           floor=None if args.no_floor else args.floor, context_overrides=args.context_override,
                           edar_overrides=args.edar_override, policy_overrides=args.policy_override,
-                          data_dir=args.data_dir, report_only=args.report_only, teleop_noise=args.teleop_noise)
+                          data_dir=args.data_dir, report_only=args.report_only, teleop_noise=args.teleop_noise,
+                          eval_compile=args.eval_compile)
 
 
 if __name__ == "__main__":
