@@ -664,6 +664,7 @@ def run_comparison(
              + (f", feature cache {timings['feature_cache_s'] / 60:.1f} min." if "feature_cache_s" in timings else ".")
              + (f" Overrides of the scale: context {list(context_overrides)}, stage 1 {list(edar_overrides)}, "
                 f"stage 2 {list(policy_overrides)}." if (context_overrides or edar_overrides or policy_overrides) else "")
+             + (" Evaluated with the agents' sampling and decoding compiled (`--eval-compile`)." if eval_compile else "")
              + ("" if floor_result is None else
                 f" Sanity floor: raw-chunk easy-group success {_pm(_stats([floor_result['easy_success']]))}% "
                 f"(threshold {'none' if floor is None else f'{100 * floor:.0f}%'})."))
