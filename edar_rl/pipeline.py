@@ -65,6 +65,7 @@ __all__ = [
     "sample_batch",
     "context_shape",
     "TargetBuilder",
+    "encode_latent_table",
     "normalization_transform",
     "make_instruction_encoder",
     "load_agent_cached",
@@ -330,6 +331,37 @@ def context_shape(dataset: ChunkDataset, spec: ContextSpec) -> tuple[int, int]:
     return int(n), int(d)
 
 
+@torch.no_grad()
+def encode_latent_table(dataset: ChunkDataset, spec: ContextSpec, edar: EDAR, *, block: int = 256) -> torch.Tensor:
+    """The frozen EDAR's latent of every chunk the dataset can draw, indexed by dataset row.
+
+    A chunk and its context are functions of the chunk's start frame (state tokens, cached image
+    features: nothing random), and EDAR is frozen in stage 2, so each row's latent target is
+    fixed: stage 2 can look it up instead of encoding every batch (the encode was ~30% of a
+    ``cpu_small`` stage-2 step; RESULTS section 3.9). The rows are encoded in order, in blocks of
+    ``block``, so the table does not depend on the order batches were drawn in (a resumed run
+    rebuilds the same table).
+
+    Args:
+        dataset: the stage-2 chunk sampler (:func:`make_chunk_dataset`).
+        spec: its context (as for :func:`sample_batch`).
+        edar: the frozen EDAR.
+        block: chunks encoded per call.
+
+    Returns:
+        ``[meta.num_frames, K, d_latent]`` on EDAR's device; rows of episodes the dataset does not
+        sample from stay zero.
+    """
+    cfg, device = edar.config, next(edar.parameters()).device
+    table = torch.zeros(dataset.meta.num_frames, cfg.num_latent_tokens, cfg.latent_dim, device=device)
+    for first in range(0, len(dataset), block):
+        batch = prepare_context(dataset.chunks_at(torch.arange(first, min(first + block, len(dataset)))), spec)
+        ctx = batch.get(K.VISUAL_TOKENS_KEY).to(device) if cfg.encoder_context else None
+        rows = batch.get(K.INDEX_KEY).long().to(device)
+        table[rows] = edar.encode(batch.get(K.ACTION_CHUNK_KEY).to(device), ctx)
+    return table
+
+
 class TargetBuilder:
     """Adds stage 2's regression target and the instruction embedding to a chunk batch.
 
@@ -340,12 +372,19 @@ class TargetBuilder:
         instruction_table: ``[len(dataset.instructions), E]`` embeddings of the dataset's instruction
             set, indexed by the batch's ``INSTRUCTION_INDEX_KEY`` (``TASK_KEY`` where it has none).
 
+    Keyword Args:
+        latent_table: :func:`encode_latent_table` of the dataset the batches come from: the targets
+            are looked up by the batch's ``INDEX_KEY`` instead of encoded (equal within float
+            tolerance: the same chunks encoded in other batches). ``None``: encode every batch.
+
     Attributes:
         key: where the target is (``ACTION_CHUNK_KEY`` or ``LATENT_KEY``).
     """
 
-    def __init__(self, interface: str, edar: EDAR | None, instruction_table: torch.Tensor) -> None:
+    def __init__(self, interface: str, edar: EDAR | None, instruction_table: torch.Tensor, *,
+                 latent_table: torch.Tensor | None = None) -> None:
         self.interface, self.edar, self.table = interface, edar, instruction_table
+        self.latent_table = latent_table
         self.key = K.ACTION_CHUNK_KEY if interface == "raw_chunk" else K.LATENT_KEY
 
     @torch.no_grad()
@@ -353,7 +392,10 @@ class TargetBuilder:
         # the sample's own sentence (a paraphrase) when the dataset has several per task
         key = K.INSTRUCTION_INDEX_KEY if K.INSTRUCTION_INDEX_KEY in batch.keys() else K.TASK_KEY
         batch.set(K.INSTRUCTION_EMBEDDING_KEY, self.table[batch.get(key).long().reshape(-1)])
-        if self.edar is not None:
+        if self.edar is not None and self.latent_table is not None:
+            rows = batch.get(K.INDEX_KEY).long().to(self.latent_table.device)
+            batch.set(K.LATENT_KEY, self.latent_table[rows].to(batch.get(K.ACTION_CHUNK_KEY).device))
+        elif self.edar is not None:
             ctx = batch.get(K.VISUAL_TOKENS_KEY) if self.edar.config.encoder_context else None
             batch.set(K.LATENT_KEY, self.edar.encode(batch.get(K.ACTION_CHUNK_KEY), ctx))
         return batch

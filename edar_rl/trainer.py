@@ -472,6 +472,24 @@ def train_edar(
     return summary
 
 
+def _latent_targets(dataset, context, edar, steps: int, batch_size: int, max_bytes: int = 1 << 30):
+    # EDAR is frozen in stage 2: encode every chunk once (pipeline.encode_latent_table) when the run
+    # draws at least as many chunks as the dataset has and the table fits in max_bytes; otherwise
+    # encoding each batch is cheaper.
+    from edar_rl.pipeline import encode_latent_table
+
+    if edar is None:
+        return None
+    size = dataset.meta.num_frames * edar.config.num_latent_tokens * edar.config.latent_dim * 4
+    if int(steps) * int(batch_size) < len(dataset) or size > max_bytes:
+        return None
+    t0 = time.perf_counter()
+    table = encode_latent_table(dataset, context, edar)
+    logger.info("Encoded the latent targets of %d chunks once (%.1f s, %.1f MiB).", len(dataset),
+                time.perf_counter() - t0, size / 2**20)
+    return table
+
+
 def train_policy(
     dataset: ChunkDataset,
     *,
@@ -568,7 +586,7 @@ def train_policy(
         edar = edar.eval().requires_grad_(False)
     instruction = dict(instruction or _DEFAULT_INSTRUCTION)
     table = make_instruction_encoder(**instruction).encode(list(dataset.instructions)).float()  # (tasks, E)
-    targets = TargetBuilder(interface, edar, table)
+    targets = TargetBuilder(interface, edar, table, latent_table=_latent_targets(dataset, context, edar, steps, batch_size))
 
     n_ctx, d_ctx = context_shape(dataset, context)
     tokens, token_dim = ((dataset.chunk_size, action_dim) if interface == "raw_chunk"

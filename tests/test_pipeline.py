@@ -20,6 +20,7 @@ from edar_rl.pipeline import (
     ContextSpec,
     MLPAgent,
     TargetBuilder,
+    encode_latent_table,
     context_shape,
     make_chunk_dataset,
     prepare_context,
@@ -138,6 +139,23 @@ class TestTargetBuilder:
         torch.testing.assert_close(latent.get(K.INSTRUCTION_EMBEDDING_KEY), table[batch.get(K.TASK_KEY).long()])
         raw = TargetBuilder("raw_chunk", None, table)
         assert raw.key == K.ACTION_CHUNK_KEY and K.LATENT_KEY not in raw(batch.clone()).keys(True)
+
+    def test_latent_table_targets_equal_encoding_every_batch(self, data_dir):
+        spec = ContextSpec(kind="sim_state")
+        ds = make_chunk_dataset(data_dir, spec, chunk_size=H, seed=0)
+        edar = _edar(context_shape(ds, spec)).eval()
+        table = torch.randn(len(ds.instructions), 6)
+        latents = encode_latent_table(ds, spec, edar, block=7)  # blocks that cut episodes
+        assert latents.shape == (ds.meta.num_frames, edar.config.num_latent_tokens, edar.config.latent_dim)
+        torch.testing.assert_close(encode_latent_table(ds, spec, edar, block=64), latents, atol=1e-6, rtol=1e-6)
+        plain = TargetBuilder("latent", edar, table)
+        looked_up = TargetBuilder("latent", edar, table, latent_table=latents)
+        gen = torch.Generator().manual_seed(3)
+        for _ in range(3):
+            batch = sample_batch(ds, spec, 32, gen)
+            a, b = looked_up(batch.clone()), plain(batch.clone())
+            torch.testing.assert_close(a.get(K.LATENT_KEY), b.get(K.LATENT_KEY), atol=1e-5, rtol=1e-5)
+            assert torch.equal(a.get(K.INSTRUCTION_EMBEDDING_KEY), b.get(K.INSTRUCTION_EMBEDDING_KEY))
 
 
 class _ReachStandIn(EnvBase):

@@ -196,6 +196,10 @@ class ChunkDataset:
             init_key=None,
         )
         self._rb = TensorDictReplayBuffer(storage=TensorStorage(low), sampler=self._sampler)
+        self._actions, self._episode = low.get(ACTION_KEY), low.get(EPISODE_KEY)
+        # last local row of each local row's episode: where chunks_at's windows stop and pad
+        lengths = torch.tensor([e.length for e in eps])
+        self._episode_last = torch.repeat_interleave(torch.cumsum(lengths, 0) - 1, lengths)
         self._generator = torch.Generator().manual_seed(int(seed))
 
         # Context source.
@@ -293,9 +297,32 @@ class ChunkDataset:
         self._rb.set_rng(generator if generator is not None else self._generator)
         window = self._rb.sample(batch_size * (H + 1))  # [B, H+1]
         local = window.get(INDEX_KEY)[..., 0]  # (B, H+1), padded steps repeat the last real row
-        valid = window.get(_MASK_KEY)  # (B, H+1)
+        return self._assemble(local, window.get(_MASK_KEY), window.get(ACTION_KEY)[:, :H])
+
+    def chunks_at(self, starts: torch.Tensor) -> TensorDict:
+        """The chunks that start at these frames, as :meth:`sample` returns them (no randomness).
+
+        Args:
+            starts: local frame indices ``[B]`` in ``0 .. len(self) - 1`` (the sampler's rows: row
+                ``i`` is dataset row ``INDEX_KEY = rows[i]``).
+
+        Returns:
+            What :meth:`sample` returns for a batch whose chunks start at ``starts`` (the same
+            window: padded past the episode end by repeating its last frame).
+        """
+        starts = torch.as_tensor(starts, dtype=torch.long).reshape(-1)
+        if starts.numel() and not (0 <= int(starts.min()) and int(starts.max()) < len(self)):
+            raise IndexError(f"chunk starts must be in 0..{len(self) - 1}, got {int(starts.min())}..{int(starts.max())}.")
+        steps = starts.unsqueeze(1) + torch.arange(self.chunk_size + 1)  # (B, H+1)
+        last = self._episode_last.index_select(0, starts).unsqueeze(1)
+        local = torch.minimum(steps, last)
+        chunk = self._actions.index_select(0, local[:, : self.chunk_size].reshape(-1))
+        return self._assemble(local, steps <= last, chunk.reshape(starts.numel(), self.chunk_size, -1))
+
+    def _assemble(self, local: torch.Tensor, valid: torch.Tensor, chunk: torch.Tensor) -> TensorDict:
+        # local (B, H+1): the window's local rows; valid (B, H+1); chunk (B, H, A), raw actions
+        H, batch_size = self.chunk_size, local.shape[0]
         start, future = local[:, 0], local[:, H]
-        chunk = window.get(ACTION_KEY)[:, :H]  # (B, H, A)
         state = self._state.index_select(0, start)
         if self.normalize:
             chunk = self.normalizer.normalize_action(chunk)
@@ -306,7 +333,7 @@ class ChunkDataset:
                 STATE_KEY: state,
                 TASK_KEY: self._task.index_select(0, start),
                 INSTRUCTION_INDEX_KEY: self._instruction.index_select(0, start),
-                EPISODE_KEY: window.get(EPISODE_KEY)[:, 0],
+                EPISODE_KEY: self._episode.index_select(0, start),
                 STEP_KEY: self._step.index_select(0, start),
                 INDEX_KEY: self._rows.index_select(0, start),
             },

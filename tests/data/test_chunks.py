@@ -63,6 +63,19 @@ class TestChunkDataset:
             assert int(batch[STEP_KEY][i]) == int(frames[STEP_KEY][t])
             torch.testing.assert_close(batch[STATE_KEY][i], frames[STATE_KEY][t])
 
+    @pytest.mark.parametrize("H", [1, 4, 40])
+    @pytest.mark.parametrize("episodes", [None, [2, 3, 5]])
+    def test_chunks_at_gives_what_sample_gives(self, dataset_dir, H, episodes):
+        ds = ChunkDataset(dataset_dir, chunk_size=H, episodes=episodes)
+        batch = ds.sample(256, generator=torch.Generator().manual_seed(H))
+        local = torch.searchsorted(ds._rows, batch[INDEX_KEY])  # the sampler's rows are sorted dataset rows
+        again = ds.chunks_at(local)
+        assert set(again.keys(True, True)) == set(batch.keys(True, True))
+        for key in batch.keys(True, True):
+            assert torch.equal(again[key], batch[key]), key
+        with pytest.raises(IndexError, match="chunk starts must be in"):
+            ds.chunks_at(torch.tensor([len(ds)]))
+
     def test_every_frame_starts_a_chunk_and_no_cross_episode(self, dataset_dir):
         H = 8
         ds = ChunkDataset(dataset_dir, chunk_size=H, normalize=False, context="sim_state")
