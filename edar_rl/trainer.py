@@ -586,7 +586,7 @@ def train_policy(
         edar = edar.eval().requires_grad_(False)
     instruction = dict(instruction or _DEFAULT_INSTRUCTION)
     table = make_instruction_encoder(**instruction).encode(list(dataset.instructions)).float()  # (tasks, E)
-    targets = TargetBuilder(interface, edar, table, latent_table=_latent_targets(dataset, context, edar, steps, batch_size))
+    targets = TargetBuilder(interface, edar, table)
 
     n_ctx, d_ctx = context_shape(dataset, context)
     tokens, token_dim = ((dataset.chunk_size, action_dim) if interface == "raw_chunk"
@@ -616,6 +616,9 @@ def train_policy(
         targets.table = table.to(dctx.device)
         if edar is not None:
             edar.to(dctx.device)
+    # built where EDAR now is (the training device), for the training batches; the statistics above
+    # were fitted from batches encoded on the CPU
+    targets.latent_table = _latent_targets(dataset, context, edar, steps, batch_size)
     optim, sched = _adamw_cosine(policy, steps=steps, lr=lr, final_lr=final_lr, betas=betas, weight_decay=weight_decay)
 
     def make_agent(p: nn.Module) -> Agent:
