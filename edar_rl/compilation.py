@@ -24,12 +24,16 @@ Examples:
 from __future__ import annotations
 
 import logging
+import os
+import tempfile
+import warnings
 from collections.abc import Callable
 from typing import Any
 
 import torch
 
-__all__ = ["INFERENCE_OPTIONS", "CompiledFunction", "maybe_compile"]
+__all__ = ["INFERENCE_OPTIONS", "AheadOfTimeModule", "CompiledFunction", "compile_ahead_of_time", "compiled_cache",
+           "maybe_compile"]
 
 logger = logging.getLogger(__name__)
 
@@ -100,3 +104,143 @@ def maybe_compile(fn: Callable[..., Any], *, enabled: bool, dynamic: bool = Fals
         A callable with ``fn``'s signature and results.
     """
     return CompiledFunction(fn, dynamic=dynamic) if enabled else fn
+
+
+
+def compile_ahead_of_time(module: torch.nn.Module, example_inputs: tuple[torch.Tensor, ...], *,
+                          options: dict[str, Any] | None = None) -> Any:
+    """``module`` exported for ``example_inputs``' shapes and compiled ahead of time by AOTInductor.
+
+    :func:`torch.export.export` captures the whole forward as one graph, AOTInductor compiles it
+    into a shared library, and the loaded runner is returned; it holds a copy of the weights
+    (:class:`AheadOfTimeModule` binds it to the live ones). The package is written to a temporary
+    directory and removed once loaded: nothing is read back from a file a user may have received.
+
+    Args:
+        module: the module to compile, in the mode it will run in (``eval()``).
+        example_inputs: positional inputs with the shapes, dtypes and device of every later call.
+
+    Keyword Args:
+        options: TorchInductor options.
+
+    Returns:
+        The loaded runner (:class:`torch._inductor.package.package.AOTICompiledModel`): called with
+        the same positional tensors, it returns what ``module`` returns.
+
+    Raises:
+        Exception: whatever export or compilation raises (no C++ compiler, an untraceable forward).
+    """
+    with torch.no_grad(), warnings.catch_warnings():
+        # torch's own pytree deprecation, raised inside export: nothing a caller can act on
+        warnings.filterwarnings("ignore", message=r".*LeafSpec.*", category=FutureWarning)
+        program = torch.export.export(module, example_inputs)
+        with tempfile.TemporaryDirectory(prefix="edar_rl_aoti_") as tmp:
+            path = torch._inductor.aoti_compile_and_package(
+                program, package_path=os.path.join(tmp, "model.pt2"), inductor_configs=options or {})
+            return torch._inductor.aoti_load_package(path)
+
+
+class AheadOfTimeModule:
+    """A module's forward compiled by AOTInductor once per input signature, reading the module's live weights.
+
+    For batch-1 inference of a small model most of a ``torch.compile`` call is not the graph: Dynamo's
+    guard evaluation and the wrapper around the compiled code cost ~0.15 ms per call on one core of
+    the development machine, as much as the EDAR decode itself. An ahead-of-time runner is the
+    generated C++ alone (decode 0.36 -> 0.21 ms, flow sampling ~1.8 -> ~1.6 ms;
+    ``benchmarks/bench_inference.py``). The runner is bound to the module's own parameter and buffer
+    tensors (``load_constants(user_managed=True)``), so in-place updates (an optimizer step,
+    ``load_state_dict``) are seen as in eager; a tensor replaced by another of the same shape is
+    re-bound, one of another shape or dtype compiles again.
+
+    Shapes are static: each new signature (shapes, dtypes, device of the inputs) compiles once
+    (seconds to a minute on a 2-core CPU; TorchInductor's on-disk cache makes repeats faster). Where
+    export or compilation fails, a warning says so once and every later call goes to ``fallback``.
+
+    Args:
+        module: the module to run (its ``forward`` takes positional tensors only).
+
+    Keyword Args:
+        fallback: called with the same inputs when ahead-of-time compilation is unavailable.
+        name: what the warning calls it.
+        options: TorchInductor options.
+    """
+
+    def __init__(self, module: torch.nn.Module, *, fallback: Callable[..., Any], name: str,
+                 options: dict[str, Any] | None = None) -> None:
+        self.module = module
+        self.fallback = fallback
+        self.name = name
+        self.options = options
+        self.failed = False
+        # signature -> [runner, (owner's tensor table, name) per constant, their storages' pointers,
+        #               the tensors bound, their FQNs]
+        self._runners: dict[tuple, list[Any]] = {}
+
+    def __call__(self, *inputs: torch.Tensor) -> Any:
+        if self.failed:
+            return self.fallback(*inputs)
+        inputs = tuple(x.contiguous() for x in inputs)  # the runner assumes the example's (contiguous) layout
+        signature = tuple((x.shape, x.dtype, x.device) for x in inputs)
+        entry = self._runners.get(signature)
+        if entry is None:
+            try:
+                entry = self._runners[signature] = self._compile(inputs)
+            except Exception as err:  # noqa: BLE001 - no C++ compiler, an untraceable forward: fall back
+                self.failed = True
+                logger.warning("Ahead-of-time compilation of %s failed (%s: %s); running it through the fallback.",
+                               self.name, type(err).__name__, str(err).splitlines()[0][:200] if str(err) else "")
+                return self.fallback(*inputs)
+        runner, tables, pointers = entry[:3]
+        # the module's tensors by storage (~10 us for a few dozen): an in-place update keeps it, while
+        # replaced weights (``p.data = ...``, ``.to(dtype)``) would leave the runner on the old ones
+        if any(table[key].data_ptr() != ptr for (table, key), ptr in zip(tables, pointers)):
+            entry = self._runners[signature] = self._rebind(entry, inputs)
+            runner = entry[0]
+        return runner(*inputs)
+
+    def _compile(self, inputs: tuple[torch.Tensor, ...]) -> list[Any]:
+        runner = compile_ahead_of_time(self.module, inputs, options=self.options)
+        tables, fqns = [], []
+        for fqn in runner.get_constant_fqns():
+            owner_path, _, key = fqn.rpartition(".")
+            owner = self.module.get_submodule(owner_path)
+            for table in (owner._parameters, owner._buffers):
+                if table.get(key) is not None:
+                    tables.append((table, key))
+                    fqns.append(fqn)
+        return self._bind(runner, tables, fqns)
+
+    @staticmethod
+    def _bind(runner: Any, tables: list[tuple[dict, str]], fqns: list[str]) -> list[Any]:
+        held = [table[key].detach() for table, key in tables]  # kept: the runner reads their storage
+        runner.load_constants(dict(zip(fqns, held)), check_full_update=False, user_managed=True)
+        return [runner, tables, [t.data_ptr() for t in held], held, fqns]
+
+    def _rebind(self, entry: list[Any], inputs: tuple[torch.Tensor, ...]) -> list[Any]:
+        runner, tables, _, old, fqns = entry
+        new = [table[key] for table, key in tables]
+        if all(a.shape == b.shape and a.dtype == b.dtype and a.device == b.device for a, b in zip(old, new)):
+            return self._bind(runner, tables, fqns)
+        return self._compile(inputs)
+
+
+class _CompiledCache(dict):
+    # Compiled runners are process-local: a pickled or copied model (ParallelEnv workers, deepcopy)
+    # carries an empty cache and compiles again where it runs.
+    def __reduce__(self) -> tuple:
+        return (type(self), ())
+
+    def __deepcopy__(self, memo: dict) -> _CompiledCache:
+        return type(self)()
+
+
+def compiled_cache(module: torch.nn.Module) -> dict:
+    """The compiled inference paths of ``module``, kept on it (they live and die with the model).
+
+    Stored in the instance's ``__dict__``, outside parameters, buffers and ``state_dict``; it pickles
+    and deep-copies as empty.
+    """
+    cache = module.__dict__.get("_compiled_inference")
+    if cache is None:
+        cache = module.__dict__["_compiled_inference"] = _CompiledCache()
+    return cache

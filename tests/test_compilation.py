@@ -9,7 +9,7 @@ import torch
 from tensordict import TensorDict
 
 from edar_rl import keys as K
-from edar_rl.compilation import CompiledFunction, maybe_compile
+from edar_rl.compilation import AheadOfTimeModule, CompiledFunction, compiled_cache, maybe_compile
 
 
 def _field(x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
@@ -76,3 +76,100 @@ def test_compiled_sampling_and_decoding_equal_eager():
     chunks = [LatentActionTransform(edar, n_exec=8, compile=c).inv(td.clone()).get(K.EXECUTED_CHUNK_KEY)
               for c in (False, True)]
     torch.testing.assert_close(chunks[1], chunks[0], atol=1e-5, rtol=1e-5)
+
+
+def _transform_case(mask: str):
+    from edar_rl.modules import EDAR, EDARConfig
+    from edar_rl.normalization import NormalizationStats
+
+    torch.manual_seed(0)
+    stats = NormalizationStats.from_data(action=torch.randn(100, 3)).to_dict()
+    edar = EDAR(EDARConfig.from_preset("cpu_tiny", action_dim=3, chunk_size=8, context_dim=6, num_context_tokens=2,
+                                       decoder_mask=mask), metadata={"normalization": stats})
+    td = TensorDict({K.LATENT_KEY: torch.randn(2, edar.config.num_latent_tokens, edar.config.latent_dim),
+                     K.VISUAL_TOKENS_KEY: torch.randn(2, 2, 6)}, [2])
+    return edar, td
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("mask", ["appendix_a", "main_text"])
+def test_ahead_of_time_decode_equals_eager_once_per_signature(mask):
+    """compile=True decodes through one AOTInductor runner per input signature (the main-text mask's
+    decoder also reads the visual tokens), with eager's actions."""
+    from edar_rl.envs.transforms import LatentActionTransform
+
+    edar, td = _transform_case(mask)
+    eager = LatentActionTransform(edar, n_exec=5).inv(td.clone()).get(K.EXECUTED_CHUNK_KEY)
+    compiled = LatentActionTransform(edar, n_exec=5, compile=True)
+    for _ in range(2):
+        torch.testing.assert_close(compiled.inv(td.clone()).get(K.EXECUTED_CHUNK_KEY), eager, atol=1e-5, rtol=1e-5)
+    (decode,) = compiled_cache(edar).values()
+    assert len(decode._runners) == 1 and not decode.failed
+    one = td[:1].clone()
+    torch.testing.assert_close(compiled.inv(one).get(K.EXECUTED_CHUNK_KEY), eager[:1], atol=1e-5, rtol=1e-5)
+    assert len(decode._runners) == 2  # a new batch size is a new signature
+
+
+def test_ahead_of_time_failure_decodes_through_torch_compile(monkeypatch, caplog):
+    from edar_rl import compilation
+    from edar_rl.envs import transforms
+    from edar_rl.envs.transforms import LatentActionTransform
+
+    def no_export(*args, **kwargs):
+        raise RuntimeError("export unsupported here")
+
+    used = []
+    monkeypatch.setattr(compilation, "compile_ahead_of_time", no_export)
+    # the torch.compile fallback, replaced by an eager stand-in that records its use (compiling is slow)
+    monkeypatch.setitem(transforms._COMPILED, "decode", lambda *a: used.append(1) or transforms._decode_actions(*a))
+    edar, td = _transform_case("appendix_a")
+    eager = LatentActionTransform(edar, n_exec=5).inv(td.clone()).get(K.EXECUTED_CHUNK_KEY)
+    with caplog.at_level(logging.WARNING):
+        out = LatentActionTransform(edar, n_exec=5, compile=True).inv(td.clone()).get(K.EXECUTED_CHUNK_KEY)
+    torch.testing.assert_close(out, eager)
+    assert used == [1]
+    assert ("Ahead-of-time compilation of the EDAR decode of LatentActionTransform(compile=True) failed "
+            "(RuntimeError: export unsupported here)") in caplog.text
+
+
+@pytest.mark.slow
+def test_ahead_of_time_module_reads_the_live_weights():
+    """In-place updates reach the runner without compiling again; replaced weights are re-bound."""
+    torch.manual_seed(0)
+    net = torch.nn.Sequential(torch.nn.Linear(4, 8), torch.nn.GELU(), torch.nn.Linear(8, 3)).eval()
+    aot = AheadOfTimeModule(net, fallback=net, name="a test network")
+    x = torch.randn(2, 4)
+    with torch.no_grad():
+        torch.testing.assert_close(aot(x), net(x))
+        net[0].weight.mul_(2.0)  # what an optimizer step does
+        torch.testing.assert_close(aot(x), net(x))
+        net[2].weight.data = torch.randn(3, 8)  # new storage, same shape
+        torch.testing.assert_close(aot(x), net(x))
+        torch.testing.assert_close(aot(x.t().contiguous().t()), net(x))  # a non-contiguous input
+    assert len(aot._runners) == 1 and not aot.failed
+
+
+def test_ahead_of_time_module_falls_back_once(monkeypatch, caplog):
+    from edar_rl import compilation
+
+    calls = []
+    monkeypatch.setattr(compilation, "compile_ahead_of_time", lambda *a, **k: calls.append(1) or 1 / 0)
+    net = torch.nn.Linear(3, 2)
+    aot = AheadOfTimeModule(net, fallback=lambda x: net(x) + 1.0, name="a test network")
+    x = torch.randn(2, 3)
+    with torch.no_grad(), caplog.at_level(logging.WARNING):
+        torch.testing.assert_close(aot(x), net(x) + 1.0)
+        torch.testing.assert_close(aot(x), net(x) + 1.0)
+    assert calls == [1] and aot.failed
+    assert caplog.text.count("Ahead-of-time compilation of a test network failed (ZeroDivisionError") == 1
+
+
+def test_compiled_cache_is_not_copied():
+    import copy
+    import pickle
+
+    net = torch.nn.Linear(2, 2)
+    compiled_cache(net)["runner"] = object()  # not picklable as a runner would not be
+    assert compiled_cache(copy.deepcopy(net)) == {}
+    assert compiled_cache(pickle.loads(pickle.dumps(net))) == {}
+    assert "runner" in compiled_cache(net) and "_compiled_inference" not in net.state_dict()

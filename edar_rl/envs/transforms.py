@@ -61,6 +61,7 @@ still see the terminal transition.
 
 from __future__ import annotations
 
+import functools
 import logging
 from collections.abc import Callable, Mapping
 from typing import Any, Literal
@@ -73,7 +74,7 @@ from torchrl.envs.transforms import Compose, MultiAction, Transform, Transformed
 
 from edar_rl._errors import keys_present, missing_key_error
 from edar_rl.normalization import NormalizationStats
-from edar_rl.compilation import INFERENCE_OPTIONS, CompiledFunction
+from edar_rl.compilation import INFERENCE_OPTIONS, AheadOfTimeModule, CompiledFunction, compiled_cache
 from edar_rl.precision import Precision, autocast, check_precision
 from edar_rl.keys import (
     ACTION_CHUNK_KEY,
@@ -176,6 +177,7 @@ class _ChunkExecutor(MultiAction):
         self.__dict__["_render_env"] = None
         self.__dict__["_render_switch"] = None
         self.__dict__["_parent_keys"] = set()
+        self.__dict__["_reward_keys"] = []
 
     # -- rendering switch -----------------------------------------------------------
     def _switchable_env(self) -> Any:
@@ -194,7 +196,29 @@ class _ChunkExecutor(MultiAction):
         self._active_log.append((global_idx, active))
         if self._render_env is not None:
             self._render_env.set_render_images(index == len(actions) - 1)
-        return super()._write_chunk_action(td, index, global_idx, active, actions=actions)
+        action = actions[index]
+        if global_idx is not None:
+            action = action[global_idx]
+        # In place, where MultiAction copies the tensordict (``td.replace``): every td reaching here
+        # is this executor's own (the first is the chunk-less copy _inv_call makes, the others come
+        # from step_mdp or indexing), so nobody else sees the write.
+        td.set(self.action_key, action)
+        return td
+
+    def _accumulate_rewards(self, next_td, active, global_idx):
+        # MultiAction's generic version selects a reward tensordict and iterates over it for every
+        # inner step; for the summed reward of envs stepped all together (the usual case) the same
+        # sum is two tensor ops per reward key.
+        if self.reward_aggregation != "sum" or global_idx is not None:
+            return super()._accumulate_rewards(next_td, active, global_idx)
+        total = self._reward_total
+        for key in self._reward_keys:
+            reward = next_td.get(key)
+            live = active.reshape(*active.shape, *([1] * (reward.ndim - active.ndim)))
+            step = torch.where(live, reward, 0)
+            if total is None:
+                total = self._reward_total = next_td.select(*self._reward_keys).new_zeros(self._reward_batch_size)
+            total.set(key, total.get(key) + step)
 
     def _env_action_info(self) -> None:
         # Bounds and width of the base env's one-step action, read once from the parent.
@@ -211,7 +235,8 @@ class _ChunkExecutor(MultiAction):
         parent = self.parent
         specs = (parent.full_observation_spec, parent.full_state_spec, actions, parent.full_reward_spec,
                  parent.full_done_spec)
-        self.__dict__["_parent_keys"] = {k for spec in specs for k in spec.keys(True, True)} | {"_step", self.chunk_key}
+        self.__dict__["_parent_keys"] = {k for spec in specs for k in spec.keys(True, True)} | {"_step"}
+        self.__dict__["_reward_keys"] = list(parent.reward_keys)
         self._action_dim = int(leaf.shape[-1])
         if isinstance(leaf, Bounded):
             self._bounds = (leaf.space.low.unsqueeze(-2).clone(), leaf.space.high.unsqueeze(-2).clone())  # (*B, 1, A)
@@ -246,13 +271,16 @@ class _ChunkExecutor(MultiAction):
         log = self.__dict__["_active_log"] = []
         self.__dict__["_render_env"] = self._render_switch
         # Entries the base env and the transforms before this one never read (the latent, the
-        # outer observations such as visual tokens, the previous executed chunk) would be cloned
-        # by every inner step: set them aside and put them back once per chunk.
+        # outer observations such as visual tokens, the chunk itself once split into actions)
+        # would be cloned by every inner step: set them aside and put them back once per chunk.
         parent_keys = self.__dict__["_parent_keys"]
         extra = [k for k in tensordict.keys(True, True) if k not in parent_keys]
-        aside = tensordict.select(*extra) if extra else None
+        aside = tensordict.select(*extra)
+        actions = chunk.unbind(-2)  # what MultiAction._inv_call builds, without its tensordict round trip
         try:
-            td_out = super()._inv_call(tensordict.exclude(*extra) if extra else tensordict)
+            td_out = self._execute_steps(
+                tensordict.exclude(*extra), self.n_exec, functools.partial(self._write_chunk_action, actions=actions)
+            )
         finally:
             if self._render_env is not None:
                 self._render_env.set_render_images(True)
@@ -262,8 +290,7 @@ class _ChunkExecutor(MultiAction):
             base = self._render_env
             td_out.set(base.image_key, base.render_views().to(td_out.device))
         self.__dict__["_render_env"] = None
-        if aside is not None:
-            td_out.update(aside)
+        td_out.update(aside)
         td_out.set(self.chunk_key, chunk)
         td_out.set(self.executed_steps_key, count)
         step_mask = td_out.get("_step", None)
@@ -389,12 +416,45 @@ _COMPILED: dict[str, CompiledFunction] = {}
 
 def _compiled_decode() -> CompiledFunction:
     # One compiled function for every decoder (Dynamo guards on the module and the shapes), kept off
-    # the transform so that its clones stay plain objects.
+    # the transform so that its clones stay plain objects. The fallback of the ahead-of-time path.
     if "decode" not in _COMPILED:
         # freezing: the decoder is frozen (eval, no grad), so Inductor may fold its weights into the
         # graph and pre-pack them for oneDNN/MKL (3-5x faster small linears than eager addmm on CPU).
         _COMPILED["decode"] = CompiledFunction(_decode_actions, options={"freezing": True, **INFERENCE_OPTIONS})
     return _COMPILED["decode"]
+
+
+class _ExecutedActions(torch.nn.Module):
+    """The decode a chunk executor needs as one module: ``Z (+ X_t) -> (B, n_exec, A)`` fp32, under ``precision``."""
+
+    def __init__(self, edar: torch.nn.Module, n_exec: int, precision: Precision) -> None:
+        super().__init__()
+        self.edar = edar
+        self.n_exec = n_exec
+        self.precision = precision
+
+    def forward(self, z: torch.Tensor, *context: torch.Tensor) -> torch.Tensor:
+        with autocast(self.precision, device=z.device):
+            actions = _decode_actions(self.edar, z, context[0] if context else None, self.n_exec)
+        return actions.float()
+
+
+def _ahead_of_time_decode(edar: torch.nn.Module, z: torch.Tensor, context: torch.Tensor | None, n_exec: int,
+                          precision: Precision) -> torch.Tensor:
+    """The compiled decode: AOTInductor, one runner per input signature; ``torch.compile`` (then eager) where that fails."""
+    cache = compiled_cache(edar)  # shared by every transform on this EDAR (SerialEnv workers, clones)
+    decode = cache.get(("decode", n_exec, precision))
+    if decode is None:
+        compiled = _compiled_decode()
+
+        def fallback(z: torch.Tensor, *context: torch.Tensor) -> torch.Tensor:
+            with autocast(precision, device=z.device):
+                return compiled(edar, z, context[0] if context else None, n_exec).float()
+
+        decode = cache[("decode", n_exec, precision)] = AheadOfTimeModule(
+            _ExecutedActions(edar, n_exec, precision).eval(), fallback=fallback,
+            name="the EDAR decode of LatentActionTransform(compile=True)")
+    return decode(z) if context is None else decode(z, context)
 
 
 class _LatentDecodeHead(_ChunkHead):
@@ -432,9 +492,12 @@ class _LatentDecodeHead(_ChunkHead):
         context = self._context(tensordict, n, device) if edar.decode_actions_needs_context else None
         # inference_mode is ~40% faster than no_grad for this small decoder on CPU; the clone
         # turns the result back into a normal tensor (later in-place ops on it stay legal).
-        decode = _compiled_decode() if self.compile else _decode_actions
-        with torch.inference_mode(), autocast(self.precision, device=device):
-            a_hat = decode(edar, z, context, self.n_exec)  # (n, n_exec, A), normalised
+        with torch.inference_mode():
+            if self.compile:
+                a_hat = _ahead_of_time_decode(edar, z, context, self.n_exec, self.precision)
+            else:
+                with autocast(self.precision, device=device):
+                    a_hat = _decode_actions(edar, z, context, self.n_exec)  # (n, n_exec, A), normalised
         # float() of a bf16 decode is already a copy; fp32 actions reach the env either way
         a_hat = a_hat.float() if a_hat.dtype != torch.float32 else a_hat.clone()
         return a_hat.reshape(*lead, *a_hat.shape[-2:])
@@ -531,10 +594,11 @@ class LatentActionTransform(_ChunkInterfaceTransform):
             module docstring; only effective for a base env with ``set_render_images``).
         precision: ``"fp32"`` (default) or ``"bf16"``: the autocast the decoder (and
             :meth:`encode`) run under (:mod:`edar_rl.precision`); decoded actions are fp32 either way.
-        compile: decode through ``torch.compile`` (:mod:`edar_rl.compilation`; eager where the
-            compiler is unavailable): one graph per batch size, paying after ~a thousand chunks.
-            The graph folds in the decoder's weights (frozen by this transform): weights changed
-            in place afterwards are not seen by it.
+        compile: decode through a runner compiled ahead of time by AOTInductor, one per batch
+            size, shared by every transform on this EDAR and reading its live weights
+            (:class:`~edar_rl.compilation.AheadOfTimeModule`; ``torch.compile``, then eager, where
+            that is unavailable). Compiling takes ~10-20 s per batch size on a 2-core CPU and pays
+            after a few thousand chunks.
 
     Examples:
         >>> from edar_rl.modules import EDAR, EDARConfig

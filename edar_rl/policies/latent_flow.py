@@ -45,7 +45,7 @@ from torch import nn
 from torchrl.envs.utils import ExplorationType, exploration_type
 
 from edar_rl.checkpoint import load_checkpoint, save_checkpoint
-from edar_rl.compilation import INFERENCE_OPTIONS, CompiledFunction
+from edar_rl.compilation import INFERENCE_OPTIONS, AheadOfTimeModule, CompiledFunction, compiled_cache
 from edar_rl.keys import (
     ACTION_CHUNK_KEY,
     INSTRUCTION_EMBEDDING_KEY,
@@ -88,9 +88,48 @@ _COMPILED: dict[str, CompiledFunction] = {}
 def _compiled_integrate() -> CompiledFunction:
     # One compiled function for every policy (Dynamo guards on the module it is given, so each policy
     # and input shape gets its own graph); kept out of the module so copies of a policy stay plain.
+    # The fallback of the ahead-of-time path.
     if "integrate" not in _COMPILED:
         _COMPILED["integrate"] = CompiledFunction(_integrate, options=INFERENCE_OPTIONS)
     return _COMPILED["integrate"]
+
+
+_CONDITIONS = ("context", "state", "instruction")
+
+
+class _Integration(torch.nn.Module):
+    """One sampling integration as a module of positional tensors, what AOTInductor exports:
+    ``(z0, *conditions present) -> Z_1`` under the policy's precision."""
+
+    def __init__(self, policy: LatentFlowPolicy, steps: int, present: tuple[str, ...]) -> None:
+        super().__init__()
+        self.policy = policy
+        self.steps = steps
+        self.present = present
+
+    def forward(self, z0: torch.Tensor, *conditions: torch.Tensor) -> torch.Tensor:
+        given = dict.fromkeys(_CONDITIONS) | dict(zip(self.present, conditions))
+        with autocast(self.policy.precision, device=z0.device):
+            return _integrate(self.policy, z0, self.steps, **given)
+
+
+def _ahead_of_time_integrate(policy: LatentFlowPolicy, z0: torch.Tensor, steps: int, **given: torch.Tensor | None
+                             ) -> torch.Tensor:
+    """The compiled sampling: AOTInductor per input signature, ``torch.compile`` (then eager) where that fails."""
+    present = tuple(name for name in _CONDITIONS if given[name] is not None)
+    key = ("integrate", steps, present, policy.precision, policy.training)
+    cache = compiled_cache(policy)
+    integrate = cache.get(key)
+    if integrate is None:
+        compiled = _compiled_integrate()
+
+        def fallback(z0: torch.Tensor, *conditions: torch.Tensor) -> torch.Tensor:
+            with autocast(policy.precision, device=z0.device):
+                return compiled(policy, z0, steps, **(dict.fromkeys(_CONDITIONS) | dict(zip(present, conditions))))
+
+        integrate = cache[key] = AheadOfTimeModule(_Integration(policy, steps, present).eval(), fallback=fallback,
+                                                   name="the sampling of LatentFlowPolicy(compile=True)")
+    return integrate(z0, *(given[name] for name in present))
 
 
 def default_out_key(interface: ActionInterface) -> NestedKey:
@@ -113,8 +152,10 @@ class LatentFlowPolicy(nn.Module):
             network under (:mod:`edar_rl.precision`; the Euler state and the weights stay fp32).
             A runtime choice, not saved in checkpoints; settable as an attribute.
         compile: run :meth:`sample`'s integration (condition encoding and every Euler step, one
-            graph) through ``torch.compile`` (:mod:`edar_rl.compilation`: eager if the compiler is
-            unavailable). Pays after ~a thousand calls of one shape; a runtime choice like ``precision``.
+            graph) compiled ahead of time by AOTInductor, one runner per input shape reading the
+            live weights (:class:`~edar_rl.compilation.AheadOfTimeModule`; ``torch.compile``, then
+            eager, where that is unavailable). Compiling takes tens of seconds per shape on a 2-core
+            CPU and pays after ~a thousand calls; a runtime choice like ``precision``.
 
     Shape:
         - context: ``(*B, N, D)`` or ``None``; state: ``(*B, S)`` or ``None``;
@@ -274,9 +315,12 @@ class LatentFlowPolicy(nn.Module):
             "state": None if state is None else state.reshape(n, state.shape[-1]),
             "instruction": None if instruction is None else instruction.reshape(n, instruction.shape[-1]),
         }
-        integrate = _compiled_integrate() if self.compile else _integrate
-        with autocast(self.precision, device=ref.device):
-            z = integrate(self, z0.reshape(n, *self.target_shape), steps or self.num_inference_steps, **flat)
+        z0 = z0.reshape(n, *self.target_shape)
+        if self.compile:
+            z = _ahead_of_time_integrate(self, z0, steps or self.num_inference_steps, **flat)
+        else:
+            with autocast(self.precision, device=ref.device):
+                z = _integrate(self, z0, steps or self.num_inference_steps, **flat)
         return self.denormalize_target(z).reshape(*shape, *self.target_shape)
 
     def forward(
