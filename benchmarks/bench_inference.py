@@ -18,12 +18,17 @@ Groups (shapes of the default comparison, one torch thread, batch 1):
 * ``sample`` — one observation, 10 Euler steps, the comparison's 64 x 3 flow backbone over EDAR
   latents (4 x 4) and over raw chunks (16 x 4): ``full`` (bidirectional, the whole backbone at
   every step: before issue 19), ``prefix`` (conditions encoded once, the default), ``prefix bf16``,
-  ``prefix compiled, Python wrapper`` (TorchInductor's default wrapper: before the C++ wrapper of
-  :data:`edar_rl.compilation.INFERENCE_OPTIONS`), ``prefix compiled``; the outputs of ``prefix`` against ``full`` are not the same model (see
-  :mod:`edar_rl.policies.backbone`), the others are checked against ``prefix``.
+  ``prefix compiled, Python wrapper`` (``torch.compile`` with TorchInductor's default wrapper),
+  ``prefix compiled`` (``LatentFlowPolicy(compile=True)``: ``torch.compile`` with the C++ wrapper of
+  :data:`edar_rl.compilation.INFERENCE_OPTIONS`), ``prefix compiled ahead of time``
+  (``compile="aot"``: AOTInductor, :class:`edar_rl.compilation.AheadOfTimeModule`); the outputs of
+  ``prefix`` against ``full`` are not the same model (see :mod:`edar_rl.policies.backbone`), the
+  others are checked against ``prefix``.
 * ``decode`` — EDAR ``cpu_small`` (privileged state) decoding one chunk: ``16 actions`` (before),
   ``8 actions`` (the executed ones, what :class:`~edar_rl.envs.transforms.LatentActionTransform`
-  decodes now), ``8 actions bf16``, ``8 actions compiled, Python wrapper``, ``8 actions compiled``.
+  decodes now), ``8 actions bf16``, ``8 actions compiled, Python wrapper``, ``8 actions compiled``
+  (``compile=True``: frozen weights, C++ wrapper), ``8 actions compiled ahead of time``
+  (``compile="aot"``).
 
 Writes ``benchmarks/results/inference/bench_inference.{json,md}``.
 """
@@ -49,7 +54,7 @@ if __package__ in (None, ""):
 from benchmarks.bench_training import synthetic_batch  # noqa: E402
 from edar_rl import keys as K  # noqa: E402
 from edar_rl.compilation import CompiledFunction  # noqa: E402
-from edar_rl.envs.transforms import _compiled_decode, _decode_actions  # noqa: E402
+from edar_rl.envs.transforms import _ahead_of_time_decode, _compiled_decode, _decode_actions  # noqa: E402
 from edar_rl.modules import EDAR, EDARConfig  # noqa: E402
 from edar_rl.policies import FlowBackboneConfig, LatentFlowPolicy, latent_flow  # noqa: E402
 from edar_rl.precision import autocast  # noqa: E402
@@ -81,34 +86,34 @@ def _policy(interface: str, attention: str, precision: str, compiled: bool) -> L
     return policy
 
 
-def _with_integrate(integrate: CompiledFunction, sample: Callable[[], torch.Tensor]) -> torch.Tensor:
-    saved = latent_flow._compiled_integrate()
-    latent_flow._COMPILED["integrate"] = integrate
-    try:
-        return sample()
-    finally:
-        latent_flow._COMPILED["integrate"] = saved
+def _through(integrate: Callable, policy: LatentFlowPolicy, ctx: torch.Tensor, state: torch.Tensor,
+             instr: torch.Tensor) -> torch.Tensor:
+    # LatentFlowPolicy.sample (deterministic) with its integration replaced by ``integrate``
+    z0 = torch.zeros(1, *policy.target_shape)
+    return policy.denormalize_target(integrate(policy, z0, policy.num_inference_steps, ctx, state, instr))
 
 
 def sample_group(interface: str, calls: int) -> dict[str, Any]:
     ctx, state, instr = torch.randn(1, N, D), torch.randn(1, 4), torch.randn(1, 32)
     variants = {"full": ("full", "fp32", False), "prefix": ("prefix", "fp32", False),
                 "prefix bf16": ("prefix", "bf16", False),
-                "prefix compiled, Python wrapper": ("prefix", "fp32", True),
-                "prefix compiled": ("prefix", "fp32", True)}
-    # the compiled function the policies share, with Inductor's default (Python) wrapper instead of
-    # the library's INFERENCE_OPTIONS: swapped in for that variant's calls only
-    python_wrapper = CompiledFunction(latent_flow._integrate)
+                "prefix compiled, Python wrapper": ("prefix", "fp32", False),
+                "prefix compiled": ("prefix", "fp32", True),
+                "prefix compiled ahead of time": ("prefix", "fp32", "aot")}
+    # compile=True's integration with TorchInductor's default (Python) wrapper instead of the C++ wrapper
+    # of INFERENCE_OPTIONS
+    through = {"prefix compiled, Python wrapper": CompiledFunction(latent_flow._integrate)}
     fns, compile_s, outs = {}, {}, {}
     with torch.inference_mode():
         for name, (attention, precision, compiled) in variants.items():
             policy = _policy(interface, attention, precision, compiled)
-            sample = functools.partial(policy.sample, ctx, state, instr, deterministic=True)
-            if "Python wrapper" in name:
-                sample = functools.partial(_with_integrate, python_wrapper, sample)
+            if name in through:
+                sample = functools.partial(_through, through[name], policy, ctx, state, instr)
+            else:
+                sample = functools.partial(policy.sample, ctx, state, instr, deterministic=True)
             t0 = time.perf_counter()
             outs[name] = sample()
-            if compiled:
+            if compiled or name in through:
                 compile_s[name] = time.perf_counter() - t0
             fns[name] = sample
         timing = _interleave(fns, calls)
@@ -130,14 +135,16 @@ def decode_group(calls: int) -> dict[str, Any]:
     fns = {"16 actions": lambda: call(_decode_actions, H, "fp32"), "8 actions": lambda: call(_decode_actions, 8, "fp32"),
            "8 actions bf16": lambda: call(_decode_actions, 8, "bf16"),
            "8 actions compiled, Python wrapper": lambda: call(python_wrapper, 8, "fp32"),
-           "8 actions compiled": lambda: call(compiled, 8, "fp32")}
+           "8 actions compiled": lambda: call(compiled, 8, "fp32"),  # LatentActionTransform(compile=True)
+           # LatentActionTransform(compile="aot")
+           "8 actions compiled ahead of time": lambda: _ahead_of_time_decode(edar, z, None, 8, "fp32")}
     with torch.inference_mode():
         z = edar.encode(batch.get(K.ACTION_CHUNK_KEY), batch.get(K.VISUAL_TOKENS_KEY))
         outs, compile_s = {}, {}
         for name, fn in fns.items():
             t0 = time.perf_counter()
             outs[name] = fn()[:, :8]
-            if "compiled" in name:
+            if "compile" in name:
                 compile_s[name] = time.perf_counter() - t0
         timing = _interleave(fns, calls)
     return _finish(timing, compile_s, outs, reference="8 actions", before="16 actions")

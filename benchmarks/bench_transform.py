@@ -21,7 +21,8 @@ Settings:
 
 Without rendering, ``--compiled`` adds a ``latent_compiled`` row
 (``LatentActionTransform(compile=True)``: the decode through ``torch.compile`` with the frozen
-weights folded in, compiled in the warm-up outside the timing) and ``--bf16`` a ``latent_bf16``
+weights folded in) and a ``latent_aot`` row (``compile="aot"``: a runner AOTInductor compiled ahead
+of time), both compiled in the warm-up outside the timing, and ``--bf16`` a ``latent_bf16``
 row (bf16 autocast decode), and ``--batched N`` rows with ``N`` envs in a
 :class:`~torchrl.envs.SerialEnv` inside the transform (one decode call per step for all of them),
 each against plain ``MultiAction`` on the same batched env. Since issue 19 the transform decodes only the ``n_exec`` executed
@@ -169,13 +170,14 @@ def run(args: argparse.Namespace) -> dict:
                 else:
                     env.append_transform(LatentActionTransform(
                         edar, n_exec=N_EXEC, render_inner_steps=kind == "latent_same_render",
-                        compile=kind == "latent_compiled", precision="bf16" if kind == "latent_bf16" else "fp32"))
+                        compile={"latent_compiled": True, "latent_aot": "aot"}.get(kind, False),
+                        precision="bf16" if kind == "latent_bf16" else "fp32"))
                     policy = ReplayPolicy(latents, LATENT_KEY)
                 if render:
                     env.append_transform(VisualTokens(enc))
                 return env, policy
 
-            extra = (["latent_compiled"] if args.compiled else []) + (["latent_bf16"] if args.bf16 else [])
+            extra = (["latent_compiled", "latent_aot"] if args.compiled else []) + (["latent_bf16"] if args.bf16 else [])
             if args.batched > 1:
                 extra += ["baseline_batched", "latent_batched"] + (["latent_compiled_batched"] if args.compiled else [])
             kinds = ["baseline", "latent_same_render", "latent"] if render else ["baseline", "raw_transform", "latent", *extra]
@@ -204,7 +206,7 @@ def run(args: argparse.Namespace) -> dict:
             }
             if "raw_transform" in med:
                 cfg["cpu_ratio_raw_transform_vs_baseline"] = med_cpu["raw_transform"] / med_cpu["baseline"]
-            for kind in ("latent_compiled", "latent_bf16"):
+            for kind in ("latent_compiled", "latent_aot", "latent_bf16"):
                 if kind in med:
                     cfg[f"ratio_{kind}_vs_baseline"] = med[kind] / med["baseline"]
                     cfg[f"cpu_ratio_{kind}_vs_baseline"] = med_cpu[kind] / med_cpu["baseline"]
@@ -267,7 +269,8 @@ def to_markdown(res: dict) -> str:
                 f"LatentActionTransform {per_chunk['latent']:.2f}: bookkeeping "
                 f"{per_chunk['raw_transform'] - per_chunk['baseline']:.2f} ms, decoding in the loop "
                 f"{per_chunk['latent'] - per_chunk['raw_transform']:.2f} ms.")
-            for kind, label in (("latent_compiled", "compiled decode"), ("latent_bf16", "bf16 decode")):
+            for kind, label in (("latent_compiled", "compiled decode (torch.compile)"),
+                                ("latent_aot", "decode compiled ahead of time (AOTInductor)"), ("latent_bf16", "bf16 decode")):
                 if kind in mc:
                     lines.append(
                         f"With the {label} ({c['edar_preset']}): {mc[kind]:.1f} frames per CPU-s "
@@ -295,7 +298,7 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--presets", nargs="+", default=["cpu_small", "paper"])
     parser.add_argument("--quick", action="store_true", help="smoke run: few frames, one repeat")
-    parser.add_argument("--compiled", action="store_true", help="add a compiled-decode row (no rendering)")
+    parser.add_argument("--compiled", action="store_true", help="add compiled-decode rows (no rendering)")
     parser.add_argument("--bf16", action="store_true", help="add a bf16-decode row (no rendering)")
     parser.add_argument("--batched", type=int, default=1, metavar="N",
                         help="add rows with N envs in a SerialEnv inside the transform (no rendering; N > 1)")

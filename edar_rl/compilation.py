@@ -14,6 +14,12 @@ thousands of calls: ``benchmarks/bench_training.py`` and ``benchmarks/bench_micr
 measure the compile time and the break-even. Hence every ``compile`` option is off
 by default. Shapes are static (``dynamic=False``): a new batch size compiles again.
 
+The batch-1 inference paths (the flow policy's sampling, the decode in ``LatentActionTransform``)
+go further: :class:`AheadOfTimeModule` exports the path with :func:`torch.export.export` and
+compiles it with AOTInductor into a runner that is called without Dynamo's guards or Python
+wrapper (most of a compiled call at this size), bound to the module's live weights;
+:class:`CompiledFunction` is its fallback.
+
 Examples:
     >>> import torch
     >>> square = maybe_compile(lambda x: x * x, enabled=False)
@@ -28,14 +34,32 @@ import os
 import tempfile
 import warnings
 from collections.abc import Callable
-from typing import Any
+from typing import Any, Literal
 
 import torch
 
-__all__ = ["INFERENCE_OPTIONS", "AheadOfTimeModule", "CompiledFunction", "compile_ahead_of_time", "compiled_cache",
-           "maybe_compile"]
+__all__ = ["INFERENCE_OPTIONS", "AheadOfTimeModule", "CompileMode", "CompiledFunction", "check_compile",
+           "compile_ahead_of_time", "compiled_cache", "maybe_compile"]
 
 logger = logging.getLogger(__name__)
+
+#: The ``compile`` option of the inference paths: ``False`` (eager), ``True`` (``torch.compile``: seconds
+#: to compile with TorchInductor's cache warm) or ``"aot"`` (:class:`AheadOfTimeModule`: tens of seconds
+#: per shape, every time, for the fastest calls: long collection runs, deployment).
+CompileMode = bool | Literal["aot"]
+
+
+def check_compile(compile: CompileMode) -> CompileMode:
+    """Validates a ``compile`` option (see :data:`CompileMode`) and returns it.
+
+    Raises:
+        ValueError: for anything else, saying what is accepted.
+    """
+    if isinstance(compile, bool) or compile == "aot":
+        return compile
+    raise ValueError(f"compile must be False, True (torch.compile) or 'aot' (ahead of time, AOTInductor); "
+                     f"got {compile!r}.")
+
 
 #: TorchInductor options of the batch-1 inference paths (the flow policy's sampling, the decode in
 #: ``LatentActionTransform``). Their graphs are hundreds of small kernels whose launch from Inductor's

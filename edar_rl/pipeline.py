@@ -41,6 +41,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.envs import EnvBase, ObservationNorm, Transform, TransformedEnv
 
 from edar_rl import keys as K
+from edar_rl.compilation import CompileMode, check_compile
 from edar_rl.errors import UserValueError
 from edar_rl.normalization import NormalizationStats
 from edar_rl.precision import Precision, check_precision
@@ -445,8 +446,8 @@ class Agent:
         n_exec: actions executed per chunk.
         precision: inference precision of the policy's sampling and the decoder
             (``"fp32"`` | ``"bf16"``, :mod:`edar_rl.precision`); not saved with the agent.
-        compile: compile the policy's sampling and the decoder (:mod:`edar_rl.compilation`);
-            not saved with the agent.
+        compile: compile the policy's sampling and the decoder (``True``: ``torch.compile``, ``"aot"``:
+            ahead of time; :mod:`edar_rl.compilation`); not saved with the agent.
     """
 
     def __init__(
@@ -461,14 +462,14 @@ class Agent:
         chunk_size: int,
         action_dim: int,
         precision: Precision = "fp32",
-        compile: bool = False,
+        compile: CompileMode = False,
     ) -> None:
         self.policy, self.edar = policy.eval(), edar
         self.context, self.normalization = context, normalization
         self.instruction, self.n_exec = dict(instruction), int(n_exec)
         self.chunk_size, self.action_dim = int(chunk_size), int(action_dim)
         self.precision: Precision = check_precision(precision)
-        self.compile = bool(compile)
+        self.compile: CompileMode = check_compile(compile)
 
     # -- persistence ------------------------------------------------------------------
     def metadata(self) -> dict[str, Any]:
@@ -491,7 +492,7 @@ class Agent:
         return path
 
     @classmethod
-    def from_pretrained(cls, path: str | Path, *, precision: Precision = "fp32", compile: bool = False) -> Agent:
+    def from_pretrained(cls, path: str | Path, *, precision: Precision = "fp32", compile: CompileMode = False) -> Agent:
         """Loads an agent folder; ``precision`` and ``compile`` are the run's inference options (see the class)."""
         from edar_rl.modules import EDAR
         from edar_rl.policies import LatentFlowPolicy
@@ -695,7 +696,7 @@ class MLPAgent(Agent):
         return MLPChunkActor(self.policy, state_key=K.STATE_NORM_KEY)
 
     @classmethod
-    def from_pretrained(cls, path: str | Path, *, precision: Precision = "fp32", compile: bool = False) -> MLPAgent:
+    def from_pretrained(cls, path: str | Path, *, precision: Precision = "fp32", compile: CompileMode = False) -> MLPAgent:
         """Loads an MLP agent folder (``precision`` / ``compile``: accepted for the common signature, unused)."""
         from edar_rl.policies.mlp import MLPChunkPolicy
 
@@ -709,7 +710,7 @@ class MLPAgent(Agent):
 
 @functools.lru_cache(maxsize=8)
 def load_agent_cached(path: str, agent_cls: type[Agent] | None = None, precision: Precision = "fp32",
-                      compile: bool = False) -> Agent:
+                      compile: CompileMode = False) -> Agent:
     """``agent_cls.from_pretrained(path)`` (default :class:`Agent`), once per process, folder, class and options.
 
     Workers ask for the agent per task and episode. ``agent_cls`` is for :class:`Agent` subclasses
@@ -732,7 +733,7 @@ class AgentEnvFactory:
     max_episode_steps: int | None = 500
     agent_cls: type[Agent] | None = None
     precision: Precision = "fp32"
-    compile: bool = False
+    compile: CompileMode = False
     film: frozenset[tuple[str, int]] = frozenset()
     #: which simulator: Meta-World tasks, LIBERO "<suite>/<id>" tasks or CALVIN chains
     benchmark: Benchmark = "metaworld"
@@ -758,7 +759,7 @@ class AgentPolicyFactory:
     agent_dir: str
     agent_cls: type[Agent] | None = None
     precision: Precision = "fp32"
-    compile: bool = False
+    compile: CompileMode = False
 
     def __call__(self, task: str):
         return load_agent_cached(self.agent_dir, self.agent_cls, self.precision, self.compile).actor()

@@ -16,6 +16,15 @@ def _field(x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
     return torch.nn.functional.gelu(x @ w).sin() + 1.0
 
 
+def test_compile_option_is_checked():
+    from edar_rl.compilation import check_compile
+    from edar_rl.envs.transforms import LatentActionTransform
+
+    assert [check_compile(c) for c in (False, True, "aot")] == [False, True, "aot"]
+    with pytest.raises(ValueError, match=r"compile must be False, True \(torch.compile\) or 'aot'.*got 'fast'"):
+        LatentActionTransform(torch.nn.Module(), compile="fast")
+
+
 def test_disabled_is_the_function_itself():
     assert maybe_compile(_field, enabled=False) is _field
 
@@ -68,6 +77,14 @@ def test_compiled_sampling_and_decoding_equal_eager():
         ref = policy.sample(ctx, state, z0=z0)
         policy.compile = True
         torch.testing.assert_close(policy.sample(ctx, state, z0=z0), ref, atol=1e-5, rtol=1e-5)
+        policy.compile = "aot"
+        torch.testing.assert_close(policy.sample(ctx, state, z0=z0), ref, atol=1e-5, rtol=1e-5)
+        with torch.no_grad():
+            policy.net.head.weight.mul_(-0.5)  # training goes on: the ahead-of-time runner reads the live weights
+        policy.compile = False
+        ref = policy.sample(ctx, state, z0=z0)
+        policy.compile = "aot"
+        torch.testing.assert_close(policy.sample(ctx, state, z0=z0), ref, atol=1e-5, rtol=1e-5)
 
     stats = NormalizationStats.from_data(action=torch.randn(100, 3)).to_dict()
     edar = EDAR(EDARConfig.from_preset("cpu_tiny", action_dim=3, chunk_size=8, context_dim=6, num_context_tokens=2),
@@ -94,13 +111,13 @@ def _transform_case(mask: str):
 @pytest.mark.slow
 @pytest.mark.parametrize("mask", ["appendix_a", "main_text"])
 def test_ahead_of_time_decode_equals_eager_once_per_signature(mask):
-    """compile=True decodes through one AOTInductor runner per input signature (the main-text mask's
+    """compile="aot" decodes through one AOTInductor runner per input signature (the main-text mask's
     decoder also reads the visual tokens), with eager's actions."""
     from edar_rl.envs.transforms import LatentActionTransform
 
     edar, td = _transform_case(mask)
     eager = LatentActionTransform(edar, n_exec=5).inv(td.clone()).get(K.EXECUTED_CHUNK_KEY)
-    compiled = LatentActionTransform(edar, n_exec=5, compile=True)
+    compiled = LatentActionTransform(edar, n_exec=5, compile="aot")
     for _ in range(2):
         torch.testing.assert_close(compiled.inv(td.clone()).get(K.EXECUTED_CHUNK_KEY), eager, atol=1e-5, rtol=1e-5)
     (decode,) = compiled_cache(edar).values()
@@ -125,10 +142,10 @@ def test_ahead_of_time_failure_decodes_through_torch_compile(monkeypatch, caplog
     edar, td = _transform_case("appendix_a")
     eager = LatentActionTransform(edar, n_exec=5).inv(td.clone()).get(K.EXECUTED_CHUNK_KEY)
     with caplog.at_level(logging.WARNING):
-        out = LatentActionTransform(edar, n_exec=5, compile=True).inv(td.clone()).get(K.EXECUTED_CHUNK_KEY)
+        out = LatentActionTransform(edar, n_exec=5, compile="aot").inv(td.clone()).get(K.EXECUTED_CHUNK_KEY)
     torch.testing.assert_close(out, eager)
     assert used == [1]
-    assert ("Ahead-of-time compilation of the EDAR decode of LatentActionTransform(compile=True) failed "
+    assert ("Ahead-of-time compilation of the EDAR decode of LatentActionTransform(compile='aot') failed "
             "(RuntimeError: export unsupported here)") in caplog.text
 
 

@@ -91,22 +91,24 @@ def test_edar_decode_actions_one_chunk(benchmark, context):
         benchmark(edar.decode_actions, z, batch.get(K.VISUAL_TOKENS_KEY))
 
 
-@pytest.mark.parametrize("path", ["eager", "eager bf16", "compiled"])
+@pytest.mark.parametrize("path", ["eager", "eager bf16", "compiled", "aot"])
 def test_executed_actions_one_chunk(benchmark, path):
     """What LatentActionTransform's decode costs per chunk now: the 8 executed actions only (sim_state EDAR),
-    eager fp32, eager bf16 autocast, or compiled (frozen weights); batch 1."""
-    from edar_rl.envs.transforms import _compiled_decode, _decode_actions
+    eager fp32, eager bf16 autocast, compiled (``compile=True``: torch.compile, frozen weights) or compiled
+    ahead of time (``compile="aot"``: AOTInductor); batch 1."""
+    from edar_rl.envs.transforms import _ahead_of_time_decode, _compiled_decode, _decode_actions
 
     edar = _edar("sim_state").eval().requires_grad_(False)
     batch = _batch(1, "sim_state")
-    decode = _compiled_decode() if path == "compiled" else _decode_actions
     precision = "bf16" if "bf16" in path else "fp32"
     with torch.inference_mode():
         z = edar.encode(batch.get(K.ACTION_CHUNK_KEY), batch.get(K.VISUAL_TOKENS_KEY))
 
         def call():
+            if path == "aot":
+                return _ahead_of_time_decode(edar, z, None, 8, precision)
             with autocast(precision):
-                return decode(edar, z, None, 8)
+                return (_compiled_decode() if path == "compiled" else _decode_actions)(edar, z, None, 8)
 
         call()  # compiles (not timed)
         benchmark.extra_info.update(items=1, unit="chunks")

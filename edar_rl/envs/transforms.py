@@ -74,7 +74,14 @@ from torchrl.envs.transforms import Compose, MultiAction, Transform, Transformed
 
 from edar_rl._errors import keys_present, missing_key_error
 from edar_rl.normalization import NormalizationStats
-from edar_rl.compilation import INFERENCE_OPTIONS, AheadOfTimeModule, CompiledFunction, compiled_cache
+from edar_rl.compilation import (
+    INFERENCE_OPTIONS,
+    AheadOfTimeModule,
+    CompiledFunction,
+    CompileMode,
+    check_compile,
+    compiled_cache,
+)
 from edar_rl.precision import Precision, autocast, check_precision
 from edar_rl.keys import (
     ACTION_CHUNK_KEY,
@@ -416,7 +423,7 @@ _COMPILED: dict[str, CompiledFunction] = {}
 
 def _compiled_decode() -> CompiledFunction:
     # One compiled function for every decoder (Dynamo guards on the module and the shapes), kept off
-    # the transform so that its clones stay plain objects. The fallback of the ahead-of-time path.
+    # the transform so that its clones stay plain objects. Also the fallback of the ahead-of-time path.
     if "decode" not in _COMPILED:
         # freezing: the decoder is frozen (eval, no grad), so Inductor may fold its weights into the
         # graph and pre-pack them for oneDNN/MKL (3-5x faster small linears than eager addmm on CPU).
@@ -441,7 +448,7 @@ class _ExecutedActions(torch.nn.Module):
 
 def _ahead_of_time_decode(edar: torch.nn.Module, z: torch.Tensor, context: torch.Tensor | None, n_exec: int,
                           precision: Precision) -> torch.Tensor:
-    """The compiled decode: AOTInductor, one runner per input signature; ``torch.compile`` (then eager) where that fails."""
+    """``compile="aot"``: AOTInductor, one runner per input signature; ``torch.compile`` (then eager) where that fails."""
     cache = compiled_cache(edar)  # shared by every transform on this EDAR (SerialEnv workers, clones)
     decode = cache.get(("decode", n_exec, precision))
     if decode is None:
@@ -453,12 +460,12 @@ def _ahead_of_time_decode(edar: torch.nn.Module, z: torch.Tensor, context: torch
 
         decode = cache[("decode", n_exec, precision)] = AheadOfTimeModule(
             _ExecutedActions(edar, n_exec, precision).eval(), fallback=fallback,
-            name="the EDAR decode of LatentActionTransform(compile=True)")
+            name="the EDAR decode of LatentActionTransform(compile='aot')")
     return decode(z) if context is None else decode(z, context)
 
 
 class _LatentDecodeHead(_ChunkHead):
-    def __init__(self, edar: torch.nn.Module, *, context_key: NestedKey, precision: Precision, compile: bool,
+    def __init__(self, edar: torch.nn.Module, *, context_key: NestedKey, precision: Precision, compile: CompileMode,
                  **kwargs: Any) -> None:
         super().__init__(**kwargs)
         self.edar = edar
@@ -493,11 +500,12 @@ class _LatentDecodeHead(_ChunkHead):
         # inference_mode is ~40% faster than no_grad for this small decoder on CPU; the clone
         # turns the result back into a normal tensor (later in-place ops on it stay legal).
         with torch.inference_mode():
-            if self.compile:
+            if self.compile == "aot":
                 a_hat = _ahead_of_time_decode(edar, z, context, self.n_exec, self.precision)
             else:
+                decode = _compiled_decode() if self.compile else _decode_actions
                 with autocast(self.precision, device=device):
-                    a_hat = _decode_actions(edar, z, context, self.n_exec)  # (n, n_exec, A), normalised
+                    a_hat = decode(edar, z, context, self.n_exec)  # (n, n_exec, A), normalised
         # float() of a bf16 decode is already a copy; fp32 actions reach the env either way
         a_hat = a_hat.float() if a_hat.dtype != torch.float32 else a_hat.clone()
         return a_hat.reshape(*lead, *a_hat.shape[-2:])
@@ -594,11 +602,14 @@ class LatentActionTransform(_ChunkInterfaceTransform):
             module docstring; only effective for a base env with ``set_render_images``).
         precision: ``"fp32"`` (default) or ``"bf16"``: the autocast the decoder (and
             :meth:`encode`) run under (:mod:`edar_rl.precision`); decoded actions are fp32 either way.
-        compile: decode through a runner compiled ahead of time by AOTInductor, one per batch
-            size, shared by every transform on this EDAR and reading its live weights
-            (:class:`~edar_rl.compilation.AheadOfTimeModule`; ``torch.compile``, then eager, where
-            that is unavailable). Compiling takes ~10-20 s per batch size on a 2-core CPU and pays
-            after a few thousand chunks.
+        compile: ``True`` decodes through ``torch.compile`` (:mod:`edar_rl.compilation`; eager where
+            the compiler is unavailable): one graph per batch size, with the decoder's weights
+            folded in (frozen by this transform: weights changed in place afterwards are not seen),
+            paying after a few thousand chunks. ``"aot"`` decodes through a runner AOTInductor
+            compiled ahead of time, one per batch size, shared by every transform on this EDAR and
+            reading its live weights (:class:`~edar_rl.compilation.AheadOfTimeModule`;
+            ``torch.compile``, then eager, where that is unavailable): ~10 s to compile per batch
+            size on a 2-core CPU, the fastest calls (long collection runs, deployment).
 
     Examples:
         >>> from edar_rl.modules import EDAR, EDARConfig
@@ -629,10 +640,11 @@ class LatentActionTransform(_ChunkInterfaceTransform):
         clip_actions: bool = True,
         render_inner_steps: bool = False,
         precision: Precision = "fp32",
-        compile: bool = False,
+        compile: CompileMode = False,
     ) -> None:
         init_kwargs = {k: v for k, v in locals().items() if k not in ("self", "__class__")}
         check_precision(precision)
+        check_compile(compile)
         cfg = edar.config
         if not 1 <= n_exec <= cfg.chunk_size:
             raise ValueError(f"n_exec must be in [1, chunk_size={cfg.chunk_size}], got {n_exec}.")
@@ -643,7 +655,7 @@ class LatentActionTransform(_ChunkInterfaceTransform):
             edar,
             context_key=context_key,
             precision=precision,
-            compile=bool(compile),
+            compile=check_compile(compile),
             input_key=latent_key,
             chunk_key=executed_chunk_key,
             n_exec=n_exec,

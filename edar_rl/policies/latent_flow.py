@@ -45,7 +45,14 @@ from torch import nn
 from torchrl.envs.utils import ExplorationType, exploration_type
 
 from edar_rl.checkpoint import load_checkpoint, save_checkpoint
-from edar_rl.compilation import INFERENCE_OPTIONS, AheadOfTimeModule, CompiledFunction, compiled_cache
+from edar_rl.compilation import (
+    INFERENCE_OPTIONS,
+    AheadOfTimeModule,
+    CompiledFunction,
+    CompileMode,
+    check_compile,
+    compiled_cache,
+)
 from edar_rl.keys import (
     ACTION_CHUNK_KEY,
     INSTRUCTION_EMBEDDING_KEY,
@@ -88,7 +95,7 @@ _COMPILED: dict[str, CompiledFunction] = {}
 def _compiled_integrate() -> CompiledFunction:
     # One compiled function for every policy (Dynamo guards on the module it is given, so each policy
     # and input shape gets its own graph); kept out of the module so copies of a policy stay plain.
-    # The fallback of the ahead-of-time path.
+    # Also the fallback of the ahead-of-time path.
     if "integrate" not in _COMPILED:
         _COMPILED["integrate"] = CompiledFunction(_integrate, options=INFERENCE_OPTIONS)
     return _COMPILED["integrate"]
@@ -115,7 +122,7 @@ class _Integration(torch.nn.Module):
 
 def _ahead_of_time_integrate(policy: LatentFlowPolicy, z0: torch.Tensor, steps: int, **given: torch.Tensor | None
                              ) -> torch.Tensor:
-    """The compiled sampling: AOTInductor per input signature, ``torch.compile`` (then eager) where that fails."""
+    """``compile="aot"``: AOTInductor per input signature, ``torch.compile`` (then eager) where that fails."""
     present = tuple(name for name in _CONDITIONS if given[name] is not None)
     key = ("integrate", steps, present, policy.precision, policy.training)
     cache = compiled_cache(policy)
@@ -128,7 +135,7 @@ def _ahead_of_time_integrate(policy: LatentFlowPolicy, z0: torch.Tensor, steps: 
                 return compiled(policy, z0, steps, **(dict.fromkeys(_CONDITIONS) | dict(zip(present, conditions))))
 
         integrate = cache[key] = AheadOfTimeModule(_Integration(policy, steps, present).eval(), fallback=fallback,
-                                                   name="the sampling of LatentFlowPolicy(compile=True)")
+                                                   name="the sampling of LatentFlowPolicy(compile='aot')")
     return integrate(z0, *(given[name] for name in present))
 
 
@@ -152,10 +159,12 @@ class LatentFlowPolicy(nn.Module):
             network under (:mod:`edar_rl.precision`; the Euler state and the weights stay fp32).
             A runtime choice, not saved in checkpoints; settable as an attribute.
         compile: run :meth:`sample`'s integration (condition encoding and every Euler step, one
-            graph) compiled ahead of time by AOTInductor, one runner per input shape reading the
-            live weights (:class:`~edar_rl.compilation.AheadOfTimeModule`; ``torch.compile``, then
-            eager, where that is unavailable). Compiling takes tens of seconds per shape on a 2-core
-            CPU and pays after ~a thousand calls; a runtime choice like ``precision``.
+            graph) compiled: ``True`` through ``torch.compile`` (:mod:`edar_rl.compilation`; eager if
+            the compiler is unavailable; seconds to compile with TorchInductor's cache warm, paying
+            after a few hundred calls), ``"aot"`` ahead of time by AOTInductor, one runner per input
+            shape reading the live weights (:class:`~edar_rl.compilation.AheadOfTimeModule`; ~40 s
+            per shape on a 2-core CPU, a few percent faster per call: long runs). A runtime choice
+            like ``precision``.
 
     Shape:
         - context: ``(*B, N, D)`` or ``None``; state: ``(*B, S)`` or ``None``;
@@ -176,7 +185,7 @@ class LatentFlowPolicy(nn.Module):
         interface: ActionInterface = "latent",
         num_inference_steps: int = 10,
         precision: Precision = "fp32",
-        compile: bool = False,
+        compile: CompileMode = False,
     ) -> None:
         super().__init__()
         if interface not in _INTERFACES:
@@ -187,7 +196,7 @@ class LatentFlowPolicy(nn.Module):
         self.interface: ActionInterface = interface
         self.num_inference_steps = int(num_inference_steps)
         self.precision: Precision = check_precision(precision)
-        self.compile = bool(compile)
+        self.compile: CompileMode = check_compile(compile)
         self.net = FlowTransformer(backbone)
         shape = (backbone.num_tokens, backbone.token_dim)
         self.register_buffer("target_loc", torch.zeros(shape))
@@ -316,11 +325,13 @@ class LatentFlowPolicy(nn.Module):
             "instruction": None if instruction is None else instruction.reshape(n, instruction.shape[-1]),
         }
         z0 = z0.reshape(n, *self.target_shape)
-        if self.compile:
-            z = _ahead_of_time_integrate(self, z0, steps or self.num_inference_steps, **flat)
+        steps = steps or self.num_inference_steps
+        if self.compile == "aot":
+            z = _ahead_of_time_integrate(self, z0, steps, **flat)
         else:
+            integrate = _compiled_integrate() if self.compile else _integrate
             with autocast(self.precision, device=ref.device):
-                z = _integrate(self, z0, steps or self.num_inference_steps, **flat)
+                z = integrate(self, z0, steps, **flat)
         return self.denormalize_target(z).reshape(*shape, *self.target_shape)
 
     def forward(
@@ -363,7 +374,7 @@ class LatentFlowPolicy(nn.Module):
         *,
         map_location: str | torch.device = "cpu",
         precision: Precision = "fp32",
-        compile: bool = False,
+        compile: CompileMode = False,
     ) -> LatentFlowPolicy:
         """Loads a checkpoint written by :meth:`save_pretrained`.
 
@@ -371,7 +382,7 @@ class LatentFlowPolicy(nn.Module):
             path: the checkpoint directory.
             map_location: device of the loaded weights.
             precision: sampling precision of the loaded policy (not part of the checkpoint).
-            compile: compile its sampling (not part of the checkpoint either).
+            compile: compile its sampling (``False``, ``True`` or ``"aot"``; not part of the checkpoint either).
 
         Raises:
             edar_rl.checkpoint.CheckpointError: missing/damaged files or another kind of checkpoint.

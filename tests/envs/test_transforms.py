@@ -367,3 +367,40 @@ def test_metaworld_latent_actions_with_visual_tokens(edar):
         fresh = enc(r["next", "observation", "image"][-1:]).reshape(3, D)
     torch.testing.assert_close(r["next", *VISUAL_TOKENS_KEY][-1], fresh)
     assert not torch.equal(r["next", *VISUAL_TOKENS_KEY][-1], r[VISUAL_TOKENS_KEY][-1])
+
+
+class _ReplayChunks(nn.Module):
+    """Writes the next of a fixed list of chunks, one per call (a stand-in policy)."""
+
+    def __init__(self, chunks):
+        super().__init__()
+        self.chunks, self.i = chunks, 0
+
+    def forward(self, td):
+        td.set(ACTION_CHUNK_KEY, self.chunks[self.i % len(self.chunks)])
+        self.i += 1
+        return td
+
+
+@pytest.mark.parametrize("aggregation", ["sum", "mean", "last"])
+def test_executor_gives_plain_multiaction_transitions(aggregation):
+    """The executor's own inner loop (actions written in place, its reward sum) against TorchRL's
+    MultiAction on the same chunks: two envs whose episodes end inside different chunks, auto-reset."""
+    from torchrl.envs.transforms import MultiAction
+
+    def rollout(transform):
+        env = TransformedEnv(SerialEnv(2, [functools.partial(ChunkStandInEnv, 10), functools.partial(ChunkStandInEnv, 13)]),
+                             transform)
+        policy = _ReplayChunks(torch.rand(5, 2, 8, A, generator=torch.Generator().manual_seed(0)) * 2 - 1)
+        td = env.rollout(5, policy, break_when_any_done=False)
+        executed = [torch.stack(e.executed) for e in env._envs]
+        return td, executed
+
+    ours, ours_executed = rollout(RawChunkTransform(8, A, reward_aggregation=aggregation, clip_actions=False))
+    plain, plain_executed = rollout(MultiAction(action_key="action", chunk_key=ACTION_CHUNK_KEY,
+                                                reward_aggregation=aggregation))
+    for key in [("next", "reward"), ("next", "done"), ("next", *STATE_KEY), ("next", "count"), "count"]:
+        torch.testing.assert_close(ours[key], plain[key], msg=f"{key}")
+    for a, b in zip(ours_executed, plain_executed):
+        torch.testing.assert_close(a, b)
+    assert ours["next", *EXECUTED_STEPS_KEY][:, 1].squeeze(-1).tolist() == [2, 5]  # both episodes end in chunk 2
