@@ -176,12 +176,13 @@ class AheadOfTimeModule:
     ``load_state_dict``) are seen as in eager; a tensor replaced by another of the same shape is
     re-bound, one of another shape or dtype compiles again.
 
-    Shapes are static: each new signature (shapes, dtypes, device of the inputs) compiles once
-    (seconds to a minute on a 2-core CPU; TorchInductor's on-disk cache makes repeats faster). Where
+    Shapes are static: each new signature (shapes, dtypes, device of the inputs) compiles once per
+    process (on a 2-core CPU ~10 s for the decode, ~40 s for the flow sampling). Where
     export or compilation fails, a warning says so once and every later call goes to ``fallback``.
 
     Args:
-        module: the module to run (its ``forward`` takes positional tensors only).
+        module: the module to run, in the mode it will run in (its ``forward`` takes positional
+            tensors only; the mode is captured when a signature compiles).
 
     Keyword Args:
         fallback: called with the same inputs when ahead-of-time compilation is unavailable.

@@ -79,6 +79,7 @@ def test_compiled_sampling_and_decoding_equal_eager():
         torch.testing.assert_close(policy.sample(ctx, state, z0=z0), ref, atol=1e-5, rtol=1e-5)
         policy.compile = "aot"
         torch.testing.assert_close(policy.sample(ctx, state, z0=z0), ref, atol=1e-5, rtol=1e-5)
+        assert policy.training  # compiling does not switch the policy's mode
         with torch.no_grad():
             policy.net.head.weight.mul_(-0.5)  # training goes on: the ahead-of-time runner reads the live weights
         policy.compile = False

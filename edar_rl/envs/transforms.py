@@ -216,7 +216,7 @@ class _ChunkExecutor(MultiAction):
         # MultiAction's generic version selects a reward tensordict and iterates over it for every
         # inner step; for the summed reward of envs stepped all together (the usual case) the same
         # sum is two tensor ops per reward key.
-        if self.reward_aggregation != "sum" or global_idx is not None:
+        if self.reward_aggregation != "sum" or global_idx is not None or not self._reward_keys:
             return super()._accumulate_rewards(next_td, active, global_idx)
         total = self._reward_total
         for key in self._reward_keys:
@@ -459,7 +459,7 @@ def _ahead_of_time_decode(edar: torch.nn.Module, z: torch.Tensor, context: torch
                 return compiled(edar, z, context[0] if context else None, n_exec).float()
 
         decode = cache[("decode", n_exec, precision)] = AheadOfTimeModule(
-            _ExecutedActions(edar, n_exec, precision).eval(), fallback=fallback,
+            _ExecutedActions(edar, n_exec, precision), fallback=fallback,
             name="the EDAR decode of LatentActionTransform(compile='aot')")
     return decode(z) if context is None else decode(z, context)
 

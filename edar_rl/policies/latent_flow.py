@@ -134,7 +134,8 @@ def _ahead_of_time_integrate(policy: LatentFlowPolicy, z0: torch.Tensor, steps: 
             with autocast(policy.precision, device=z0.device):
                 return compiled(policy, z0, steps, **(dict.fromkeys(_CONDITIONS) | dict(zip(present, conditions))))
 
-        integrate = cache[key] = AheadOfTimeModule(_Integration(policy, steps, present).eval(), fallback=fallback,
+        # (no .eval() on the wrapper: it would switch the policy's mode, which is part of the key)
+        integrate = cache[key] = AheadOfTimeModule(_Integration(policy, steps, present), fallback=fallback,
                                                    name="the sampling of LatentFlowPolicy(compile='aot')")
     return integrate(z0, *(given[name] for name in present))
 
