@@ -70,6 +70,16 @@ def video_episodes(value: Any, tasks: list[str], episodes_per_task: int) -> list
     return pairs
 
 
+def compile_option(value: Any) -> bool | str:
+    """The ``compile`` option of a run: ``false``, ``true`` (torch.compile) or ``aot`` (AOTInductor)."""
+    if isinstance(value, bool) or value == "aot":
+        return value
+    raise ConfigError(f"compile={value!r} is not a compile option",
+                      hint="write compile=false, compile=true (torch.compile: seconds to compile with its cache warm) "
+                           "or compile=aot (ahead of time, AOTInductor: ~50 s per evaluation worker, then the "
+                           "fastest decode; for long evaluations)", key="compile")
+
+
 def main(cfg: DictConfig) -> dict[str, Any]:
     agent_dir = str(Path(cfg.agent_dir).resolve())
     if not Path(agent_dir).is_dir():
@@ -77,8 +87,8 @@ def main(cfg: DictConfig) -> dict[str, Any]:
                                     hint="pass the `agent` folder of train-policy (or of a finetune run)")
     benchmark = str(cfg.get("benchmark", "metaworld"))
     _require_simulator(benchmark)
-    # inference options of the run (not of the agent): bf16 autocast and torch.compile of sampling and decoding
-    options = {"precision": str(cfg.get("precision", "fp32")), "compile": bool(cfg.get("compile", False))}
+    # inference options of the run (not of the agent): bf16 autocast and compilation of sampling and decoding
+    options = {"precision": str(cfg.get("precision", "fp32")), "compile": compile_option(cfg.get("compile", False))}
     agent = load_agent_cached(agent_dir, None, **options)  # fail here, not in a worker, if the folder is wrong
     if benchmark in ("libero", "calvin"):
         return _evaluate_other(benchmark, cfg, agent, agent_dir, options)

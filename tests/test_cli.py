@@ -264,6 +264,13 @@ class TestEvaluateAndDemoOutputs:
         with pytest.raises(ConfigError, match="not an evaluated episode"):
             video_episodes([["door-open-v3", 0]], tasks, 3)
 
+    def test_compile_option(self):
+        from edar_rl.recipes.evaluate import compile_option
+
+        assert [compile_option(v) for v in (False, True, "aot")] == [False, True, "aot"]
+        with pytest.raises(ConfigError, match=r"compile='fast' is not a compile option"):
+            compile_option("fast")
+
     def test_demo_plot(self, tmp_path):
         from edar_rl.recipes.demo import plot_results
 

@@ -8,7 +8,7 @@ seed: 1000
 max_episode_steps: 500
 num_workers: 2
 precision: fp32     # fp32 | bf16: autocast of the policy's sampling and the decoder (edar_rl.precision)
-compile: false      # torch.compile them (edar_rl.compilation; pays after ~a thousand calls)
+compile: false      # true: torch.compile them (edar_rl.compilation; pays after ~a thousand calls); aot: AOTInductor
 out_dir: runs/eval
 overwrite: false
 video_episodes: []  # N: film episodes 0..N-1 of every task; or [[task, episode_index], ...] (MP4s in out_dir/videos)
