@@ -4,12 +4,14 @@ Command::
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_inference.py              # ~3 min on a shared core
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_inference.py --calls 200  # quicker
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_inference.py --alone      # each variant on its own
 
 The micro benchmarks (``benchmarks/bench_micro.py``) time each path alone, one after the other;
 on a shared machine their ratios drift with the load. Here every variant of a group is called in
 turn, round after round, in one process, so the ratios the issue-19 targets ask for share the
-load. Per call: CPU time of this process (median; the figure other jobs disturb least) and wall
-time (median). Compiled variants are compiled before timing; their compilation time and the
+load (``--alone`` times each variant's calls one after the other instead: the latency of a loop
+running that path only, without the other variants' cache misses). Per call: CPU time of this
+process (median; the figure other jobs disturb least) and wall time (median). Compiled variants are compiled before timing; their compilation time and the
 break-even call count (compilation / CPU time saved per call against the eager default) are
 reported.
 
@@ -63,15 +65,33 @@ HERE = Path(__file__).resolve().parent
 H, A, N, D = 16, 4, 5, 18
 
 
+#: How the variants of a group are timed: ``"interleaved"`` (each round calls every variant once, so
+#: their ratios share the machine's drift; each call follows the other variants' and pays their cache
+#: misses) or ``"alone"`` (``--alone``: each variant's calls one after the other, after 20 untimed ones:
+#: the latency of a loop that runs only that path).
+MODE = {"timing": "interleaved"}
+
+
 def _interleave(fns: dict[str, Callable[[], torch.Tensor]], calls: int) -> dict[str, dict[str, float]]:
     cpu: dict[str, list[float]] = {k: [] for k in fns}
     wall: dict[str, list[float]] = {k: [] for k in fns}
-    for _ in range(calls):
+
+    def timed(name: str, fn: Callable[[], torch.Tensor]) -> None:
+        t0, c0 = time.perf_counter(), time.process_time()
+        fn()
+        wall[name].append(time.perf_counter() - t0)
+        cpu[name].append(time.process_time() - c0)
+
+    if MODE["timing"] == "alone":
         for name, fn in fns.items():
-            t0, c0 = time.perf_counter(), time.process_time()
-            fn()
-            wall[name].append(time.perf_counter() - t0)
-            cpu[name].append(time.process_time() - c0)
+            for _ in range(20):
+                fn()
+            for _ in range(calls):
+                timed(name, fn)
+    else:
+        for _ in range(calls):
+            for name, fn in fns.items():
+                timed(name, fn)
     return {k: {"cpu_us": 1e6 * statistics.median(cpu[k]), "wall_us": 1e6 * statistics.median(wall[k]),
                 "wall_us_min": 1e6 * min(wall[k])} for k in fns}
 
@@ -165,21 +185,26 @@ def _finish(timing: dict[str, dict[str, float]], compile_s: dict[str, float], ou
 
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--calls", type=int, default=500, help="interleaved rounds per group")
+    p.add_argument("--calls", type=int, default=500, help="interleaved rounds per group (calls per variant)")
+    p.add_argument("--alone", action="store_true",
+                   help="time each variant's calls one after the other instead of interleaved (see MODE)")
     p.add_argument("--out", default=str(HERE / "results" / "inference"))
     args = p.parse_args(argv)
     torch.set_num_threads(1)
+    MODE["timing"] = "alone" if args.alone else "interleaved"
     load = [os.getloadavg()[0]]
     groups = {"sample, latent (4x4)": sample_group("latent", args.calls),
               "sample, raw chunk (16x4)": sample_group("raw_chunk", args.calls),
               "decode, EDAR cpu_small": decode_group(args.calls)}
     load.append(os.getloadavg()[0])
     res = {"date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "torch": torch.__version__,
-           "threads": torch.get_num_threads(), "calls": args.calls, "load_averages": load, "groups": groups,
+           "threads": torch.get_num_threads(), "calls": args.calls, "timing": MODE["timing"], "load_averages": load,
+           "groups": groups,
            "command": "OMP_NUM_THREADS=" + os.environ.get("OMP_NUM_THREADS", "") + " python benchmarks/bench_inference.py "
                       + " ".join(argv if argv is not None else sys.argv[1:])}
-    lines = ["# Inference paths, interleaved call by call", "",
-             f"{res['date']}, torch {res['torch']}, {res['threads']} thread, {args.calls} rounds, 1-min load "
+    title = "interleaved call by call" if MODE["timing"] == "interleaved" else "each variant alone, calls one after the other"
+    lines = [f"# Inference paths, {title}", "",
+             f"{res['date']}, torch {res['torch']}, {res['threads']} thread, {args.calls} calls per variant, 1-min load "
              f"{load[0]:.1f} before / {load[1]:.1f} after. Command: `{res['command']}`.", "",
              "| group | variant | CPU us/call (median) | wall us (median / min) | x before (CPU) | max abs diff "
              "| compile s | break-even calls |", "|---|---|---:|---|---:|---:|---:|---:|"]
