@@ -29,6 +29,7 @@ Examples:
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import os
 import tempfile
@@ -164,6 +165,17 @@ def compile_ahead_of_time(module: torch.nn.Module, example_inputs: tuple[torch.T
             return torch._inductor.aoti_load_package(path)
 
 
+@dataclasses.dataclass
+class _BoundRunner:
+    # A compiled runner and the module tensors it reads: (owner's tensor table, name), FQN, the tensor
+    # bound (kept: the runner reads its storage) and that storage's pointer, per constant.
+    runner: Any
+    tables: list[tuple[dict, str]]
+    fqns: list[str]
+    held: list[torch.Tensor]
+    pointers: list[int]
+
+
 class AheadOfTimeModule:
     """A module's forward compiled by AOTInductor once per input signature, reading the module's live weights.
 
@@ -197,9 +209,7 @@ class AheadOfTimeModule:
         self.name = name
         self.options = options
         self.failed = False
-        # signature -> [runner, (owner's tensor table, name) per constant, their storages' pointers,
-        #               the tensors bound, their FQNs]
-        self._runners: dict[tuple, list[Any]] = {}
+        self._runners: dict[tuple, _BoundRunner] = {}
 
     def __call__(self, *inputs: torch.Tensor) -> Any:
         if self.failed:
@@ -215,15 +225,13 @@ class AheadOfTimeModule:
                 logger.warning("Ahead-of-time compilation of %s failed (%s: %s); running it through the fallback.",
                                self.name, type(err).__name__, str(err).splitlines()[0][:200] if str(err) else "")
                 return self.fallback(*inputs)
-        runner, tables, pointers = entry[:3]
         # the module's tensors by storage (~10 us for a few dozen): an in-place update keeps it, while
         # replaced weights (``p.data = ...``, ``.to(dtype)``) would leave the runner on the old ones
-        if any(table[key].data_ptr() != ptr for (table, key), ptr in zip(tables, pointers)):
+        if any(table[key].data_ptr() != ptr for (table, key), ptr in zip(entry.tables, entry.pointers)):
             entry = self._runners[signature] = self._rebind(entry, inputs)
-            runner = entry[0]
-        return runner(*inputs)
+        return entry.runner(*inputs)
 
-    def _compile(self, inputs: tuple[torch.Tensor, ...]) -> list[Any]:
+    def _compile(self, inputs: tuple[torch.Tensor, ...]) -> _BoundRunner:
         runner = compile_ahead_of_time(self.module, inputs, options=self.options)
         tables, fqns = [], []
         for fqn in runner.get_constant_fqns():
@@ -236,16 +244,15 @@ class AheadOfTimeModule:
         return self._bind(runner, tables, fqns)
 
     @staticmethod
-    def _bind(runner: Any, tables: list[tuple[dict, str]], fqns: list[str]) -> list[Any]:
-        held = [table[key].detach() for table, key in tables]  # kept: the runner reads their storage
+    def _bind(runner: Any, tables: list[tuple[dict, str]], fqns: list[str]) -> _BoundRunner:
+        held = [table[key].detach() for table, key in tables]
         runner.load_constants(dict(zip(fqns, held)), check_full_update=False, user_managed=True)
-        return [runner, tables, [t.data_ptr() for t in held], held, fqns]
+        return _BoundRunner(runner, tables, fqns, held, [t.data_ptr() for t in held])
 
-    def _rebind(self, entry: list[Any], inputs: tuple[torch.Tensor, ...]) -> list[Any]:
-        runner, tables, _, old, fqns = entry
-        new = [table[key] for table, key in tables]
-        if all(a.shape == b.shape and a.dtype == b.dtype and a.device == b.device for a, b in zip(old, new)):
-            return self._bind(runner, tables, fqns)
+    def _rebind(self, entry: _BoundRunner, inputs: tuple[torch.Tensor, ...]) -> _BoundRunner:
+        new = [table[key] for table, key in entry.tables]
+        if all(a.shape == b.shape and a.dtype == b.dtype and a.device == b.device for a, b in zip(entry.held, new)):
+            return self._bind(entry.runner, entry.tables, entry.fqns)
         return self._compile(inputs)
 
 

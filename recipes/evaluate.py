@@ -26,6 +26,7 @@ from typing import Any
 
 from omegaconf import DictConfig
 
+from edar_rl.compilation import CompileMode, check_compile
 from edar_rl.errors import ConfigError, UserFileNotFoundError
 from edar_rl.eval.metaworld import evaluate_metaworld
 from edar_rl.pipeline import AgentEnvFactory, AgentPolicyFactory, load_agent_cached
@@ -70,14 +71,15 @@ def video_episodes(value: Any, tasks: list[str], episodes_per_task: int) -> list
     return pairs
 
 
-def compile_option(value: Any) -> bool | str:
-    """The ``compile`` option of a run: ``false``, ``true`` (torch.compile) or ``aot`` (AOTInductor)."""
-    if isinstance(value, bool) or value == "aot":
-        return value
-    raise ConfigError(f"compile={value!r} is not a compile option",
-                      hint="write compile=false, compile=true (torch.compile: seconds to compile with its cache warm) "
-                           "or compile=aot (ahead of time, AOTInductor: ~50 s per evaluation worker, then the "
-                           "fastest decode; for long evaluations)", key="compile")
+def compile_option(value: Any) -> CompileMode:
+    """The ``compile`` option of a run (:func:`edar_rl.compilation.check_compile`), as a config error if wrong."""
+    try:
+        return check_compile(value)
+    except ValueError:
+        raise ConfigError(f"compile={value!r} is not a compile option",
+                          hint="write compile=false, compile=true (torch.compile: seconds to compile with its cache "
+                               "warm) or compile=aot (ahead of time, AOTInductor: ~50 s per evaluation worker, then "
+                               "the fastest decode; for long evaluations)", key="compile") from None
 
 
 def main(cfg: DictConfig) -> dict[str, Any]:

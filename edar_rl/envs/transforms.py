@@ -297,8 +297,7 @@ class _ChunkExecutor(MultiAction):
             base = self._render_env
             td_out.set(base.image_key, base.render_views().to(td_out.device))
         self.__dict__["_render_env"] = None
-        td_out.update(aside)
-        td_out.set(self.chunk_key, chunk)
+        td_out.update(aside)  # the executed (clipped) chunk is among the entries set aside
         td_out.set(self.executed_steps_key, count)
         step_mask = td_out.get("_step", None)
         if step_mask is not None and not step_mask.any():
