@@ -157,7 +157,7 @@ def decode_group(calls: int) -> dict[str, Any]:
            "8 actions compiled, Python wrapper": lambda: call(python_wrapper, 8, "fp32"),
            "8 actions compiled": lambda: call(compiled, 8, "fp32"),  # LatentActionTransform(compile=True)
            # LatentActionTransform(compile="aot")
-           "8 actions compiled ahead of time": lambda: _ahead_of_time_decode(edar, z, None, 8, "fp32")}
+           "8 actions compiled ahead of time": lambda: _ahead_of_time_decode(edar, z, None, 8, "fp32", None)[0]}
     with torch.inference_mode():
         z = edar.encode(batch.get(K.ACTION_CHUNK_KEY), batch.get(K.VISUAL_TOKENS_KEY))
         outs, compile_s = {}, {}

@@ -38,9 +38,12 @@ from collections.abc import Callable
 from typing import Any, Literal
 
 import torch
+from torch.utils import _pytree as pytree
 
-__all__ = ["INFERENCE_OPTIONS", "AheadOfTimeModule", "CompileMode", "CompiledFunction", "check_compile",
-           "compile_ahead_of_time", "compiled_cache", "maybe_compile"]
+from edar_rl.modules.blocks import explicit_attention
+
+__all__ = ["INFERENCE_OPTIONS", "SMALL_GEMM_OPTIONS", "AheadOfTimeModule", "CompileMode", "CompiledFunction",
+           "check_compile", "compile_ahead_of_time", "compiled_cache", "maybe_compile"]
 
 logger = logging.getLogger(__name__)
 
@@ -132,6 +135,17 @@ def maybe_compile(fn: Callable[..., Any], *, enabled: bool, dynamic: bool = Fals
 
 
 
+#: TorchInductor options for an ahead-of-time runner of small matmuls (the EDAR decode): ``max_autotune`` with
+#: the ``CPP`` GEMM backend times Inductor's generated small-matrix kernels against the ATen (MKL/oneDNN) call
+#: for every matmul shape and keeps the faster. At batch 1 the generated kernel usually wins (a 12 x 96 x 96
+#: linear 6.9 vs 10.4 us; the decode 240 -> 154 us with :func:`~edar_rl.modules.blocks.explicit_attention`), but
+#: each candidate is a C++ compilation: the decode compiles in ~23 s instead of ~9 s, and the flow sampling,
+#: with many more shapes, in ~175 s instead of ~34 s for no gain (``benchmarks/bench_inference.py --alone``),
+#: so it runs without. (The last two keep the autotuning tables off stderr.)
+SMALL_GEMM_OPTIONS: dict[str, Any] = {"max_autotune": True, "max_autotune_gemm_backends": "CPP,ATEN",
+                                      "autotune_num_choices_displayed": 0, "max_autotune_report_choices_stats": False}
+
+
 def compile_ahead_of_time(module: torch.nn.Module, example_inputs: tuple[torch.Tensor, ...], *,
                           options: dict[str, Any] | None = None) -> Any:
     """``module`` exported for ``example_inputs``' shapes and compiled ahead of time by AOTInductor.
@@ -146,7 +160,7 @@ def compile_ahead_of_time(module: torch.nn.Module, example_inputs: tuple[torch.T
         example_inputs: positional inputs with the shapes, dtypes and device of every later call.
 
     Keyword Args:
-        options: TorchInductor options.
+        options: TorchInductor options (e.g. :data:`SMALL_GEMM_OPTIONS`).
 
     Returns:
         The loaded runner (:class:`torch._inductor.package.package.AOTICompiledModel`): called with
@@ -155,25 +169,49 @@ def compile_ahead_of_time(module: torch.nn.Module, example_inputs: tuple[torch.T
     Raises:
         Exception: whatever export or compilation raises (no C++ compiler, an untraceable forward).
     """
-    with torch.no_grad(), warnings.catch_warnings():
+    with torch.no_grad(), warnings.catch_warnings(), explicit_attention():
         # torch's own pytree deprecation, raised inside export: nothing a caller can act on
         warnings.filterwarnings("ignore", message=r".*LeafSpec.*", category=FutureWarning)
+        # and autotuning's own use of TypedStorage (torch 2.13)
+        warnings.filterwarnings("ignore", message=r"TypedStorage is deprecated", category=UserWarning)
         program = torch.export.export(module, example_inputs)
         with tempfile.TemporaryDirectory(prefix="edar_rl_aoti_") as tmp:
             path = torch._inductor.aoti_compile_and_package(
-                program, package_path=os.path.join(tmp, "model.pt2"), inductor_configs=options or {})
+                program, package_path=os.path.join(tmp, "model.pt2"),
+                inductor_configs=options or {})
             return torch._inductor.aoti_load_package(path)
+
+
+def _direct_call(runner: Any, num_inputs: int) -> Callable[..., Any]:
+    """``runner`` called without its per-call treespec parsing, where its loader allows it.
+
+    ``AOTICompiledModel.__call__`` parses its input and output treespecs from JSON on every call
+    (~35 us of a ~215 us decode on one core); for a forward of positional tensors the flattened
+    inputs are those tensors, so the loader can be called with them and the output spec parsed once.
+    """
+    loader = getattr(runner, "loader", None)
+    try:
+        in_spec, out_spec = (pytree.treespec_loads(spec) for spec in loader.get_call_spec())
+    except Exception:  # noqa: BLE001 - another runner type (a test double, a later torch): its own call
+        return runner
+    if in_spec.num_leaves != num_inputs:
+        return runner
+    run = loader.boxed_run
+    if out_spec.is_leaf():
+        return lambda *inputs: run(list(inputs))[0]
+    return lambda *inputs: pytree.tree_unflatten(run(list(inputs)), out_spec)
 
 
 @dataclasses.dataclass
 class _BoundRunner:
     # A compiled runner and the module tensors it reads: (owner's tensor table, name), FQN, the tensor
-    # bound (kept: the runner reads its storage) and that storage's pointer, per constant.
+    # bound (kept: the runner reads its storage) and that storage's pointer, per constant; ``call`` runs it.
     runner: Any
     tables: list[tuple[dict, str]]
     fqns: list[str]
     held: list[torch.Tensor]
     pointers: list[int]
+    call: Callable[..., Any]
 
 
 class AheadOfTimeModule:
@@ -229,7 +267,7 @@ class AheadOfTimeModule:
         # replaced weights (``p.data = ...``, ``.to(dtype)``) would leave the runner on the old ones
         if any(table[key].data_ptr() != ptr for (table, key), ptr in zip(entry.tables, entry.pointers)):
             entry = self._runners[signature] = self._rebind(entry, inputs)
-        return entry.runner(*inputs)
+        return entry.call(*inputs)
 
     def _compile(self, inputs: tuple[torch.Tensor, ...]) -> _BoundRunner:
         runner = compile_ahead_of_time(self.module, inputs, options=self.options)
@@ -241,18 +279,18 @@ class AheadOfTimeModule:
                 if table.get(key) is not None:
                     tables.append((table, key))
                     fqns.append(fqn)
-        return self._bind(runner, tables, fqns)
+        return self._bind(runner, tables, fqns, _direct_call(runner, len(inputs)))
 
     @staticmethod
-    def _bind(runner: Any, tables: list[tuple[dict, str]], fqns: list[str]) -> _BoundRunner:
+    def _bind(runner: Any, tables: list[tuple[dict, str]], fqns: list[str], call: Callable[..., Any]) -> _BoundRunner:
         held = [table[key].detach() for table, key in tables]
         runner.load_constants(dict(zip(fqns, held)), check_full_update=False, user_managed=True)
-        return _BoundRunner(runner, tables, fqns, held, [t.data_ptr() for t in held])
+        return _BoundRunner(runner, tables, fqns, held, [t.data_ptr() for t in held], call)
 
     def _rebind(self, entry: _BoundRunner, inputs: tuple[torch.Tensor, ...]) -> _BoundRunner:
         new = [table[key] for table, key in entry.tables]
         if all(a.shape == b.shape and a.dtype == b.dtype and a.device == b.device for a, b in zip(entry.held, new)):
-            return self._bind(entry.runner, entry.tables, entry.fqns)
+            return self._bind(entry.runner, entry.tables, entry.fqns, entry.call)
         return self._compile(inputs)
 
 

@@ -126,6 +126,31 @@ def test_ahead_of_time_decode_equals_eager_once_per_signature(mask):
     one = td[:1].clone()
     torch.testing.assert_close(compiled.inv(one).get(K.EXECUTED_CHUNK_KEY), eager[:1], atol=1e-5, rtol=1e-5)
     assert len(decode._runners) == 2  # a new batch size is a new signature
+    bad = td.clone()
+    bad.get(K.LATENT_KEY)[1, 0, 0] = float("nan")  # the runner's own finite check refuses it
+    with pytest.raises(ValueError, match="non-finite values"):
+        compiled.inv(bad)
+
+
+@pytest.mark.slow
+def test_ahead_of_time_decode_keeps_each_transforms_statistics():
+    """The runner applies the action statistics itself: transforms on one EDAR with other statistics, or
+    with an un-normalisation it cannot compile in (a callable), get their own actions."""
+    from edar_rl.envs.transforms import LatentActionTransform
+    from edar_rl.normalization import NormalizationStats
+
+    edar, td = _transform_case("appendix_a")
+    other = NormalizationStats.from_data(action=torch.randn(100, 3) * 4.0 + 2.0)
+    for normalization in (other, lambda chunk: chunk * 3.0 - 1.0):
+        eager = LatentActionTransform(edar, n_exec=5, normalization=normalization).inv(td.clone())
+        compiled = LatentActionTransform(edar, n_exec=5, normalization=normalization, compile="aot").inv(td.clone())
+        torch.testing.assert_close(compiled.get(K.EXECUTED_CHUNK_KEY), eager.get(K.EXECUTED_CHUNK_KEY),
+                                   atol=1e-5, rtol=1e-5)
+    # the checkpoint's statistics, then the other ones; the callable shares the runner of raw outputs
+    default = LatentActionTransform(edar, n_exec=5, compile="aot").inv(td.clone()).get(K.EXECUTED_CHUNK_KEY)
+    torch.testing.assert_close(default, LatentActionTransform(edar, n_exec=5).inv(td.clone()).get(K.EXECUTED_CHUNK_KEY),
+                               atol=1e-5, rtol=1e-5)
+    assert len(compiled_cache(edar)) == 3
 
 
 def test_ahead_of_time_failure_decodes_through_torch_compile(monkeypatch, caplog):
@@ -148,6 +173,10 @@ def test_ahead_of_time_failure_decodes_through_torch_compile(monkeypatch, caplog
     assert used == [1]
     assert ("Ahead-of-time compilation of the EDAR decode of LatentActionTransform(compile='aot') failed "
             "(RuntimeError: export unsupported here)") in caplog.text
+    bad = td.clone()
+    bad.get(K.LATENT_KEY)[0, 1, 0] = float("inf")
+    with pytest.raises(ValueError, match="non-finite values"):  # the fallback checks as the runner does
+        LatentActionTransform(edar, n_exec=5, compile="aot").inv(bad)
 
 
 @pytest.mark.slow
@@ -180,6 +209,20 @@ def test_ahead_of_time_module_falls_back_once(monkeypatch, caplog):
         torch.testing.assert_close(aot(x), net(x) + 1.0)
     assert calls == [1] and aot.failed
     assert caplog.text.count("Ahead-of-time compilation of a test network failed (ZeroDivisionError") == 1
+
+
+def test_explicit_attention_equals_sdpa():
+    """What ahead-of-time tracing writes out instead of scaled_dot_product_attention: the same attention."""
+    from edar_rl.modules.blocks import SelfAttention, explicit_attention
+
+    torch.manual_seed(0)
+    attn = SelfAttention(16, 4)
+    x = torch.randn(2, 7, 16)
+    mask = torch.tril(torch.ones(7, 7, dtype=torch.bool))
+    for m in (None, mask, torch.zeros(7, 7).masked_fill(~mask, float("-inf"))):
+        ref = attn(x, m)
+        with explicit_attention():
+            torch.testing.assert_close(attn(x, m), ref, atol=1e-6, rtol=1e-5)
 
 
 def test_compiled_cache_is_not_copied():

@@ -106,13 +106,30 @@ def test_executed_actions_one_chunk(benchmark, path):
 
         def call():
             if path == "aot":
-                return _ahead_of_time_decode(edar, z, None, 8, precision)
+                return _ahead_of_time_decode(edar, z, None, 8, precision, None)[0]
             with autocast(precision):
                 return (_compiled_decode() if path == "compiled" else _decode_actions)(edar, z, None, 8)
 
         call()  # compiles (not timed)
         benchmark.extra_info.update(items=1, unit="chunks")
         benchmark(call)
+
+
+@pytest.mark.parametrize("compile", [False, True, "aot"], ids=["eager", "compiled", "aot"])
+def test_transform_head_one_chunk(benchmark, compile):
+    """Everything LatentActionTransform does to one latent before the simulator steps: the finite check,
+    the decode of the 8 executed actions, the un-normalisation and the write (its inverse pass outside an
+    env, where the executor passes through); batch 1."""
+    from edar_rl.envs.transforms import LatentActionTransform
+    from edar_rl.normalization import NormalizationStats
+
+    edar = _edar("sim_state")
+    edar.metadata["normalization"] = NormalizationStats.from_data(action=torch.randn(100, A)).to_dict()
+    transform = LatentActionTransform(edar, n_exec=8, compile=compile)
+    td = TensorDict({K.LATENT_KEY: torch.randn(1, edar.config.num_latent_tokens, edar.config.latent_dim)}, [1])
+    transform.inv(td)  # compiles (not timed)
+    benchmark.extra_info.update(items=1, unit="chunks")
+    benchmark(transform.inv, td)
 
 
 @pytest.mark.parametrize("path", ["full", "prefix", "prefix bf16", "prefix compiled"])

@@ -76,6 +76,7 @@ from edar_rl._errors import keys_present, missing_key_error
 from edar_rl.normalization import NormalizationStats
 from edar_rl.compilation import (
     INFERENCE_OPTIONS,
+    SMALL_GEMM_OPTIONS,
     AheadOfTimeModule,
     CompiledFunction,
     CompileMode,
@@ -392,14 +393,23 @@ class _ChunkHead(Transform):
                 return tensordict
             owner = type(self.container).__name__ if self.container is not None else type(self).__name__
             raise missing_key_error(f"{owner}: the policy must write {self.input_key!r} before env.step", tensordict)
-        if not torch.isfinite(value).all():
+        chunk = self.raw_chunk(value, tensordict)  # (*B, >= n_exec, A)
+        if chunk.shape[-2] != self.n_exec:
+            chunk = chunk[..., : self.n_exec, :]
+        tensordict.set(self.chunk_key, chunk.to(value.device))
+        return tensordict
+
+    def raw_chunk(self, value: torch.Tensor, tensordict: TensorDictBase) -> torch.Tensor:
+        """``(*B, ...)`` policy output -> ``(*B, >= n_exec, A)`` raw chunk; refuses non-finite outputs."""
+        self.check_finite(bool(torch.isfinite(value).all()))
+        return self.unnormalize(self.normalized_chunk(value, tensordict))
+
+    def check_finite(self, finite: bool) -> None:
+        if not finite:
             raise ValueError(
                 f"non-finite values (NaN/inf) at {self.input_key!r}: refusing to decode and execute them. "
                 "Check the policy (diverged training, un-normalised inputs)."
             )
-        chunk = self.unnormalize(self.normalized_chunk(value, tensordict))  # (*B, H, A)
-        tensordict.set(self.chunk_key, chunk[..., : self.n_exec, :].to(value.device))
-        return tensordict
 
     def transform_input_spec(self, input_spec: Composite) -> Composite:
         actions = input_spec["full_action_spec"]
@@ -430,36 +440,77 @@ def _compiled_decode() -> CompiledFunction:
     return _COMPILED["decode"]
 
 
-class _ExecutedActions(torch.nn.Module):
-    """The decode a chunk executor needs as one module: ``Z (+ X_t) -> (B, n_exec, A)`` fp32, under ``precision``."""
+class _ExecutedChunk(torch.nn.Module):
+    """The decode a chunk executor needs as one module: ``Z (+ X_t) ->`` the ``(B, n_exec, A)`` fp32 chunk, raw
+    when ``affine`` (the action statistics' ``(center, scale)``) is given, and whether ``Z`` is all finite.
 
-    def __init__(self, edar: torch.nn.Module, n_exec: int, precision: Precision) -> None:
+    One module, so that ``compile="aot"`` runs the whole head as one runner call: on one core each eager
+    op between runner calls (the finite check, the un-normalisation) cost 25-50 us, several times its
+    cost alone (head 415 -> ~200 us per chunk, ``benchmarks/bench_micro.py``).
+    """
+
+    def __init__(self, edar: torch.nn.Module, n_exec: int, precision: Precision,
+                 affine: tuple[torch.Tensor, torch.Tensor] | None, decode: Callable[..., torch.Tensor]) -> None:
         super().__init__()
         self.edar = edar
         self.n_exec = n_exec
         self.precision = precision
+        self.decode = decode
+        center, scale = (None, None) if affine is None else affine
+        self.register_buffer("center", center, persistent=False)
+        self.register_buffer("scale", scale, persistent=False)
 
-    def forward(self, z: torch.Tensor, *context: torch.Tensor) -> torch.Tensor:
+    def forward(self, z: torch.Tensor, *context: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        finite = torch.isfinite(z).all()
         with autocast(self.precision, device=z.device):
-            actions = _decode_actions(self.edar, z, context[0] if context else None, self.n_exec)
-        return actions.float()
+            actions = self.decode(self.edar, z, context[0] if context else None, self.n_exec)
+        actions = actions.float()
+        if self.center is not None:
+            actions = actions * self.scale + self.center
+        return actions, finite
+
+
+def _affine_of(unnormalize: Unnormalizer) -> tuple[torch.Tensor, torch.Tensor] | None:
+    # The (center, scale) of an un-normalisation by dataset statistics, which the AOT runner can apply
+    # itself; None for anything else (identity, a user's callable: applied after the runner).
+    stats = getattr(unnormalize, "__self__", None)
+    if isinstance(stats, NormalizationStats) and unnormalize.__func__ is NormalizationStats.unnormalize_action:
+        center, scale = stats.affine("action")
+        return center.float(), scale.float()
+    return None
+
+
+def _affine_key(affine: tuple[torch.Tensor, torch.Tensor] | None) -> tuple[float, ...] | None:
+    # the statistics by value: transforms on one EDAR with other statistics get their own runner
+    return None if affine is None else tuple(torch.cat(affine).tolist())
 
 
 def _ahead_of_time_decode(edar: torch.nn.Module, z: torch.Tensor, context: torch.Tensor | None, n_exec: int,
-                          precision: Precision) -> torch.Tensor:
-    """``compile="aot"``: AOTInductor, one runner per input signature; ``torch.compile`` (then eager) where that fails."""
+                          precision: Precision, affine: tuple[torch.Tensor, torch.Tensor] | None,
+                          affine_key: tuple[float, ...] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """``compile="aot"``: AOTInductor, one runner per input signature; ``torch.compile`` (then eager) where that fails.
+
+    Returns what :class:`_ExecutedChunk` returns. Called outside inference mode: the runner keeps no autograd
+    state, and its outputs stay normal tensors (no copy out of inference mode). ``affine_key`` is
+    ``_affine_key(affine)``, which a caller in a loop computes once.
+    """
     cache = compiled_cache(edar)  # shared by every transform on this EDAR (SerialEnv workers, clones)
-    decode = cache.get(("decode", n_exec, precision))
+    if affine is not None and affine_key is None:
+        affine_key = _affine_key(affine)
+    key = ("decode", n_exec, precision, affine_key)
+    decode = cache.get(key)
     if decode is None:
         compiled = _compiled_decode()
+        affine = None if affine is None else (affine[0].to(z.device), affine[1].to(z.device))
+        fallback = _ExecutedChunk(edar, n_exec, precision, affine, decode=compiled)
 
-        def fallback(z: torch.Tensor, *context: torch.Tensor) -> torch.Tensor:
-            with autocast(precision, device=z.device):
-                return compiled(edar, z, context[0] if context else None, n_exec).float()
+        def run_fallback(z: torch.Tensor, *context: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+            with torch.no_grad():
+                return fallback(z, *context)
 
-        decode = cache[("decode", n_exec, precision)] = AheadOfTimeModule(
-            _ExecutedActions(edar, n_exec, precision), fallback=fallback,
-            name="the EDAR decode of LatentActionTransform(compile='aot')")
+        decode = cache[key] = AheadOfTimeModule(
+            _ExecutedChunk(edar, n_exec, precision, affine, decode=_decode_actions), fallback=run_fallback,
+            name="the EDAR decode of LatentActionTransform(compile='aot')", options=SMALL_GEMM_OPTIONS)
     return decode(z) if context is None else decode(z, context)
 
 
@@ -486,25 +537,43 @@ class _LatentDecodeHead(_ChunkHead):
             )
         return ctx.reshape(n, *ctx.shape[-2:]).to(device)
 
-    def normalized_chunk(self, value: torch.Tensor, tensordict: TensorDictBase) -> torch.Tensor:
+    def _decoder_inputs(self, value: torch.Tensor, tensordict: TensorDictBase
+                        ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Size]:
+        # (n, K, d) latents and (n, N, D) context (or None) on the decoder's device, and the batch shape
         edar = self.edar
         shape = self.policy_spec_shape()
         if tuple(value.shape[-2:]) != shape:
             raise ValueError(f"latents at {self.input_key!r} must end with {shape}, got {tuple(value.shape)}.")
         lead = value.shape[:-2]
         n = lead.numel()
-        device = next(edar.parameters()).device
+        device = edar.decoder.latent_in.weight.device
         z = value.reshape(n, *shape).to(device)
         context = self._context(tensordict, n, device) if edar.decode_actions_needs_context else None
+        return z, context, lead
+
+    def raw_chunk(self, value: torch.Tensor, tensordict: TensorDictBase) -> torch.Tensor:
+        if self.compile != "aot":
+            return super().raw_chunk(value, tensordict)
+        # the finite check, decode and un-normalisation in one runner call (see _ExecutedChunk)
+        z, context, lead = self._decoder_inputs(value, tensordict)
+        if "_affine" not in self.__dict__:  # plain attributes, read once (the statistics do not change)
+            affine = self.__dict__["_affine"] = _affine_of(self.unnormalize)
+            self.__dict__["_affine_key"] = _affine_key(affine)
+        affine = self.__dict__["_affine"]
+        chunk, finite = _ahead_of_time_decode(self.edar, z, context, self.n_exec, self.precision, affine,
+                                              self.__dict__["_affine_key"])
+        self.check_finite(bool(finite))
+        chunk = chunk.reshape(*lead, *chunk.shape[-2:])
+        return chunk if affine is not None else self.unnormalize(chunk)
+
+    def normalized_chunk(self, value: torch.Tensor, tensordict: TensorDictBase) -> torch.Tensor:
+        z, context, lead = self._decoder_inputs(value, tensordict)
         # inference_mode is ~40% faster than no_grad for this small decoder on CPU; the clone
         # turns the result back into a normal tensor (later in-place ops on it stay legal).
         with torch.inference_mode():
-            if self.compile == "aot":
-                a_hat = _ahead_of_time_decode(edar, z, context, self.n_exec, self.precision)
-            else:
-                decode = _compiled_decode() if self.compile else _decode_actions
-                with autocast(self.precision, device=device):
-                    a_hat = decode(edar, z, context, self.n_exec)  # (n, n_exec, A), normalised
+            decode = _compiled_decode() if self.compile else _decode_actions
+            with autocast(self.precision, device=z.device):
+                a_hat = decode(self.edar, z, context, self.n_exec)  # (n, n_exec, A), normalised
         # float() of a bf16 decode is already a copy; fp32 actions reach the env either way
         a_hat = a_hat.float() if a_hat.dtype != torch.float32 else a_hat.clone()
         return a_hat.reshape(*lead, *a_hat.shape[-2:])

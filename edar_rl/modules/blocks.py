@@ -8,13 +8,47 @@ feed-forward with a configurable expansion ratio. Attention masks are boolean,
 
 from __future__ import annotations
 
+import contextlib
+import math
+from collections.abc import Iterator
+
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-__all__ = ["SelfAttention", "FeedForward", "TransformerBlock", "DualBranchBlock"]
+__all__ = ["SelfAttention", "FeedForward", "TransformerBlock", "DualBranchBlock", "explicit_attention"]
 
 KeyValue = tuple[torch.Tensor, torch.Tensor]  # an attention layer's keys and values, (B, heads, L, D / heads) each
+
+_EXPLICIT_ATTENTION = False  # a plain global, not a ContextVar: Dynamo guards on it where it cannot trace a ContextVar
+
+
+@contextlib.contextmanager
+def explicit_attention() -> Iterator[None]:
+    """Attention as ``softmax(q k^T / sqrt(d) + mask) v`` written out, instead of ``scaled_dot_product_attention``.
+
+    For tracing the batch-1 inference paths ahead of time (:func:`edar_rl.compilation.compile_ahead_of_time`):
+    AOTInductor calls ATen's CPU flash-attention kernel for ``scaled_dot_product_attention``, a library
+    call whose set-up dominates at a dozen tokens, while the written-out products, mask and softmax
+    compile into the runner's own loops (with the small-GEMM kernels of ``SMALL_GEMM_OPTIONS``, the EDAR decode
+    240 -> 154 us per call on one core: ``benchmarks/bench_inference.py --alone``). Same values up to float rounding. Process-wide while it lasts (an
+    eager call in another thread meanwhile computes the same attention the written-out way).
+    """
+    global _EXPLICIT_ATTENTION
+    previous, _EXPLICIT_ATTENTION = _EXPLICIT_ATTENTION, True
+    try:
+        yield
+    finally:
+        _EXPLICIT_ATTENTION = previous
+
+
+def _attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
+    if not _EXPLICIT_ATTENTION:
+        return F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
+    scores = (q @ k.transpose(-2, -1)) * (1.0 / math.sqrt(q.shape[-1]))  # (B, heads, Lq, Lk)
+    if mask is not None:  # boolean: True = may attend; a float mask is added, as SDPA does
+        scores = scores.masked_fill(~mask, float("-inf")) if mask.dtype == torch.bool else scores + mask
+    return scores.softmax(-1) @ v
 
 
 class SelfAttention(nn.Module):
@@ -58,9 +92,9 @@ class SelfAttention(nn.Module):
             # CPU bf16 attention is slower than fp32 at these lengths (fwd+bwd of 64x4x28x32: flash 58-79 ms
             # vs 13 ms fp32, benchmarks/RESULTS.md §3.1): under CPU autocast attention runs in fp32.
             with torch.autocast("cpu", enabled=False):
-                out = F.scaled_dot_product_attention(q.float(), k.float(), v.float(), attn_mask=mask)
+                out = _attention(q.float(), k.float(), v.float(), mask)
         else:
-            out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)  # (B, heads, Lq, Dh)
+            out = _attention(q, k, v, mask)  # (B, heads, Lq, Dh)
         B, _, Lq, _ = q.shape
         return self.proj(out.transpose(1, 2).reshape(B, Lq, -1))
 
