@@ -32,10 +32,18 @@ Each configuration runs ``--repeats`` times, interleaved with its baseline (the 
 are shared); the median is reported. Frames are collector frames (one per chunk); env steps/s
 count the executed base-env steps.
 
+``--paired ROUNDS`` measures the no-render rows another way, for a machine whose speed drifts by
+tens of percent within seconds (the development machine of 2026-12-19/20): one env and collector
+per row for the whole run, ``ROUNDS`` rounds in which each row collects ``--frames-per-round``
+chunks in turn, and the ratio to ``MultiAction`` taken inside each round (median and quartiles
+over rounds). Writes ``bench_transform_paired.{json,md}``.
+
 Run::
 
     MUJOCO_GL=egl .venv/bin/python benchmarks/bench_transform.py           # ~3 min on 2 cores
     MUJOCO_GL=egl .venv/bin/python benchmarks/bench_transform.py --quick   # smoke run
+    OMP_NUM_THREADS=1 MUJOCO_GL=egl .venv/bin/python benchmarks/bench_transform.py --presets cpu_small \
+        --compiled --paired 60   # paired rounds, ~5 min
 
 Writes ``bench_transform.json`` and ``bench_transform.md`` under ``--out``.
 """
@@ -58,6 +66,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.collectors import Collector
+from tqdm import tqdm
 from torchrl.envs import SerialEnv, TransformedEnv
 from torchrl.envs.transforms import MultiAction
 
@@ -223,6 +232,90 @@ def run(args: argparse.Namespace) -> dict:
     return results
 
 
+def run_paired(args: argparse.Namespace) -> dict:
+    """``--paired``: one env and collector per configuration, kept for the whole run, and ``rounds`` rounds in
+    which every configuration collects ``frames_per_round`` chunks in turn (the order rotating); each round's
+    ratios to the baseline are taken inside the round, so a slow phase of the machine (seconds long, up to 60%
+    slower here) shifts a round's numerator and denominator alike instead of one configuration's median."""
+    torch.set_num_threads(1)
+    preset = args.presets[0]
+    enc = make_image_encoder("offline", image_size=64, patch_size=8, embed_dim=64, token_grid=(4, 4))
+    edar = _edar(preset, context_dim=enc.embed_dim, num_tokens=enc.num_tokens(1))
+    gen = torch.Generator().manual_seed(1)
+    latents = torch.randn(64, edar.config.num_latent_tokens, edar.config.latent_dim, generator=gen)
+    decoder = LatentActionTransform(edar, n_exec=N_EXEC)
+    chunks = decoder.inv(TensorDict({LATENT_KEY: latents}, [64]))[("edar", "executed_chunk")].clamp(-1, 1)
+    kinds = ["baseline", "raw_transform", "latent"] + (["latent_compiled", "latent_aot"] if args.compiled else [])
+    collectors, iterators = {}, {}
+    load_start = os.getloadavg()
+    for kind in kinds:
+        env = TransformedEnv(_base(False))
+        if kind == "baseline":
+            env.append_transform(MultiAction(action_key="action", chunk_key=ACTION_CHUNK_KEY, reward_aggregation="sum"))
+            policy = ReplayPolicy(chunks, ACTION_CHUNK_KEY)
+        elif kind == "raw_transform":
+            env.append_transform(RawChunkTransform(N_EXEC, A, n_exec=N_EXEC))
+            policy = ReplayPolicy(chunks, ACTION_CHUNK_KEY)
+        else:
+            env.append_transform(LatentActionTransform(
+                edar, n_exec=N_EXEC, compile={"latent_compiled": True, "latent_aot": "aot"}.get(kind, False)))
+            policy = ReplayPolicy(latents, LATENT_KEY)
+        env.rollout(2, policy)  # compiles the decode (outside the timing)
+        policy.i = 0
+        collectors[kind] = Collector(env, policy, frames_per_batch=args.frames_per_round, total_frames=-1,
+                                     auto_register_policy_transforms=False)
+        iterators[kind] = iter(collectors[kind])
+        next(iterators[kind])  # first batch: allocations, not timed
+    ms = {k: [] for k in kinds}
+    try:
+        for r in tqdm(range(args.paired), desc="paired rounds", unit="round"):
+            order = kinds[r % len(kinds):] + kinds[: r % len(kinds)]
+            for kind in order:
+                c0 = time.process_time()
+                batch = next(iterators[kind])
+                ms[kind].append(1e3 * (time.process_time() - c0) / batch.numel())
+    finally:
+        for collector in collectors.values():
+            collector.shutdown()
+    ratios = {k: [b / x for b, x in zip(ms["baseline"], ms[k])] for k in kinds}
+    quartiles = {k: statistics.quantiles(v, n=4) for k, v in ratios.items()}
+    return {
+        "task": TASK, "n_exec": N_EXEC, "chunk_size": H, "edar_preset": preset, "rounds": args.paired,
+        "frames_per_round": args.frames_per_round, "torch": torch.__version__, "platform": platform.platform(),
+        "cpu_count": os.cpu_count(), "load_average_at_start": load_start, "load_average_at_end": os.getloadavg(),
+        "median_ms_per_chunk": {k: statistics.median(v) for k, v in ms.items()},
+        "median_ratio_vs_baseline": {k: statistics.median(v) for k, v in ratios.items()},
+        "ratio_quartiles_vs_baseline": {k: [q[0], q[2]] for k, q in quartiles.items()},
+        "ms_per_chunk": ms,
+    }
+
+
+def paired_markdown(res: dict) -> str:
+    labels = {"baseline": "MultiAction (baseline)", "raw_transform": "RawChunkTransform (executor, no decoder)",
+              "latent": "LatentActionTransform", "latent_compiled": "LatentActionTransform(compile=True)",
+              "latent_aot": 'LatentActionTransform(compile="aot")'}
+    lines = [
+        "# LatentActionTransform against MultiAction, paired rounds",
+        "",
+        f"Meta-World `{res['task']}` without rendering, EDAR `{res['edar_preset']}`, chunks of H={res['chunk_size']}, "
+        f"first n_exec={res['n_exec']} executed; one env and TorchRL Collector per row for the whole run, "
+        f"{res['rounds']} rounds of {res['frames_per_round']} chunks per row, rows in rotating order; one torch thread; "
+        f"{res['cpu_count']} CPU cores, load average {res['load_average_at_start'][0]:.1f} at start, "
+        f"{res['load_average_at_end'][0]:.1f} at end; torch {res['torch']}. CPU time of this process.",
+        "",
+        "| configuration | ms CPU per chunk (median of rounds) | ratio to MultiAction (median of per-round ratios) "
+        "| quartiles of the ratio |",
+        "|---|---:|---:|---|",
+    ]
+    for kind, label in labels.items():
+        if kind in res["median_ms_per_chunk"]:
+            q = res["ratio_quartiles_vs_baseline"][kind]
+            lines.append(f"| {label} | {res['median_ms_per_chunk'][kind]:.2f} | "
+                         f"{res['median_ratio_vs_baseline'][kind]:.3f} | {q[0]:.3f}–{q[1]:.3f} |")
+    lines += ["", "A ratio is chunks per CPU-second of the row over the baseline's in the same round (> 1: faster).", ""]
+    return "\n".join(lines)
+
+
 def to_markdown(res: dict) -> str:
     lines = [
         "# LatentActionTransform collection throughput",
@@ -302,8 +395,18 @@ def main() -> None:
     parser.add_argument("--bf16", action="store_true", help="add a bf16-decode row (no rendering)")
     parser.add_argument("--batched", type=int, default=1, metavar="N",
                         help="add rows with N envs in a SerialEnv inside the transform (no rendering; N > 1)")
+    parser.add_argument("--paired", type=int, default=0, metavar="ROUNDS",
+                        help="instead: the no-render rows in ROUNDS paired rounds (persistent envs, per-round ratios)")
+    parser.add_argument("--frames-per-round", type=int, default=40, help="chunks per row and round with --paired")
     args = parser.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(message)s")
+    if args.paired:
+        res = run_paired(args)
+        args.out.mkdir(parents=True, exist_ok=True)
+        (args.out / "bench_transform_paired.json").write_text(json.dumps(res, indent=2))
+        (args.out / "bench_transform_paired.md").write_text(paired_markdown(res))
+        print(paired_markdown(res))
+        return
     if args.quick:
         args.frames, args.frames_render, args.repeats, args.presets = 20, 5, 1, ["cpu_small"]
     res = run(args)

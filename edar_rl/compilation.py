@@ -220,14 +220,15 @@ class AheadOfTimeModule:
     For batch-1 inference of a small model most of a ``torch.compile`` call is not the graph: Dynamo's
     guard evaluation and the wrapper around the compiled code cost ~0.15 ms per call on one core of
     the development machine, as much as the EDAR decode itself. An ahead-of-time runner is the
-    generated C++ alone (decode 0.36 -> 0.21 ms, flow sampling ~1.8 -> ~1.6 ms;
-    ``benchmarks/bench_inference.py``). The runner is bound to the module's own parameter and buffer
+    generated C++ alone, called straight through its loader (``benchmarks/bench_inference.py``;
+    RESULTS §3.7). The runner is bound to the module's own parameter and buffer
     tensors (``load_constants(user_managed=True)``), so in-place updates (an optimizer step,
     ``load_state_dict``) are seen as in eager; a tensor replaced by another of the same shape is
     re-bound, one of another shape or dtype compiles again.
 
     Shapes are static: each new signature (shapes, dtypes, device of the inputs) compiles once per
-    process (on a 2-core CPU ~10 s for the decode, ~40 s for the flow sampling). Where
+    process (on a 2-core CPU ~25 s for the decode with :data:`SMALL_GEMM_OPTIONS`, ~35 s for the flow
+    sampling). Where
     export or compilation fails, a warning says so once and every later call goes to ``fallback``.
 
     Args:

@@ -78,7 +78,7 @@ def compile_option(value: Any) -> CompileMode:
     except ValueError:
         raise ConfigError(f"compile={value!r} is not a compile option",
                           hint="write compile=false, compile=true (torch.compile: seconds to compile with its cache "
-                               "warm) or compile=aot (ahead of time, AOTInductor: ~50 s per evaluation worker, then "
+                               "warm) or compile=aot (ahead of time, AOTInductor: ~60 s per evaluation worker, then "
                                "the fastest decode; for long evaluations)", key="compile") from None
 
 

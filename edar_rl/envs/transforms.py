@@ -446,7 +446,8 @@ class _ExecutedChunk(torch.nn.Module):
 
     One module, so that ``compile="aot"`` runs the whole head as one runner call: on one core each eager
     op between runner calls (the finite check, the un-normalisation) cost 25-50 us, several times its
-    cost alone (head 415 -> ~200 us per chunk, ``benchmarks/bench_micro.py``).
+    cost alone (the head 415 -> ~300 us per chunk before the small-GEMM kernels, ad hoc; now 0.33 ms
+    against 0.94 ms eager: ``benchmarks/bench_micro.py -k transform_head``).
     """
 
     def __init__(self, edar: torch.nn.Module, n_exec: int, precision: Precision,
@@ -676,8 +677,9 @@ class LatentActionTransform(_ChunkInterfaceTransform):
             paying after a few thousand chunks. ``"aot"`` decodes through a runner AOTInductor
             compiled ahead of time, one per batch size, shared by every transform on this EDAR and
             reading its live weights (:class:`~edar_rl.compilation.AheadOfTimeModule`;
-            ``torch.compile``, then eager, where that is unavailable): ~10 s to compile per batch
-            size on a 2-core CPU, the fastest calls (long collection runs, deployment).
+            ``torch.compile``, then eager, where that is unavailable), which also checks and
+            un-normalises the chunk: ~25 s to compile per batch size on a 2-core CPU, the fastest
+            calls (long collection runs, deployment).
 
     Examples:
         >>> from edar_rl.modules import EDAR, EDARConfig

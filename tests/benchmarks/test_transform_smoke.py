@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import statistics
 
 import pytest
 
@@ -24,3 +25,19 @@ def test_bench_transform_quick_with_batched_rows():
     assert all(run["frames"] == 6 for run in no_render["runs"]["latent_batched"])
     report = bench_transform.to_markdown(res)
     assert "Batched, `SerialEnv(2)` inside the transform" in report
+
+
+@pytest.mark.slow
+def test_bench_transform_paired_rounds():
+    from benchmarks import bench_transform
+
+    args = argparse.Namespace(paired=3, frames_per_round=4, presets=["cpu_small"], compiled=False)
+    res = bench_transform.run_paired(args)
+    assert set(res["ms_per_chunk"]) == {"baseline", "raw_transform", "latent"}
+    assert all(len(v) == 3 and min(v) > 0 for v in res["ms_per_chunk"].values())
+    assert res["median_ratio_vs_baseline"]["baseline"] == 1.0
+    # each ratio is taken inside its round (the baseline's time over the row's), then the median over rounds
+    ms = res["ms_per_chunk"]
+    ratios = [b / x for b, x in zip(ms["baseline"], ms["latent"])]
+    assert statistics.median(ratios) == pytest.approx(res["median_ratio_vs_baseline"]["latent"])
+    assert "| LatentActionTransform |" in bench_transform.paired_markdown(res)
