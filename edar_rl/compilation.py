@@ -138,8 +138,8 @@ def maybe_compile(fn: Callable[..., Any], *, enabled: bool, dynamic: bool = Fals
 #: TorchInductor options for an ahead-of-time runner of small matmuls (the EDAR decode): ``max_autotune`` with
 #: the ``CPP`` GEMM backend times Inductor's generated small-matrix kernels against the ATen (MKL/oneDNN) call
 #: for every matmul shape and keeps the faster. At batch 1 the generated kernel usually wins (a 12 x 96 x 96
-#: linear 6.9 vs 10.4 us; the decode 240 -> 154 us with :func:`~edar_rl.modules.blocks.explicit_attention`), but
-#: each candidate is a C++ compilation: the decode compiles in ~23 s instead of ~9 s, and the flow sampling,
+#: linear 6.9 vs 10.4 us; the decode 240 -> 141 us with :func:`~edar_rl.modules.blocks.explicit_attention`), but
+#: each candidate is a C++ compilation: the decode compiles in ~25 s instead of ~9 s, and the flow sampling,
 #: with many more shapes, in ~175 s instead of ~34 s for no gain (``benchmarks/bench_inference.py --alone``),
 #: so it runs without. (The last two keep the autotuning tables off stderr.)
 SMALL_GEMM_OPTIONS: dict[str, Any] = {"max_autotune": True, "max_autotune_gemm_backends": "CPP,ATEN",
@@ -177,8 +177,7 @@ def compile_ahead_of_time(module: torch.nn.Module, example_inputs: tuple[torch.T
         program = torch.export.export(module, example_inputs)
         with tempfile.TemporaryDirectory(prefix="edar_rl_aoti_") as tmp:
             path = torch._inductor.aoti_compile_and_package(
-                program, package_path=os.path.join(tmp, "model.pt2"),
-                inductor_configs=options or {})
+                program, package_path=os.path.join(tmp, "model.pt2"), inductor_configs=options or {})
             return torch._inductor.aoti_load_package(path)
 
 

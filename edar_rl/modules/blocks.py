@@ -30,9 +30,10 @@ def explicit_attention() -> Iterator[None]:
     For tracing the batch-1 inference paths ahead of time (:func:`edar_rl.compilation.compile_ahead_of_time`):
     AOTInductor calls ATen's CPU flash-attention kernel for ``scaled_dot_product_attention``, a library
     call whose set-up dominates at a dozen tokens, while the written-out products, mask and softmax
-    compile into the runner's own loops (with the small-GEMM kernels of ``SMALL_GEMM_OPTIONS``, the EDAR decode
-    240 -> 154 us per call on one core: ``benchmarks/bench_inference.py --alone``). Same values up to float rounding. Process-wide while it lasts (an
-    eager call in another thread meanwhile computes the same attention the written-out way).
+    compile into the runner's own loops (with the small-GEMM kernels of ``SMALL_GEMM_OPTIONS``, the EDAR
+    decode 240 -> 141 us per call on one core: ``benchmarks/bench_inference.py --alone``). Same values up
+    to float rounding. Process-wide while it lasts (an eager call in another thread meanwhile computes the
+    same attention the written-out way).
     """
     global _EXPLICIT_ATTENTION
     previous, _EXPLICIT_ATTENTION = _EXPLICIT_ATTENTION, True
