@@ -58,7 +58,9 @@ import os
 import platform
 import statistics
 import time
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -66,9 +68,9 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.collectors import Collector
-from tqdm import tqdm
 from torchrl.envs import SerialEnv, TransformedEnv
 from torchrl.envs.transforms import MultiAction
+from tqdm import tqdm
 
 from edar_rl.normalization import NormalizationStats
 from edar_rl.envs.libs.metaworld import MetaWorldEnv
@@ -113,6 +115,51 @@ def _base(render: bool) -> MetaWorldEnv:
     return MetaWorldEnv(TASK, render=False, seed=0)
 
 
+@dataclass
+class _Case:
+    """One preset's measurement inputs: the image encoder, the EDAR, seeded latents and their decoded chunks."""
+
+    enc: Any
+    edar: EDAR
+    latents: torch.Tensor
+    chunks: torch.Tensor  # the baseline's chunks: the transform's own decode, clipped to Meta-World's [-1, 1]
+
+    @classmethod
+    def build(cls, preset: str) -> _Case:
+        enc = make_image_encoder("offline", image_size=64, patch_size=8, embed_dim=64, token_grid=(4, 4))
+        edar = _edar(preset, context_dim=enc.embed_dim, num_tokens=enc.num_tokens(1))
+        gen = torch.Generator().manual_seed(1)
+        latents = torch.randn(64, edar.config.num_latent_tokens, edar.config.latent_dim, generator=gen)
+        decoder = LatentActionTransform(edar, n_exec=N_EXEC)
+        chunks = decoder.inv(TensorDict({LATENT_KEY: latents}, [64]))[("edar", "executed_chunk")].clamp(-1, 1)
+        return cls(enc, edar, latents, chunks)
+
+    def make(self, kind: str, *, render: bool, batched: int = 1) -> tuple[TransformedEnv, ReplayPolicy]:
+        """The env and replay policy of one row (``kind``; a ``_batched`` suffix: ``batched`` envs in a SerialEnv)."""
+        if kind.endswith("_batched"):
+            # n envs stepped in one process, one decode call for all their chunks
+            env = TransformedEnv(SerialEnv(batched, functools.partial(_base, render)))
+            kind = kind.removesuffix("_batched")
+        else:
+            env = TransformedEnv(_base(render))
+        if kind == "baseline":
+            env.append_transform(MultiAction(action_key="action", chunk_key=ACTION_CHUNK_KEY, reward_aggregation="sum"))
+            policy = ReplayPolicy(self.chunks, ACTION_CHUNK_KEY)
+        elif kind == "raw_transform":
+            # the same executor and bookkeeping without a decoder: splits the transform's cost
+            env.append_transform(RawChunkTransform(N_EXEC, A, n_exec=N_EXEC))
+            policy = ReplayPolicy(self.chunks, ACTION_CHUNK_KEY)
+        else:
+            env.append_transform(LatentActionTransform(
+                self.edar, n_exec=N_EXEC, render_inner_steps=kind == "latent_same_render",
+                compile={"latent_compiled": True, "latent_aot": "aot"}.get(kind, False),
+                precision="bf16" if kind == "latent_bf16" else "fp32"))
+            policy = ReplayPolicy(self.latents, LATENT_KEY)
+        if render:
+            env.append_transform(VisualTokens(self.enc))
+        return env, policy
+
+
 def _collect(env: TransformedEnv, policy: ReplayPolicy, frames: int) -> dict[str, float]:
     env.rollout(2, policy)  # warm-up outside the timing: renderer/GL context, first-call allocations
     policy.i = 0
@@ -154,37 +201,8 @@ def run(args: argparse.Namespace) -> dict:
     settings = [("no_render", False, args.frames), ("render", True, args.frames_render)]
     for preset in args.presets:
         for setting, render, frames in settings:
-            enc = make_image_encoder("offline", image_size=64, patch_size=8, embed_dim=64, token_grid=(4, 4))
-            edar = _edar(preset, context_dim=enc.embed_dim, num_tokens=enc.num_tokens(1))
-            gen = torch.Generator().manual_seed(1)
-            latents = torch.randn(64, edar.config.num_latent_tokens, edar.config.latent_dim, generator=gen)
-            decoder = LatentActionTransform(edar, n_exec=N_EXEC)
-            # the baseline's chunks: the transform's own decode, clipped to Meta-World's [-1, 1]
-            chunks = decoder.inv(TensorDict({LATENT_KEY: latents}, [64]))[("edar", "executed_chunk")].clamp(-1, 1)
-
-            def make(kind: str) -> tuple[TransformedEnv, ReplayPolicy]:
-                if kind.endswith("_batched"):
-                    # n envs stepped in one process, one decode call for all their chunks
-                    env = TransformedEnv(SerialEnv(args.batched, functools.partial(_base, render)))
-                    kind = kind.removesuffix("_batched")
-                else:
-                    env = TransformedEnv(_base(render))
-                if kind == "baseline":
-                    env.append_transform(MultiAction(action_key="action", chunk_key=ACTION_CHUNK_KEY, reward_aggregation="sum"))
-                    policy = ReplayPolicy(chunks, ACTION_CHUNK_KEY)
-                elif kind == "raw_transform":
-                    # the same executor and bookkeeping without a decoder: splits the transform's cost
-                    env.append_transform(RawChunkTransform(N_EXEC, A, n_exec=N_EXEC))
-                    policy = ReplayPolicy(chunks, ACTION_CHUNK_KEY)
-                else:
-                    env.append_transform(LatentActionTransform(
-                        edar, n_exec=N_EXEC, render_inner_steps=kind == "latent_same_render",
-                        compile={"latent_compiled": True, "latent_aot": "aot"}.get(kind, False),
-                        precision="bf16" if kind == "latent_bf16" else "fp32"))
-                    policy = ReplayPolicy(latents, LATENT_KEY)
-                if render:
-                    env.append_transform(VisualTokens(enc))
-                return env, policy
+            case = _Case.build(preset)
+            make = functools.partial(case.make, render=render, batched=args.batched)
 
             extra = (["latent_compiled", "latent_aot"] if args.compiled else []) + (["latent_bf16"] if args.bf16 else [])
             if args.batched > 1:
@@ -239,27 +257,12 @@ def run_paired(args: argparse.Namespace) -> dict:
     slower here) shifts a round's numerator and denominator alike instead of one configuration's median."""
     torch.set_num_threads(1)
     preset = args.presets[0]
-    enc = make_image_encoder("offline", image_size=64, patch_size=8, embed_dim=64, token_grid=(4, 4))
-    edar = _edar(preset, context_dim=enc.embed_dim, num_tokens=enc.num_tokens(1))
-    gen = torch.Generator().manual_seed(1)
-    latents = torch.randn(64, edar.config.num_latent_tokens, edar.config.latent_dim, generator=gen)
-    decoder = LatentActionTransform(edar, n_exec=N_EXEC)
-    chunks = decoder.inv(TensorDict({LATENT_KEY: latents}, [64]))[("edar", "executed_chunk")].clamp(-1, 1)
+    case = _Case.build(preset)
     kinds = ["baseline", "raw_transform", "latent"] + (["latent_compiled", "latent_aot"] if args.compiled else [])
     collectors, iterators = {}, {}
     load_start = os.getloadavg()
     for kind in kinds:
-        env = TransformedEnv(_base(False))
-        if kind == "baseline":
-            env.append_transform(MultiAction(action_key="action", chunk_key=ACTION_CHUNK_KEY, reward_aggregation="sum"))
-            policy = ReplayPolicy(chunks, ACTION_CHUNK_KEY)
-        elif kind == "raw_transform":
-            env.append_transform(RawChunkTransform(N_EXEC, A, n_exec=N_EXEC))
-            policy = ReplayPolicy(chunks, ACTION_CHUNK_KEY)
-        else:
-            env.append_transform(LatentActionTransform(
-                edar, n_exec=N_EXEC, compile={"latent_compiled": True, "latent_aot": "aot"}.get(kind, False)))
-            policy = ReplayPolicy(latents, LATENT_KEY)
+        env, policy = case.make(kind, render=False)
         env.rollout(2, policy)  # compiles the decode (outside the timing)
         policy.i = 0
         collectors[kind] = Collector(env, policy, frames_per_batch=args.frames_per_round, total_frames=-1,
