@@ -49,7 +49,7 @@ def _per_task(err: torch.Tensor, task: torch.Tensor, names: Sequence[str]) -> di
 @torch.no_grad()
 def probe_cell(cell: Path, batch, names: Sequence[str], instructions: torch.Tensor) -> dict[str, Any]:
     """Stage-1 and stage-2 errors of one ``cells/<variant>/seed<k>`` folder on ``batch``."""
-    from edar_rl.pipeline import load_agent_cached
+    from edar_rl.agent import load_agent_cached
 
     mlp = cell.parent.name == "mlp"
     agent = load_agent_cached(str(cell / "policy" / "agent"), MLPAgent if mlp else None)
@@ -98,7 +98,10 @@ def _markdown(res: dict[str, Any]) -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
-    from edar_rl.pipeline import ContextSpec, load_agent_cached, make_chunk_dataset, make_instruction_encoder, sample_batch
+    from edar_rl.agent import load_agent_cached
+    from edar_rl.context import ContextSpec
+    from edar_rl.data.training_batches import make_chunk_dataset, sample_batch
+    from edar_rl.policies.instruction import make_instruction_encoder
 
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--compare-dir", required=True)

@@ -255,7 +255,7 @@ def rl_run(a: argparse.Namespace, agent_dir: Path, data_dir: Path, task: str, me
         record = _rollout_run(a, agent_dir, data_dir, task, method, seed, run, start, length)
     else:
         if agent is None and method != "sac_raw":
-            from edar_rl.pipeline import Agent
+            from edar_rl.agent import Agent
 
             agent = Agent.from_pretrained(agent_dir)
         s = _sac_run(a, agent, task, method, seed, run)
@@ -275,7 +275,7 @@ def _run_all(a: argparse.Namespace, agent_dir: Path, data_dir: Path, work: Path)
     todo = [(t, m, s) for t in a.tasks for m in a.rl_methods for s in a.seeds
             if not (_run_dir(work, t, m, s) / "bench_run.json").exists()]
     if a.jobs <= 1 or len(todo) <= 1:
-        from edar_rl.pipeline import Agent
+        from edar_rl.agent import Agent
 
         agent = Agent.from_pretrained(agent_dir)
         for task, method, seed in tqdm(todo, desc="runs", unit="run", disable=not todo):

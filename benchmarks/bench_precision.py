@@ -34,10 +34,11 @@ if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from edar_rl import keys as K  # noqa: E402
+from edar_rl.context import ContextSpec  # noqa: E402
 from edar_rl.data.collect import collect_metaworld_demos  # noqa: E402
+from edar_rl.data.training_batches import context_shape, make_chunk_dataset, sample_batch  # noqa: E402
 from edar_rl.modules import EDAR, EDARConfig  # noqa: E402
 from edar_rl.objectives import EDARLoss  # noqa: E402
-from edar_rl.pipeline import ContextSpec, context_shape, make_chunk_dataset, sample_batch  # noqa: E402
 from edar_rl.trainer import read_scalars, seed_everything, train_edar  # noqa: E402
 
 TASKS = ["button-press-topdown-v3", "drawer-close-v3", "reach-v3", "window-open-v3"]

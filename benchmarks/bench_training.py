@@ -92,8 +92,8 @@ def matmul_peak(n: int = 1024, reps: int = 10, dtype: torch.dtype = torch.float3
 
 
 def context_shapes() -> dict[str, tuple[int, int]]:
-    """``(N, D)`` of the context tokens of the two settings, as the pipeline builds them."""
-    from edar_rl.pipeline import ContextSpec
+    """``(N, D)`` of the context tokens of the two settings, as training builds them (:class:`~edar_rl.context.ContextSpec`)."""
+    from edar_rl.context import ContextSpec
 
     tok = ContextSpec(kind="sim_state").state_tokens(state_key="s")
     n, d = tok(TensorDict({"s": torch.zeros(1, 39)}, batch_size=[1])).get(K.VISUAL_TOKENS_KEY).shape[-2:]

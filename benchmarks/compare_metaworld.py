@@ -71,7 +71,7 @@ from tqdm.auto import tqdm
 if __package__ in (None, ""):  # run as a script: make `benchmarks.` importable
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from edar_rl.pipeline import MLPAgent  # noqa: E402 - the peer's agent, re-exported for the harness's users
+from edar_rl.agent import MLPAgent  # noqa: E402 - the peer's agent, re-exported for the harness's users
 from edar_rl.policies.mlp import MLPChunkPolicy  # noqa: E402
 
 __all__ = [
@@ -193,7 +193,8 @@ def train_mlp(cfg, *, hidden_dim: int, depth: int) -> dict[str, Any]:
     """
     from omegaconf import OmegaConf
 
-    from edar_rl.pipeline import ContextSpec, make_chunk_dataset
+    from edar_rl.context import ContextSpec
+    from edar_rl.data.training_batches import make_chunk_dataset
     from edar_rl.trainer import seed_everything
     from edar_rl.trainer import train_mlp as _train_mlp
 
@@ -294,8 +295,8 @@ def _read_or(path: Path) -> dict[str, Any]:
 
 def _eval_cell(plan: _Plan, variant: str, seed: int) -> dict[str, Any]:
     """Evaluate one trained cell under the Meta-World protocol; writes ``cell.json``."""
+    from edar_rl.agent import AgentEnvFactory, AgentPolicyFactory, load_agent_cached
     from edar_rl.eval.metaworld import evaluate_metaworld
-    from edar_rl.pipeline import AgentEnvFactory, AgentPolicyFactory, load_agent_cached
 
     cell = plan.cell_dir(variant, seed)
     agent_dir = str((cell / "policy" / "agent").resolve())
@@ -330,7 +331,8 @@ def _build_feature_cache(plan: _Plan) -> float:
     from omegaconf import OmegaConf
 
     from edar_rl.cli import compose_config
-    from edar_rl.pipeline import ContextSpec, make_chunk_dataset
+    from edar_rl.context import ContextSpec
+    from edar_rl.data.training_batches import make_chunk_dataset
 
     t0 = time.perf_counter()
     cfg = compose_config("train_edar", [*SCALES[plan.scale]["edar"], *plan.common(0)])
@@ -555,7 +557,7 @@ def run_comparison(
             perturbations at this scale (:class:`edar_rl.data.demo_noise.TeleopNoise`), only successful
             episodes kept, up to ``5 * demos_per_task`` attempts per task. ``0``: the clean experts.
         eval_compile: evaluate with the agents' sampling and decoding compiled (``compile=True`` of
-            :class:`~edar_rl.pipeline.Agent`; each evaluation worker compiles once). Same actions
+            :class:`~edar_rl.agent.Agent`; each evaluation worker compiles once). Same actions
             within float tolerance; changes the evaluation's wall time only.
         report_only: train and evaluate nothing: rebuild the reports from the finished cells among
             ``variants`` x ``seeds`` (a variant may then have fewer seeds than another; the table says so).

@@ -54,7 +54,7 @@ def sample_chunks(data_dir: str | Path, spec, *, chunk_size: int, num: int, seed
     Returns:
         ``{"actions": [M, H, A], "context": [M, N, D], "task": [M], "scene": [M, *]}`` (normalised).
     """
-    from edar_rl.pipeline import make_chunk_dataset, sample_batch
+    from edar_rl.data.training_batches import make_chunk_dataset, sample_batch
 
     ds = make_chunk_dataset(data_dir, spec, chunk_size=chunk_size, seed=seed, progress=False)
     gen = torch.Generator().manual_seed(seed)
@@ -159,8 +159,8 @@ def run_diagnostic(*, data_dir: str | Path, edar_dir: str | Path, action_only_di
     Returns:
         The JSON written to ``out/diagnostic.json``.
     """
+    from edar_rl.context import ContextSpec
     from edar_rl.modules import EDAR
-    from edar_rl.pipeline import ContextSpec
 
     edar = EDAR.from_pretrained(edar_dir).eval()
     ao = EDAR.from_pretrained(action_only_dir).eval()

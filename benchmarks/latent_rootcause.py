@@ -468,10 +468,11 @@ def _markdown(res: dict[str, Any]) -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
+    from edar_rl.agent import load_agent_cached
     from edar_rl.data.format import EdarDataset
-    from edar_rl.pipeline import load_agent_cached, make_instruction_encoder
+    from edar_rl.policies.instruction import make_instruction_encoder
 
-    from edar_rl.pipeline import make_chunk_dataset, sample_batch
+    from edar_rl.data.training_batches import make_chunk_dataset, sample_batch
 
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--compare-dir", required=True)

@@ -300,7 +300,7 @@ def _choices() -> dict[str, list[str]]:
     from edar_rl.modules.edar import PRESETS, VARIANTS
     from edar_rl.policies.backbone import PresetName
     from edar_rl.precision import PRECISIONS
-    from edar_rl.vision.encoders import available_encoders
+    from edar_rl.vision.registry import available_encoders
 
     return {
         "context.kind": ["sim_state", "images"],
@@ -389,7 +389,7 @@ def context_from_dataset(cfg: DictConfig, *, explicit: Iterable[str] = ()) -> Di
     feature cache encodes and the env must render); the config's defaults are Meta-World's
     corner cameras. Options the user did not set (``explicit``) are taken from the dataset, so
     the checkpoint records the right names; ones the user set are checked
-    (:func:`edar_rl.pipeline.check_context`). Configs without ``context`` and ``data.dir``, and
+    (:func:`edar_rl.context.check_context`). Configs without ``context`` and ``data.dir``, and
     policies that act through an EDAR (whose own context is used), are left alone.
 
     Args:
@@ -407,8 +407,8 @@ def context_from_dataset(cfg: DictConfig, *, explicit: Iterable[str] = ()) -> Di
     interface = OmegaConf.select(cfg, "policy.interface")
     if not data_dir or context is None or interface not in (None, "raw_chunk"):
         return cfg
+    from edar_rl.context import ContextSpec, check_context
     from edar_rl.data.format import EdarDataset
-    from edar_rl.pipeline import ContextSpec, check_context
 
     meta = EdarDataset(data_dir).meta  # a missing or damaged dataset is reported here, before any work
     explicit = set(explicit)

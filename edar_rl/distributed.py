@@ -282,7 +282,7 @@ def _options(**kw):
 
 
 class FullStateModule:
-    """A module's *full* state dict through :func:`~edar_rl.training.save_training_state`'s interface.
+    """A module's *full* state dict through :func:`~edar_rl.training_state.save_training_state`'s interface.
 
     For an FSDP-sharded module, ``state_dict()`` all-gathers the shards (a collective: every rank
     calls it) and ``load_state_dict(full)`` shards a full state dict back; the keys are those of the

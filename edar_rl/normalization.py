@@ -30,7 +30,7 @@ from typing import Any, Literal
 import numpy as np
 import torch
 
-from edar_rl._errors import missing_key_error
+from edar_rl.errors import missing_key_error
 
 __all__ = ["FeatureStats", "NormalizationStats", "NormalizationMode"]
 

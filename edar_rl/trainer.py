@@ -12,8 +12,10 @@ sample a fixed demonstration dataset, so the loop here is the one TorchRL's offl
 steps with typed keyword arguments: the ``edar-rl`` commands only turn their config into
 these arguments. Stage 1 and stage 2 from Python::
 
+    from edar_rl.agent import Agent
+    from edar_rl.context import ContextSpec
+    from edar_rl.data.training_batches import context_shape, make_chunk_dataset
     from edar_rl.modules import EDAR, EDARConfig
-    from edar_rl.pipeline import Agent, ContextSpec, context_shape, make_chunk_dataset
     from edar_rl.trainer import seed_everything, train_edar, train_policy
 
     seed_everything(0)
@@ -24,7 +26,7 @@ these arguments. Stage 1 and stage 2 from Python::
                                        context_dim=d, num_context_tokens=n))
     train_edar(edar, ds, context=spec, out_dir="runs/edar", steps=1500)
     summary = train_policy(ds, context=spec, edar=edar, out_dir="runs/policy", steps=2500)
-    agent = Agent.from_pretrained(summary["agent_dir"])  # edar_rl.pipeline.Agent: agent.wrap_env(env)
+    agent = Agent.from_pretrained(summary["agent_dir"])  # edar_rl.agent.Agent: agent.wrap_env(env)
 
 Metrics go to ``out_dir/metrics/scalars/<name>.csv`` (TorchRL's CSV layout: one
 ``step,value`` file per scalar, e.g. ``metrics/scalars/train/loss.csv``; :func:`read_scalars`
@@ -51,10 +53,11 @@ from edar_rl.compilation import maybe_compile
 from edar_rl.precision import Precision, autocast, check_precision, module_device
 
 if TYPE_CHECKING:  # typing only: the stage functions import their pieces when called
+    from edar_rl.agent import Agent
+    from edar_rl.context import ContextSpec
     from edar_rl.data.chunks import ChunkDataset
     from edar_rl.distributed import DistributedContext
     from edar_rl.modules import EDAR
-    from edar_rl.pipeline import Agent, ContextSpec
 
 __all__ = [
     "METRICS_DIR",
@@ -259,7 +262,7 @@ class Trainer:
         from tqdm.auto import tqdm
 
         from edar_rl import distributed as D
-        from edar_rl.training import TRAINING_STATE_DIR, load_training_state, save_training_state
+        from edar_rl.training_state import TRAINING_STATE_DIR, load_training_state, save_training_state
 
         ctx = self.distributed or D.DistributedContext()
         model, optimizer, scheduler, generators = self.model, self.optimizer, self.scheduler, self.generators
@@ -347,8 +350,8 @@ class MetaWorldPeriodicEval:
         self.episodes_per_task, self.seed, self.max_episode_steps = int(episodes_per_task), int(seed), int(max_episode_steps)
 
     def __call__(self, agent: Agent, step: int) -> dict[str, float]:
+        from edar_rl.agent import AgentEnvFactory, AgentPolicyFactory
         from edar_rl.eval.metaworld import evaluate_metaworld
-        from edar_rl.pipeline import AgentEnvFactory, AgentPolicyFactory
 
         snapshot = self.out_dir / f"step_{step:07d}"
         agent.save_pretrained(snapshot / "agent")
@@ -401,15 +404,15 @@ def train_edar(
     """Stage 1: train ``edar`` on ``dataset`` with :class:`~edar_rl.objectives.EDARLoss`, save it to ``out_dir/edar``.
 
     Adam with a cosine decay ``lr -> final_lr`` (:func:`~edar_rl.objectives.make_edar_optimizer`),
-    batches from :func:`~edar_rl.pipeline.sample_batch` drawn with a generator seeded ``seed``
+    batches from :func:`~edar_rl.data.training_batches.sample_batch` drawn with a generator seeded ``seed``
     (``seed + rank`` under torchrun). The checkpoint's metadata holds the dataset's
-    normalisation statistics and ``context``, so an :class:`~edar_rl.pipeline.Agent` can be
+    normalisation statistics and ``context``, so an :class:`~edar_rl.agent.Agent` can be
     built from it alone. Resumable (see :class:`Trainer`).
 
     Args:
         edar: the model (built after :func:`seed_everything` for a reproducible initialisation).
         dataset: a normalising :class:`~edar_rl.data.ChunkDataset` matching ``context``
-            (:func:`~edar_rl.pipeline.make_chunk_dataset`).
+            (:func:`~edar_rl.data.training_batches.make_chunk_dataset`).
         context: where ``X_t`` comes from.
         out_dir: the run folder (``edar/``, ``summary.json``, ``metrics/``, ``training_state/``).
         steps / batch_size / lr / final_lr / betas: the optimisation recipe.
@@ -426,9 +429,9 @@ def train_edar(
         ``{"edar_dir", "steps", "train/...", "time/seconds"}`` (also ``out_dir/summary.json``).
     """
     from edar_rl import distributed as D
+    from edar_rl.data.training_batches import sample_batch
     from edar_rl.modules import EDAR
     from edar_rl.objectives import EDARLoss, make_edar_optimizer
-    from edar_rl.pipeline import sample_batch
 
     dctx = distributed or D.DistributedContext()
     out_dir = Path(out_dir)
@@ -473,10 +476,10 @@ def train_edar(
 
 
 def _latent_targets(dataset, context, edar, steps: int, batch_size: int, max_bytes: int = 1 << 30):
-    # EDAR is frozen in stage 2: encode every chunk once (pipeline.encode_latent_table) when the run
+    # EDAR is frozen in stage 2: encode every chunk once (training_batches.encode_latent_table) when the run
     # draws at least as many chunks as the dataset has and the table fits in max_bytes; otherwise
     # encoding each batch is cheaper.
-    from edar_rl.pipeline import encode_latent_table
+    from edar_rl.data.training_batches import encode_latent_table
 
     if edar is None:
         return None
@@ -528,10 +531,10 @@ def train_policy(
     (``"raw_chunk"``, no EDAR). Its targets are normalised with statistics fitted on
     ``stats_samples`` training chunks (stored in the policy). AdamW with a cosine decay
     ``lr -> final_lr``, gradient norm clipped at 1. The result is a self-contained
-    :class:`~edar_rl.pipeline.Agent` folder ``out_dir/agent``. Resumable (see :class:`Trainer`).
+    :class:`~edar_rl.agent.Agent` folder ``out_dir/agent``. Resumable (see :class:`Trainer`).
 
     Args:
-        dataset: the demonstrations (:func:`~edar_rl.pipeline.make_chunk_dataset`).
+        dataset: the demonstrations (:func:`~edar_rl.data.training_batches.make_chunk_dataset`).
         context: where ``X_t`` comes from (for a latent interface: the one EDAR was trained with).
         out_dir: the run folder.
         edar: the frozen stage-1 model (required unless ``interface="raw_chunk"``).
@@ -539,7 +542,7 @@ def train_policy(
         preset: :class:`~edar_rl.policies.FlowBackboneConfig` preset.
         backbone: size overrides of the preset (e.g. ``{"hidden_dim": 64, "depth": 3}``).
         num_inference_steps: Euler steps of sampling.
-        instruction: the instruction encoder (:func:`~edar_rl.pipeline.make_instruction_encoder`
+        instruction: the instruction encoder (:func:`~edar_rl.policies.instruction.make_instruction_encoder`
             arguments, default ``{"kind": "hashed", "dim": 64}``).
         n_exec: actions executed per chunk by the agent.
         steps / batch_size / lr / final_lr / betas / weight_decay: the optimisation recipe.
@@ -558,7 +561,7 @@ def train_policy(
     Returns:
         ``{"agent_dir", "interface", "steps", "train/...", "time/seconds"}`` (also
         ``out_dir/summary.json``); :meth:`Agent.from_pretrained(summary["agent_dir"])
-        <edar_rl.pipeline.Agent.from_pretrained>` loads the agent.
+        <edar_rl.agent.Agent.from_pretrained>` loads the agent.
 
     Raises:
         ValueError: a latent interface without ``edar``, or an EDAR trained on other chunks.
@@ -566,9 +569,11 @@ def train_policy(
     if target_statistics not in _TARGET_STATISTICS:
         raise ValueError(f"target_statistics must be one of {_TARGET_STATISTICS}, got {target_statistics!r}.")
     from edar_rl import distributed as D
+    from edar_rl.agent import Agent
+    from edar_rl.data.training_batches import TargetBuilder, context_shape, sample_batch
     from edar_rl.objectives.flow_matching import FlowMatchingLoss
-    from edar_rl.pipeline import Agent, TargetBuilder, context_shape, make_instruction_encoder, sample_batch
     from edar_rl.policies import FlowBackboneConfig, LatentFlowPolicy
+    from edar_rl.policies.instruction import make_instruction_encoder
 
     dctx = distributed or D.DistributedContext()
     out_dir = Path(out_dir)
@@ -677,7 +682,7 @@ def train_mlp(
     Same data, optimiser, schedule, clipping and batch stream (generator ``seed + 1``) as
     :func:`train_policy`; the policy is an :class:`~edar_rl.policies.MLPChunkPolicy` regressing
     the normalised chunk, executed through ``RawChunkTransform``. The agent folder
-    ``out_dir/agent`` loads with :class:`~edar_rl.pipeline.MLPAgent`.
+    ``out_dir/agent`` loads with :class:`~edar_rl.agent.MLPAgent`.
 
     Args:
         dataset / context / out_dir / instruction / n_exec: as in :func:`train_policy`.
@@ -690,7 +695,9 @@ def train_mlp(
     """
     from torchrl.objectives import BCLoss
 
-    from edar_rl.pipeline import MLPAgent, TargetBuilder, context_shape, make_instruction_encoder, sample_batch
+    from edar_rl.agent import MLPAgent
+    from edar_rl.data.training_batches import TargetBuilder, context_shape, sample_batch
+    from edar_rl.policies.instruction import make_instruction_encoder
     from edar_rl.policies.mlp import MLPChunkActor, MLPChunkPolicy
 
     out_dir = Path(out_dir)

@@ -2,5 +2,5 @@
 
 Installed as :mod:`edar_rl.recipes` (``pyproject.toml`` maps this folder there), so the
 install claims no top-level ``recipes`` name. Each ``main`` turns its config into keyword
-arguments of the library (:mod:`edar_rl.trainer`, :mod:`edar_rl.pipeline`, ...) and calls it.
+arguments of the library (:mod:`edar_rl.trainer`, :mod:`edar_rl.agent`, ...) and calls it.
 """

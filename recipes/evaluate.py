@@ -26,10 +26,10 @@ from typing import Any
 
 from omegaconf import DictConfig
 
+from edar_rl.agent import AgentEnvFactory, AgentPolicyFactory, load_agent_cached
 from edar_rl.compilation import CompileMode, check_compile
 from edar_rl.errors import ConfigError, UserFileNotFoundError
 from edar_rl.eval.metaworld import evaluate_metaworld
-from edar_rl.pipeline import AgentEnvFactory, AgentPolicyFactory, load_agent_cached
 
 from .utils import to_container
 

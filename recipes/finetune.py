@@ -21,7 +21,7 @@ Steps (each resumable: a rerun on the same ``out_dir`` continues):
    * ``method=awr``: advantage-weighted flow matching on all rollouts with a state-value
      critic trained on TorchRL TD(0) targets (``awr.critic_warmup`` critic-only steps first);
 
-3. write ``out_dir/agent`` (the :meth:`~edar_rl.pipeline.Agent.save_pretrained` format),
+3. write ``out_dir/agent`` (the :meth:`~edar_rl.agent.Agent.save_pretrained` format),
    ``metrics/`` (TorchRL CSV logs) and ``summary.json``; with ``eval.enabled`` both the starting and the
    fine-tuned agent are evaluated on the same episodes (deterministic sampling) and the
    table goes to ``out_dir/results.md``.
@@ -38,9 +38,9 @@ from typing import Any
 
 from omegaconf import DictConfig, OmegaConf
 
+from edar_rl.agent import Agent
 from edar_rl.errors import ConfigError, UserFileNotFoundError
 from edar_rl.finetune import AWROptions, collect_rollouts, finetune_from_rollouts, load_rollout_buffer
-from edar_rl.pipeline import Agent
 from edar_rl.trainer import seed_everything
 
 from .utils import logger_kwargs, to_container, write_json

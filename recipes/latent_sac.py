@@ -29,10 +29,10 @@ from typing import Any
 import torch
 from omegaconf import DictConfig, OmegaConf
 
+from edar_rl.agent import Agent
 from edar_rl.checkpoint import atomic_write_json
 from edar_rl.errors import UserFileNotFoundError
 from edar_rl.finetune.latent_sac import train_metaworld_sac
-from edar_rl.pipeline import Agent
 
 logger = logging.getLogger(__name__)
 

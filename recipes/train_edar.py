@@ -21,7 +21,7 @@ from typing import Any
 from omegaconf import DictConfig
 
 from edar_rl import distributed as D
-from edar_rl.pipeline import context_shape, make_chunk_dataset
+from edar_rl.data.training_batches import context_shape, make_chunk_dataset
 from edar_rl.trainer import seed_everything, train_edar
 
 from .utils import logger_kwargs, make_context_spec, make_edar, to_container

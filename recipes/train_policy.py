@@ -12,7 +12,7 @@ normalised chunk, or an action-only EDAR's latents. Targets are normalised with
 statistics fitted on the training data (stored in the policy) so that flow
 matching from ``N(0, I)`` sees unit-scale targets. The result is a
 self-contained agent folder ``out_dir/agent`` (policy + frozen EDAR + context
-spec + normalisation) that :class:`edar_rl.pipeline.Agent` loads. The training
+spec + normalisation) that :class:`edar_rl.agent.Agent` loads. The training
 itself is :func:`edar_rl.trainer.train_policy`; this script builds its arguments
 from the config.
 """
@@ -26,9 +26,10 @@ from typing import Any
 from omegaconf import DictConfig
 
 from edar_rl import distributed as D
+from edar_rl.context import ContextSpec
+from edar_rl.data.training_batches import make_chunk_dataset
 from edar_rl.errors import ConfigError
 from edar_rl.modules import EDAR
-from edar_rl.pipeline import ContextSpec, make_chunk_dataset
 from edar_rl.trainer import MetaWorldPeriodicEval, seed_everything, train_policy
 
 from .utils import logger_kwargs, make_context_spec, make_instruction_config, to_container

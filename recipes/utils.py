@@ -12,8 +12,8 @@ from typing import Any
 
 from omegaconf import DictConfig, OmegaConf
 
+from edar_rl.context import ContextSpec
 from edar_rl.modules import EDAR, EDARConfig
-from edar_rl.pipeline import ContextSpec
 
 __all__ = [
     "to_container",

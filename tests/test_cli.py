@@ -218,7 +218,8 @@ class TestFailedRunsLeaveNothing:
 
 class TestFeatureCacheLocation:
     def test_cache_outside_the_dataset(self, dataset, tmp_path, monkeypatch):
-        from edar_rl.pipeline import ContextSpec, default_cache_root, feature_cache_dir, make_chunk_dataset
+        from edar_rl.context import ContextSpec, default_cache_root, feature_cache_dir
+        from edar_rl.data.training_batches import make_chunk_dataset
 
         monkeypatch.setenv("EDAR_CACHE_DIR", str(tmp_path / "caches"))
         assert default_cache_root() == tmp_path / "caches"
@@ -239,8 +240,8 @@ class TestFeatureCacheLocation:
         assert feature_cache_dir(dataset, spec, root=tmp_path / "mine").is_dir()
 
     def test_check_context_refuses_other_views(self, dataset):
+        from edar_rl.context import ContextSpec, check_context
         from edar_rl.data.format import EdarDataset
-        from edar_rl.pipeline import ContextSpec, check_context
 
         meta = EdarDataset(dataset).meta
         with pytest.raises(ValueError, match=r"camera_names=\['corner'\] are not the views"):

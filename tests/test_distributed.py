@@ -116,9 +116,9 @@ def single_rank_group():
 
 class TestFullState:
     def test_fsdp_state_roundtrips_in_unsharded_layout(self, single_rank_group):
-        from edar_rl.objectives import EDARLoss
         from edar_rl.modules import EDAR, EDARConfig
-        from edar_rl.training import load_training_state, save_training_state
+        from edar_rl.objectives import EDARLoss
+        from edar_rl.training_state import load_training_state, save_training_state
 
         def build():
             torch.manual_seed(0)
@@ -177,7 +177,7 @@ class TestFullState:
 class TestTorchrun:
     def test_ddp_ranks_stay_in_sync(self, ddp_edar):
         from edar_rl.modules import EDAR
-        from edar_rl.training import TRAINING_STATE_DIR
+        from edar_rl.training_state import TRAINING_STATE_DIR
 
         r0, r1 = _reports(ddp_edar)
         assert r0["params"] == r1["params"], "DDP ranks diverged"
@@ -212,7 +212,7 @@ class TestTorchrun:
 
     @pytest.mark.slow
     def test_train_policy_ddp(self, data, ddp_edar):
-        from edar_rl.pipeline import Agent
+        from edar_rl.agent import Agent
 
         out = data.parent / "policy_ddp"
         _torchrun("train-policy", "--config", "train_policy_toy", "distributed=ddp", f"data.dir={data}",

@@ -6,7 +6,7 @@ import torch
 from tensordict import TensorDict
 from torchrl.data import Composite, Unbounded
 
-from edar_rl._errors import keys_present, missing_key_error
+from edar_rl.errors import keys_present, missing_key_error
 
 
 class TestKeysPresent:

@@ -143,7 +143,8 @@ def test_cpu_autocast_keeps_attention_in_fp32(monkeypatch):
 
 
 def test_agent_inference_options_reach_the_policy_and_the_decoder(tmp_path):
-    from edar_rl.pipeline import Agent, ContextSpec, load_agent_cached
+    from edar_rl.agent import Agent, load_agent_cached
+    from edar_rl.context import ContextSpec
 
     edar = _edar()
     cfg = FlowBackboneConfig.from_preset("cpu_tiny", num_tokens=edar.config.num_latent_tokens,

@@ -21,7 +21,7 @@ _has_sb3 = importlib.util.find_spec("stable_baselines3") is not None
 #: The first line of each block, in README order, and what runs it.
 BLOCKS = {
     "from edar_rl.envs import MetaWorldEnv, LatentActionTransform": "test_intro_block_appends_both_transforms",
-    "from edar_rl.pipeline import Agent": "test_agent_block_runs_on_the_trained_agent",
+    "from edar_rl.agent import Agent": "test_agent_block_runs_on_the_trained_agent",
     "from edar_rl.data.synthetic import write_synthetic_dataset": "test_training_from_python_block_runs",
     "from stable_baselines3 import SAC": "test_sb3_block_runs",
     "from edar_rl.finetune.latent_sac import train_metaworld_sac": "test_latent_sac_block_runs",
@@ -105,7 +105,7 @@ def test_agent_block_runs_on_the_trained_agent(trained, monkeypatch):
     root, namespace = trained
     monkeypatch.chdir(root)
     namespace["agent"].save_pretrained("runs/demo/policy_latent/agent")  # where `./run.sh demo` writes it
-    out = _run(_block("from edar_rl.pipeline import Agent"), {})
+    out = _run(_block("from edar_rl.agent import Agent"), {})
     rollout = out["rollout"]
     assert 1 <= rollout.shape[0] <= 64
     assert out["agent"].metadata() == namespace["agent"].metadata()

@@ -8,7 +8,7 @@ from safetensors.torch import load_file
 from torch import nn
 from torchrl.record.loggers import CSVLogger
 
-import edar_rl.pipeline
+import edar_rl.data.training_batches
 from edar_rl.data.synthetic import write_synthetic_dataset
 from edar_rl.trainer import METRICS_DIR, Trainer, read_scalars, seed_everything, train_edar
 
@@ -114,11 +114,12 @@ class TestTrainer:
 
 
 def _edar_run(data, out, monkeypatch=None, kill_at=None):
+    from edar_rl.context import ContextSpec
+    from edar_rl.data.training_batches import context_shape, make_chunk_dataset
     from edar_rl.modules import EDAR, EDARConfig
-    from edar_rl.pipeline import ContextSpec, context_shape, make_chunk_dataset
 
     if kill_at is not None:
-        real = edar_rl.pipeline.sample_batch
+        real = edar_rl.data.training_batches.sample_batch
         calls = [0]
 
         def sample(*args, **kwargs):
@@ -127,7 +128,7 @@ def _edar_run(data, out, monkeypatch=None, kill_at=None):
                 raise _Killed
             return real(*args, **kwargs)
 
-        monkeypatch.setattr(edar_rl.pipeline, "sample_batch", sample)
+        monkeypatch.setattr(edar_rl.data.training_batches, "sample_batch", sample)
     seed_everything(0)
     spec = ContextSpec(kind="sim_state")
     ds = make_chunk_dataset(data, spec, chunk_size=4, seed=0)
@@ -190,8 +191,10 @@ def test_bf16_and_compiled_steps_stay_near_fp32(tmp_path, compile):
 def test_train_policy_target_statistics(tmp_path, mode):
     """Stage 2's target normalisation: pooled over the latent tokens, or one mean/std per (token, dim)."""
     from edar_rl import keys as K
+    from edar_rl.agent import Agent
+    from edar_rl.context import ContextSpec
+    from edar_rl.data.training_batches import context_shape, make_chunk_dataset, sample_batch
     from edar_rl.modules import EDAR, EDARConfig
-    from edar_rl.pipeline import Agent, ContextSpec, context_shape, make_chunk_dataset, sample_batch
     from edar_rl.trainer import train_policy
 
     data = write_synthetic_dataset(tmp_path / "data", with_images=False)
@@ -220,7 +223,8 @@ def test_train_policy_target_statistics(tmp_path, mode):
 
 
 def test_train_policy_rejects_unknown_target_statistics(tmp_path):
-    from edar_rl.pipeline import ContextSpec, make_chunk_dataset
+    from edar_rl.context import ContextSpec
+    from edar_rl.data.training_batches import make_chunk_dataset
     from edar_rl.trainer import train_policy
 
     data = write_synthetic_dataset(tmp_path / "data", with_images=False)

@@ -3,12 +3,16 @@
 - :mod:`~edar_rl.data.format`: the dataset directory every source writes (memory-mapped frames +
   ``meta.json``) and :class:`EdarDataset` to open it;
 - :mod:`~edar_rl.data.chunks`: :class:`ChunkDataset`, the seedable ``(X_t, A_t, X_{t+H})`` sampler;
+- :mod:`~edar_rl.data.training_batches`: the batches of training under a
+  :class:`~edar_rl.context.ContextSpec` (``make_chunk_dataset``, ``sample_batch``, ``TargetBuilder``;
+  not re-exported here, so that ``edar_rl.data`` stays free of the image encoders);
 - :class:`NormalizationStats` (defined in :mod:`edar_rl.normalization`, re-exported here): the
   one place actions and states are normalised;
 - sources: :func:`collect_metaworld_demos` (scripted experts), :func:`convert_lerobot` (LeRobot
   v2.1 / v3.0 directories), :func:`convert_calvin` (CALVIN splits), :func:`convert_libero_hdf5`
   (LIBERO's original ``*_demo.hdf5`` files),
-  :func:`write_synthetic_dataset` (tests, toy configs);
+  :func:`write_synthetic_dataset` (tests, toy configs); :mod:`~edar_rl.data.convert` detects and
+  converts an external folder in one call (:mod:`~edar_rl.data.detect` says which format it holds);
 - :class:`TeleopNoise` (:mod:`~edar_rl.data.demo_noise`): teleoperation-style perturbations of a
   scripted expert (correlated drift, pauses, corrective detours), for "noisy demonstrations";
 - ``python -m edar_rl.data.summary DIR``: a readable summary.

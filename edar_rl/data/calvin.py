@@ -45,8 +45,8 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
-from edar_rl._errors import missing_key_error
 from edar_rl.data.format import DatasetWriter
+from edar_rl.errors import missing_key_error
 from edar_rl.keys import ACTION_KEY, IMAGE_KEY, SIM_STATE_KEY, STATE_KEY
 
 __all__ = ["CalvinReader", "convert_calvin", "load_calvin_language_annotations"]

@@ -36,9 +36,8 @@ import torch.nn.functional as F
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import SliceSampler, TensorDictReplayBuffer, TensorStorage
 
-from edar_rl._errors import missing_key_error
-from edar_rl.errors import UserKeyError
 from edar_rl.data.format import EdarDataset
+from edar_rl.errors import UserKeyError, missing_key_error
 from edar_rl.normalization import NormalizationStats
 from edar_rl.keys import (
     ACTION_CHUNK_KEY,

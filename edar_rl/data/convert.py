@@ -19,50 +19,12 @@ import inspect
 from pathlib import Path
 from typing import Any, Literal
 
+from edar_rl.data.detect import FORMATS, DatasetFormat, convert_hint, detect_format, resolve_source
 from edar_rl.errors import UserValueError
 
+# the detection lives in edar_rl.data.detect (the dataset format names the command without importing the
+# readers); re-exported here, the one entry point
 __all__ = ["DatasetFormat", "detect_format", "convert_dataset", "convert_hint", "resolve_source"]
-
-DatasetFormat = Literal["lerobot", "calvin", "libero"]
-_FORMATS: tuple[str, ...] = ("lerobot", "calvin", "libero")
-
-
-def resolve_source(path: str | Path) -> Path:
-    """The folder or file a converter reads: a CALVIN dataset root becomes its ``training`` split."""
-    path = Path(path)
-    if path.is_dir() and not (path / "ep_start_end_ids.npy").exists() and (path / "training" / "ep_start_end_ids.npy").exists():
-        return path / "training"
-    return path
-
-
-def detect_format(path: str | Path) -> DatasetFormat | None:
-    """Which external format ``path`` holds, or ``None`` (an edar_rl dataset, or nothing known).
-
-    Args:
-        path: a dataset folder (or a LIBERO ``.hdf5`` file).
-    """
-    path = resolve_source(path)
-    if path.is_file():
-        return "libero" if path.suffix == ".hdf5" else None
-    if not path.is_dir() or (path / "meta.json").exists():
-        return None
-    if (path / "meta" / "info.json").exists():
-        return "lerobot"
-    if (path / "ep_start_end_ids.npy").exists():
-        return "calvin"
-    if next(path.glob("*.hdf5"), None) is not None:
-        return "libero"
-    return None
-
-
-def convert_hint(path: str | Path) -> str | None:
-    """The ``edar-rl convert`` command for ``path`` when it holds a known external format, else ``None``."""
-    fmt = detect_format(path)
-    if fmt is None:
-        return None
-    name = Path(path).name or "dataset"
-    return f"it is a {fmt} dataset: convert it first with `edar-rl convert src={path} out_dir=data/{name}`"
-
 
 def _converter(fmt: str):
     if fmt == "lerobot":
@@ -111,8 +73,8 @@ def convert_dataset(
             hint="edar-rl convert reads a LeRobot v2.1/v3.0 folder (meta/info.json), a CALVIN split "
             "(ep_start_end_ids.npy) or LIBERO *_demo.hdf5 files; pass format=lerobot|calvin|libero to force one",
         )
-    if fmt not in _FORMATS:
-        raise UserValueError(f"Unknown dataset format {fmt!r}", hint=f"use one of {list(_FORMATS)} or 'auto'")
+    if fmt not in FORMATS:
+        raise UserValueError(f"Unknown dataset format {fmt!r}", hint=f"use one of {list(FORMATS)} or 'auto'")
     converter = _converter(fmt)
     options = {k: v for k, v in options.items() if v is not None}
     accepted = set(inspect.signature(converter).parameters) - {"root", "path", "out_dir"}

@@ -49,9 +49,9 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import LazyMemmapStorage
 
-from edar_rl._errors import missing_key_error
 from edar_rl.checkpoint import atomic_write_json
-from edar_rl.errors import UserFileNotFoundError, UserValueError
+from edar_rl.data.detect import convert_hint
+from edar_rl.errors import UserFileNotFoundError, UserValueError, missing_key_error
 from edar_rl.normalization import NormalizationMode, NormalizationStats
 from edar_rl.keys import (
     ACTION_KEY,
@@ -396,8 +396,6 @@ class EdarDataset:
             hint = ""
             if self.path.exists():
                 hint = f" (found: {sorted(p.name for p in self.path.iterdir())[:10]})"
-            from edar_rl.data.convert import convert_hint
-
             raise UserFileNotFoundError(
                 f"{meta_path} not found{hint}: {self.path} is not an edar_rl dataset",
                 # a LeRobot / CALVIN / LIBERO folder gets the command that converts it

@@ -50,8 +50,8 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
-from edar_rl._errors import missing_key_error
 from edar_rl.data.format import DatasetWriter
+from edar_rl.errors import missing_key_error
 from edar_rl.keys import ACTION_KEY, IMAGE_KEY, SIM_STATE_KEY, STATE_KEY, SUCCESS_KEY
 
 __all__ = ["LIBERO_HDF5_VIEWS", "LiberoHDF5Reader", "convert_libero_hdf5", "libero_hdf5_files"]

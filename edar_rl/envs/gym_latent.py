@@ -20,7 +20,7 @@ libraries (stable-baselines3, cleanrl, ...):
   ``MultiAction``. Nothing is re-implemented here.
 * **observation**: a flat float32 ``Box`` concatenating the chosen low-dim entries
   (default: the normalised proprio state and privileged sim state an
-  :class:`~edar_rl.pipeline.Agent` env produces; raw ``STATE_KEY`` /
+  :class:`~edar_rl.agent.Agent` env produces; raw ``STATE_KEY`` /
   ``SIM_STATE_KEY`` for :meth:`~LatentGymEnv.from_edar`). Token entries
   ``[N, D]`` listed in ``pool_keys`` (e.g. ``VISUAL_TOKENS_KEY``) are mean-pooled
   over the tokens first.
@@ -50,7 +50,7 @@ from tensordict import TensorDictBase
 from tensordict.utils import NestedKey, unravel_key
 from torchrl.envs import EnvBase, Transform, TransformedEnv
 
-from edar_rl._errors import missing_key_error
+from edar_rl.errors import missing_key_error
 from edar_rl.keys import (
     EXECUTED_CHUNK_KEY,
     EXECUTED_STEPS_KEY,
@@ -221,7 +221,7 @@ class LatentGymEnv(gym.Env):
         """``agent.wrap_env(base_env)`` as a gym env, the box scaled by the policy's latent statistics.
 
         Args:
-            agent: a latent-interface :class:`~edar_rl.pipeline.Agent` (its EDAR decodes; its
+            agent: a latent-interface :class:`~edar_rl.agent.Agent` (its EDAR decodes; its
                 policy's ``target_loc`` / ``target_scale`` are the latent statistics).
             base_env: e.g. ``MetaWorldEnv("reach-v3", render=False, camera_names=None)``.
             **kwargs: forwarded to :class:`LatentGymEnv` (``obs_keys``, ``latent_bound``, ...).

@@ -72,7 +72,7 @@ from tensordict.utils import NestedKey, unravel_key
 from torchrl.data.tensor_specs import Bounded, Composite, Unbounded
 from torchrl.envs.transforms import Compose, MultiAction, Transform, TransformedEnv
 
-from edar_rl._errors import keys_present, missing_key_error
+from edar_rl.errors import keys_present, missing_key_error
 from edar_rl.normalization import NormalizationStats
 from edar_rl.compilation import (
     INFERENCE_OPTIONS,

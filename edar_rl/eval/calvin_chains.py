@@ -50,7 +50,7 @@ from typing import Any
 
 import numpy as np
 
-from edar_rl._errors import missing_key_error
+from edar_rl.errors import missing_key_error
 
 __all__ = [
     "TASK_CATEGORIES",

@@ -27,7 +27,7 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from edar_rl._errors import missing_key_error
+from edar_rl.errors import missing_key_error
 from edar_rl.keys import EXECUTED_STEPS_KEY, IMAGE_KEY, REWARD_KEY, SUCCESS_KEY
 
 logger = logging.getLogger(__name__)

@@ -12,7 +12,7 @@ find which of the policy's behaviours pay off. With EDAR the chain is
     (SAC actor)          (frozen flow policy)             (frozen EDAR decoder, MultiAction)
 
 and it all lives in the env: :class:`FlowSteeringTransform` is appended to the agent's env
-(:meth:`~edar_rl.pipeline.Agent.wrap_env`), its action spec becomes the bounded box, and any
+(:meth:`~edar_rl.agent.Agent.wrap_env`), its action spec becomes the bounded box, and any
 TorchRL off-policy algorithm trains on it unchanged. **One RL step is one executed chunk**; the
 transition's reward is the task reward summed over the chunk's executed steps (``MultiAction``'s
 aggregation), and a success ends the episode (the agent's Meta-World env sets ``terminated``).
@@ -73,10 +73,10 @@ from torchrl.modules import ProbabilisticActor, TanhNormal, ValueOperator
 from torchrl.objectives import SACLoss, SoftUpdate, ValueEstimators
 
 from edar_rl import keys as K
-from edar_rl._errors import missing_key_error
 from edar_rl.checkpoint import CheckpointError, atomic_write_json, load_checkpoint, save_checkpoint
+from edar_rl.errors import missing_key_error
 from edar_rl.finetune.rollouts import make_rollout_buffer
-from edar_rl.training import load_training_state, save_training_state
+from edar_rl.training_state import load_training_state, save_training_state
 
 __all__ = [
     "SteeringMode",
@@ -122,7 +122,7 @@ class FlowSteeringTransform(Transform):
     """Maps a bounded RL action to the latent ``Z_t`` through a frozen flow policy (see the module docstring).
 
     Append it *last* to an env that acts through :class:`~edar_rl.envs.transforms.LatentActionTransform`
-    (e.g. :meth:`~edar_rl.pipeline.Agent.wrap_env`): its inverse runs first on ``env.step``, reads the
+    (e.g. :meth:`~edar_rl.agent.Agent.wrap_env`): its inverse runs first on ``env.step``, reads the
     action and the conditions the env emitted (visual tokens, normalised state, instruction
     embedding: the keys the agent's actor reads), writes ``Z_t`` at ``latent_key``, and the latent
     transform decodes and executes it. The env's action spec becomes
@@ -964,7 +964,7 @@ class AgentSteeringEnvFactory:
     """``episode -> agent.make_metaworld_env(task, episode_index=offset + episode) + FlowSteeringTransform``.
 
     Args:
-        agent: a latent-interface :class:`~edar_rl.pipeline.Agent` (its policy becomes the frozen flow).
+        agent: a latent-interface :class:`~edar_rl.agent.Agent` (its policy becomes the frozen flow).
         task: Meta-World task name.
         mode, noise_bound, residual_scale: see :class:`FlowSteeringTransform`.
         episode_offset: goal index of episode 0 (training: apart from the evaluation goals).
@@ -1061,7 +1061,7 @@ def train_metaworld_sac(
     Args:
         task: Meta-World task name.
         out_dir: the run folder (a rerun resumes it).
-        agent: the :class:`~edar_rl.pipeline.Agent` to steer (not needed for ``action_space="raw"``).
+        agent: the :class:`~edar_rl.agent.Agent` to steer (not needed for ``action_space="raw"``).
         action_space: ``"noise"`` (DSRL), ``"latent"`` (residual around the BC prediction) or ``"raw"``
             (SAC from scratch on one-step actions, the baseline a user would try first).
         env_steps: simulator steps of training.

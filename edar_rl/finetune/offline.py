@@ -38,9 +38,10 @@ from edar_rl.finetune.mixing import (
     sampling_buffer,
     split_batch_size,
 )
+from edar_rl.agent import Agent
+from edar_rl.data.training_batches import TargetBuilder, make_chunk_dataset, sample_batch
 from edar_rl.finetune.rollouts import rollout_summary, successful_transitions
 from edar_rl.objectives.flow_matching import FlowMatchingLoss
-from edar_rl.pipeline import Agent, TargetBuilder, make_chunk_dataset, sample_batch
 from edar_rl.policies.latent_flow import default_out_key
 from edar_rl.trainer import Trainer
 

@@ -1,6 +1,6 @@
 """Latent-policy rollouts in a TorchRL replay buffer on disk (the first step of fine-tuning).
 
-The agent acts through its env (:meth:`~edar_rl.pipeline.Agent.make_metaworld_env`:
+The agent acts through its env (:meth:`~edar_rl.agent.Agent.make_metaworld_env`:
 ``LatentActionTransform`` decodes each latent and executes ``n_exec`` actions with
 ``MultiAction``), driven by a TorchRL :class:`~torchrl.collectors.Collector`. Every
 *policy step* (one executed chunk) becomes one transition of a
@@ -48,9 +48,9 @@ from torchrl.collectors import Collector
 from torchrl.data import LazyMemmapStorage, RandomSampler, TensorDictReplayBuffer
 from torchrl.envs.utils import ExplorationType
 
-from edar_rl._errors import missing_key_error
 from edar_rl import keys as K
 from edar_rl.checkpoint import atomic_write_json
+from edar_rl.errors import missing_key_error
 
 __all__ = [
     "ROLLOUT_OBSERVATION_KEYS",
@@ -225,7 +225,7 @@ def collect_rollouts(
     manifest are saved in ``out_dir`` (resumable: a rerun skips the saved tasks).
 
     Args:
-        agent: an :class:`~edar_rl.pipeline.Agent`.
+        agent: an :class:`~edar_rl.agent.Agent`.
         tasks: Meta-World task names.
         episodes_per_task: whole episodes stored per task.
         out_dir: the buffer folder (see :func:`save_rollout_buffer`).

@@ -12,8 +12,8 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 
-from edar_rl._errors import missing_key_error
 from edar_rl import keys as K
+from edar_rl.errors import missing_key_error
 from edar_rl.modules.edar import EDAR
 
 __all__ = ["EDARModule", "EDAREncoderModule", "EDARDecoderModule", "get_entry"]

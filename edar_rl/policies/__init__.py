@@ -9,6 +9,7 @@ from edar_rl.policies.instruction import (
     InstructionEmbedding,
     InstructionEncoder,
     TransformersInstructionEncoder,
+    make_instruction_encoder,
     minilm_instruction_encoder,
 )
 from edar_rl.policies.latent_flow import ActionInterface, FlowPolicyActor, LatentFlowPolicy, default_out_key
@@ -31,5 +32,6 @@ __all__ = [
     "HashedInstructionEncoder",
     "TransformersInstructionEncoder",
     "minilm_instruction_encoder",
+    "make_instruction_encoder",
     "InstructionEmbedding",
 ]

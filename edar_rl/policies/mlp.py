@@ -5,7 +5,7 @@ normalised action chunk ``[H, A]``; it is trained with TorchRL's
 :class:`~torchrl.objectives.BCLoss` (MSE, padded chunk steps masked through ``pad_mask``,
 see :func:`edar_rl.trainer.train_mlp`) and acts through
 :class:`~edar_rl.envs.transforms.RawChunkTransform` like the raw-chunk flow policy
-(:class:`edar_rl.pipeline.MLPAgent`).
+(:class:`edar_rl.agent.MLPAgent`).
 """
 
 from __future__ import annotations

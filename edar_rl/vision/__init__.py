@@ -3,11 +3,12 @@
 * :mod:`~edar_rl.vision.encoders`: :class:`ImageEncoder` (uint8 views
   ``[B, M, 3, H, W]`` -> tokens ``[B, M * P, D]``), the offline
   :class:`RandomConvEncoder` (not pretrained, no weights: tests and an explicit
-  baseline), :class:`DINOv3Encoder` / :class:`DINOv2Encoder` through ``transformers``,
-  and :func:`make_image_encoder`.
+  baseline), :class:`DINOv3Encoder` / :class:`DINOv2Encoder` through ``transformers``.
 * :mod:`~edar_rl.vision.efficientnet`: :class:`EfficientNetLite0Encoder`, ImageNet
   EfficientNet-Lite0 features from an installed package (pretrained, offline; the
   default encoder of ``context=images``).
+* :mod:`~edar_rl.vision.registry`: :func:`make_image_encoder` / :func:`available_encoders`,
+  every encoder above by name.
 * :mod:`~edar_rl.vision.transforms`: :class:`VisualTokens` and :class:`StateTokens`,
   TorchRL transforms writing ``VISUAL_TOKENS_KEY``.
 * :mod:`~edar_rl.vision.cache`: :func:`build_feature_cache` / :class:`FeatureCache`,
@@ -33,9 +34,8 @@ from edar_rl.vision.encoders import (
     ImageEncoder,
     RandomConvEncoder,
     WeightsNotAvailableError,
-    available_encoders,
-    make_image_encoder,
 )
+from edar_rl.vision.registry import available_encoders, make_image_encoder
 from edar_rl.vision.transforms import (
     CALVIN_STATE_SEGMENTS,
     METAWORLD_STATE_SEGMENTS,

@@ -60,8 +60,7 @@ from torchrl.data import ReplayBuffer, TensorStorage
 from torchrl.envs.transforms import Transform
 from tqdm.auto import tqdm
 
-from edar_rl._errors import missing_key_error
-from edar_rl.errors import UserValueError
+from edar_rl.errors import UserValueError, missing_key_error
 from edar_rl.keys import (
     EPISODE_KEY,
     FUTURE_VISUAL_TOKENS_KEY,

@@ -16,7 +16,7 @@ here shares one contract, :class:`ImageEncoder`:
   hash, resolution, pooling, embedding size). Feature caches use it as their key,
   so tokens from one encoder are never mistaken for another's.
 
-Four encoders are provided, built by :func:`make_image_encoder`:
+Four encoders are provided, built by name by :func:`~edar_rl.vision.registry.make_image_encoder`:
 
 * ``"efficientnet_lite0"``
   (:class:`~edar_rl.vision.efficientnet.EfficientNetLite0Encoder`): ImageNet
@@ -56,8 +56,6 @@ __all__ = [
     "DINOEncoder",
     "DINOv3Encoder",
     "DINOv2Encoder",
-    "make_image_encoder",
-    "available_encoders",
     "check_images",
 ]
 
@@ -623,60 +621,3 @@ class DINOv2Encoder(DINOEncoder):
     name = "dinov2"
     model_types = ("dinov2", "dinov2_with_registers")
     default_id = DINOV2_DEFAULT_ID
-
-
-def _efficientnet_lite0(**kwargs: Any) -> ImageEncoder:
-    # imported here: edar_rl.vision.efficientnet builds on this module's ImageEncoder
-    from edar_rl.vision.efficientnet import EfficientNetLite0Encoder
-
-    return EfficientNetLite0Encoder(**kwargs)
-
-
-_ENCODERS = {
-    "offline": RandomConvEncoder,
-    "efficientnet_lite0": _efficientnet_lite0,
-    "dinov3": DINOv3Encoder,
-    "dinov2": DINOv2Encoder,
-}
-
-
-def available_encoders() -> list[str]:
-    """Names accepted by :func:`make_image_encoder`."""
-    return list(_ENCODERS)
-
-
-def make_image_encoder(name: str = "offline", **kwargs: Any) -> ImageEncoder:
-    """Builds a frozen image encoder by name.
-
-    Args:
-        name: ``"offline"`` (default, :class:`RandomConvEncoder`, not pretrained, no
-            weights), ``"efficientnet_lite0"`` (ImageNet-pretrained, offline), ``"dinov3"``
-            or ``"dinov2"``.
-        **kwargs: for ``"offline"`` the :class:`RandomConvEncoder` arguments; for
-            ``"efficientnet_lite0"`` those of
-            :class:`~edar_rl.vision.efficientnet.EfficientNetLite0Encoder` (``stage``,
-            ``image_size``, ``token_grid``, ``token_norm``, ``weights_path``); for
-            ``"dinov3"``/``"dinov2"``: ``pretrained_path`` (hub id or local
-            directory, defaults to the family's base model), ``image_size``,
-            ``token_grid``, ``revision``; or ``config=`` (a ``transformers`` config)
-            with ``seed=`` for a randomly initialised model.
-
-    Returns:
-        The encoder, frozen and in eval mode.
-
-    Examples:
-        >>> enc = make_image_encoder("offline", image_size=64, token_grid=4)
-        >>> enc.num_tokens(2)
-        32
-    """
-    if name not in _ENCODERS:
-        raise ValueError(f"unknown image encoder '{name}'; available: {available_encoders()}")
-    cls = _ENCODERS[name]
-    if name in ("offline", "efficientnet_lite0"):
-        return cls(**kwargs)
-    config = kwargs.pop("config", None)
-    if config is not None:
-        if "pretrained_path" in kwargs:
-            raise ValueError("make_image_encoder: pass either config= or pretrained_path=, not both")
-        return cls.from_config(config, **kwargs)
-    return cls.from_pretrained(kwargs.pop("pretrained_path", None), **kwargs)

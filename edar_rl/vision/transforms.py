@@ -24,7 +24,7 @@ from tensordict.utils import NestedKey, unravel_key
 from torchrl.data.tensor_specs import Composite, TensorSpec, Unbounded
 from torchrl.envs.transforms import Transform
 
-from edar_rl._errors import missing_key_error
+from edar_rl.errors import missing_key_error
 from edar_rl.keys import IMAGE_KEY, SIM_STATE_KEY, VISUAL_TOKENS_KEY
 from edar_rl.vision.encoders import ImageEncoder, check_images
 

@@ -121,7 +121,7 @@ def test_toy_images_comparison_with_parallel_cells(tmp_path):
     from omegaconf import OmegaConf
 
     from edar_rl.cli import compose_config
-    from edar_rl.pipeline import ContextSpec, feature_cache_dir
+    from edar_rl.context import ContextSpec, feature_cache_dir
 
     cfg = compose_config("train_edar", [*cm.SCALES["toy"]["edar"], "context=images"])
     spec = ContextSpec.from_config(OmegaConf.to_container(cfg.context, resolve=True))  # the library, as the harness

@@ -146,7 +146,8 @@ class TestChunkDataset:
         from tensordict import TensorDict
 
         from edar_rl.data.format import DatasetWriter
-        from edar_rl.pipeline import TargetBuilder, make_instruction_encoder
+        from edar_rl.data.training_batches import TargetBuilder
+        from edar_rl.policies.instruction import make_instruction_encoder
 
         # CALVIN-like: several sentences per task, kept per episode (None: the task's instruction)
         sentences = [None, "open it", "close the drawer", "open it", "pull the handle"]

@@ -37,7 +37,8 @@ def _base():
 
 def _agent(edar: EDAR):
     """A stand-in agent: an untrained tiny flow policy with fitted latent statistics, the given EDAR."""
-    from edar_rl.pipeline import Agent, ContextSpec
+    from edar_rl.agent import Agent
+    from edar_rl.context import ContextSpec
     from edar_rl.policies import FlowBackboneConfig, LatentFlowPolicy
 
     cfg = edar.config

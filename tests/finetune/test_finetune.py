@@ -260,7 +260,7 @@ def toy_agent(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def rollouts(toy_agent):
-    from edar_rl.pipeline import Agent
+    from edar_rl.agent import Agent
 
     agent = Agent.from_pretrained(toy_agent / "policy" / "agent")
     out = toy_agent / "rollouts"
@@ -334,7 +334,7 @@ def _finetune(toy_agent: Path, out: Path, rollout_dir: Path, *extra: str) -> dic
 
 
 def _changed(a: Path, b: Path) -> bool:
-    from edar_rl.pipeline import Agent
+    from edar_rl.agent import Agent
 
     sa, sb = Agent.from_pretrained(a).policy.state_dict(), Agent.from_pretrained(b).policy.state_dict()
     return any(not torch.equal(sa[k], sb[k]) for k in sa)
@@ -349,7 +349,7 @@ class TestFinetuneRecipe:
         assert summary["train_transitions"] == length  # only the successful episode
         assert summary["rollout_per_batch"] == summary["demo_per_batch"] == 8
         assert summary["rollouts"]["reach-v3"]["successes"] == 1
-        from edar_rl.pipeline import Agent
+        from edar_rl.agent import Agent
 
         new = Agent.from_pretrained(tmp_path / "si" / "agent")
         assert new.policy.metadata["finetune"]["method"] == "self_imitation"

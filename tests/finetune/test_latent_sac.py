@@ -266,9 +266,10 @@ class TestMetaWorld:
     """The factories on the real env: the agent's transform stack with steering appended, and raw actions."""
 
     def _agent(self):
+        from edar_rl.agent import Agent
+        from edar_rl.context import ContextSpec
         from edar_rl.modules import EDAR, EDARConfig
         from edar_rl.normalization import NormalizationStats
-        from edar_rl.pipeline import Agent, ContextSpec
         from edar_rl.policies import FlowBackboneConfig, LatentFlowPolicy
 
         torch.manual_seed(0)

@@ -75,8 +75,10 @@ class TestBCLossOnChunks:
 
 
 def test_train_mlp_fits_and_saves_an_mlp_agent(tmp_path):
+    from edar_rl.agent import MLPAgent
+    from edar_rl.context import ContextSpec
     from edar_rl.data.synthetic import write_synthetic_dataset
-    from edar_rl.pipeline import ContextSpec, MLPAgent, make_chunk_dataset
+    from edar_rl.data.training_batches import make_chunk_dataset
     from edar_rl.trainer import read_scalars, seed_everything, train_mlp
 
     data = write_synthetic_dataset(tmp_path / "data", with_images=False)

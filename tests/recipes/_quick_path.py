@@ -30,8 +30,8 @@ def train_tiny_paper_agent(paper: str, data: Path, edar: Path, pol: Path, *, vie
     The sizes chosen beside the paper recipe are the ones trained (the recipe's latent size and chunking stay),
     and the agent's views and image size come from the converted dataset.
     """
+    from edar_rl.agent import Agent
     from edar_rl.modules import EDAR
-    from edar_rl.pipeline import Agent
 
     tiny = ["model=cpu_tiny", "logger.progress=false", "logger.tensorboard=false", "logger.log_every=2"]
     cli("train-edar", f"+paper={paper}", f"data.dir={data}", f"out_dir={edar}", "optim.steps=4", "optim.batch_size=8",

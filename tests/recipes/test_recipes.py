@@ -105,7 +105,7 @@ class TestToyRecipes:
         assert (toy_runs / "eval" / "results.md").read_text().strip()
 
     def test_agent_refuses_env_with_other_action_dim(self, toy_runs):
-        from edar_rl.pipeline import Agent
+        from edar_rl.agent import Agent
 
         agent = Agent.from_pretrained(toy_runs / "policy" / "agent")
         assert agent.action_dim == 4
@@ -217,7 +217,7 @@ def test_demo_toy_with_image_context(tmp_path):
     assert "| EDAR latent policy |" in (out / "results.md").read_text()
     agent = json.loads((out / "policy_latent" / "agent" / "config.json").read_text())
     assert agent["metadata"]["context"]["kind"] == "images"
-    from edar_rl.pipeline import ContextSpec, feature_cache_dir
+    from edar_rl.context import ContextSpec, feature_cache_dir
 
     cache = feature_cache_dir(out / "data", ContextSpec.from_dict(agent["metadata"]["context"]))
     assert (cache / "manifest.json").is_file(), "image tokens come from the feature cache"

@@ -243,7 +243,7 @@ class TestImagesContextDefault:
         from omegaconf import OmegaConf
 
         from edar_rl.cli import compose_config
-        from edar_rl.pipeline import ContextSpec
+        from edar_rl.context import ContextSpec
 
         return ContextSpec.from_dict(OmegaConf.to_container(compose_config("train_edar", overrides).context))
 
@@ -256,7 +256,7 @@ class TestImagesContextDefault:
         assert enc.num_tokens(len(spec.camera_names)) == 8 and enc.embed_dim == 112
 
     def test_random_conv_context_and_old_checkpoints_keep_the_offline_encoder(self):
-        from edar_rl.pipeline import ContextSpec
+        from edar_rl.context import ContextSpec
         from edar_rl.vision import RandomConvEncoder
 
         spec = self._spec(["context=images", "context=images_random_conv"])

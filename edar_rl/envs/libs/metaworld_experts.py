@@ -17,10 +17,10 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 
-from edar_rl._errors import missing_key_error
 from edar_rl.data.demo_noise import TeleopNoise
 from edar_rl.envs.libs.metaworld import MetaWorldEnv, MetaWorldWrapper, _require_metaworld  # noqa: F401 - MetaWorldEnv: the examples
 from edar_rl.envs.libs.metaworld_tasks import check_task
+from edar_rl.errors import missing_key_error
 from edar_rl.keys import ACTION_KEY, SIM_STATE_KEY
 
 __all__ = ["MetaWorldExpertPolicy", "run_expert_episode", "scripted_expert"]

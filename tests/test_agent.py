@@ -1,4 +1,4 @@
-"""edar_rl.pipeline: ContextSpec, the dataset glue of training, TargetBuilder, Agent save/load/wrap_env."""
+"""edar_rl.agent: Agent save/load/wrap_env, MLPAgent, the benchmarks' envs through the agent."""
 
 from __future__ import annotations
 
@@ -12,20 +12,12 @@ from torchrl.envs import EnvBase, check_env_specs
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from edar_rl import keys as K
-from edar_rl.data.synthetic import write_synthetic_dataset
-from edar_rl.modules import EDAR, EDARConfig
+from edar_rl.agent import Agent, MLPAgent
 from edar_rl.checkpoint import CheckpointError
-from edar_rl.pipeline import (
-    Agent,
-    ContextSpec,
-    MLPAgent,
-    TargetBuilder,
-    encode_latent_table,
-    context_shape,
-    make_chunk_dataset,
-    prepare_context,
-    sample_batch,
-)
+from edar_rl.context import ContextSpec
+from edar_rl.data.synthetic import write_synthetic_dataset
+from edar_rl.data.training_batches import context_shape, make_chunk_dataset
+from edar_rl.modules import EDAR, EDARConfig
 from edar_rl.policies import FlowBackboneConfig, HashedInstructionEncoder, LatentFlowPolicy, MLPChunkPolicy
 
 H, A, N_EXEC = 8, 4, 3
@@ -33,88 +25,7 @@ H, A, N_EXEC = 8, 4, 3
 
 @pytest.fixture(scope="module")
 def data_dir(tmp_path_factory):
-    return write_synthetic_dataset(tmp_path_factory.mktemp("pipeline") / "ds", image_size=16)
-
-
-class TestContextSpec:
-    def test_round_trip_through_json(self):
-        import json
-
-        spec = ContextSpec(kind="images", camera_names=["a", "b"], image_size=32, encoder="offline",
-                           encoder_kwargs={"token_grid": 2}, segments=[[0, 4], [4, 11]])
-        again = ContextSpec.from_dict(json.loads(json.dumps(spec.to_dict())))
-        assert again == spec
-        assert again.camera_names == ("a", "b") and again.segments == ((0, 4), (4, 11))
-
-    def test_unknown_kind(self):
-        with pytest.raises(ValueError, match="'sim_state' or 'images'"):
-            ContextSpec(kind="pixels")
-
-    def test_sim_state_has_no_image_encoder(self):
-        assert ContextSpec(kind="sim_state").image_encoder is None
-
-    def test_segments_follow_the_benchmark_of_the_data(self, tmp_path):
-        import json
-
-        from edar_rl.vision import CALVIN_STATE_SEGMENTS, METAWORLD_STATE_SEGMENTS, state_segments_for
-
-        def dataset(source):
-            folder = tmp_path / source
-            folder.mkdir(exist_ok=True)
-            (folder / "meta.json").write_text(json.dumps({"source": source}))
-            return folder
-
-        # CALVIN's 39-d state: end effector, arm, articulated scene, three blocks -- not Meta-World's cut
-        calvin = ContextSpec.for_dataset(dataset("calvin"), kind="sim_state")
-        assert calvin.segments == CALVIN_STATE_SEGMENTS != METAWORLD_STATE_SEGMENTS
-        assert [b - a for a, b in calvin.segments] == [7, 8, 6, 6, 6, 6]
-        assert calvin.segments[-1][1] == 39 and all(a == b for (_, a), (b, _) in zip(calvin.segments, calvin.segments[1:]))
-        assert ContextSpec.for_dataset(dataset("metaworld")).segments == METAWORLD_STATE_SEGMENTS
-        assert ContextSpec.for_dataset(dataset("synthetic")).segments == METAWORLD_STATE_SEGMENTS  # the default
-        assert ContextSpec.for_dataset(dataset("calvin"), segments=[[0, 39]]).segments == ((0, 39),)
-        tokens = calvin.state_tokens(state_key="s")(TensorDict({"s": torch.randn(2, 39)}, [2]))
-        assert tokens.get(K.VISUAL_TOKENS_KEY).shape == (2, 6, 8)
-        with pytest.raises(ValueError, match="No entity layout.*'libero'.*segments="):
-            state_segments_for("libero")
-
-
-class TestDatasetGlue:
-    def test_sim_state_batch_matches_the_env_side_tokens(self, data_dir):
-        spec = ContextSpec(kind="sim_state")
-        ds = make_chunk_dataset(data_dir, spec, chunk_size=H, seed=0)
-        batch = sample_batch(ds, spec, 16, torch.Generator().manual_seed(0))
-        # the same cut StateTokens makes on the env's normalised sim state
-        expected = spec.state_tokens()(TensorDict({K.SIM_STATE_NORM_KEY: batch.get(K.SIM_STATE_NORM_KEY)}, [16]))
-        torch.testing.assert_close(batch.get(K.VISUAL_TOKENS_KEY), expected.get(K.VISUAL_TOKENS_KEY))
-        assert context_shape(ds, spec) == tuple(batch.get(K.VISUAL_TOKENS_KEY).shape[-2:])
-        # raw state under STATE_KEY, normalised under STATE_NORM_KEY (what the policy reads)
-        stats = ds.normalizer
-        torch.testing.assert_close(batch.get(K.STATE_NORM_KEY), stats.normalize_state(batch.get(K.STATE_KEY)))
-
-    def test_same_generator_same_batch(self, data_dir):
-        spec = ContextSpec(kind="sim_state")
-        ds = make_chunk_dataset(data_dir, spec, chunk_size=H, seed=0)
-        a = sample_batch(ds, spec, 8, torch.Generator().manual_seed(3))
-        b = sample_batch(ds, spec, 8, torch.Generator().manual_seed(3))
-        assert (a == b).all()
-
-    def test_images_use_the_feature_cache(self, data_dir, tmp_path):
-        spec = ContextSpec(kind="images", camera_names=("view0", "view1"), image_size=16,
-                           encoder_kwargs={"token_grid": 2})
-        ds = make_chunk_dataset(data_dir, spec, chunk_size=H, seed=0, cache_dir=tmp_path / "cache", progress=False)
-        assert ds.context == "tokens" and any((tmp_path / "cache").iterdir())
-        batch = sample_batch(ds, spec, 4, torch.Generator().manual_seed(0))
-        # a cached token equals encoding the stored frame now
-        frames = ds.dataset.frames.get(K.IMAGE_KEY)[batch.get(K.INDEX_KEY)]
-        with torch.no_grad():
-            direct = spec.image_encoder(frames)
-        torch.testing.assert_close(batch.get(K.VISUAL_TOKENS_KEY), direct, atol=1e-5, rtol=1e-4)
-        assert context_shape(ds, spec) == tuple(direct.shape[-2:])
-
-    def test_prepare_context_leaves_image_tokens(self):
-        td = TensorDict({K.VISUAL_TOKENS_KEY: torch.ones(2, 3, 5), K.FUTURE_VISUAL_TOKENS_KEY: torch.ones(2, 3, 5)}, [2])
-        out = prepare_context(td.clone(), ContextSpec(kind="images"))
-        assert (out == td).all()
+    return write_synthetic_dataset(tmp_path_factory.mktemp("agent") / "ds", image_size=16)
 
 
 def _edar(context_tokens: tuple[int, int]) -> EDAR:
@@ -122,40 +33,6 @@ def _edar(context_tokens: tuple[int, int]) -> EDAR:
     cfg = EDARConfig.from_preset("cpu_tiny", action_dim=A, chunk_size=H, context_dim=context_tokens[1],
                                  num_context_tokens=context_tokens[0])
     return EDAR(cfg).eval()
-
-
-class TestTargetBuilder:
-    def test_latent_and_raw_targets(self, data_dir):
-        spec = ContextSpec(kind="sim_state")
-        ds = make_chunk_dataset(data_dir, spec, chunk_size=H, seed=0)
-        edar = _edar(context_shape(ds, spec))
-        table = torch.randn(len(ds.instructions), 6)
-        batch = sample_batch(ds, spec, 5, torch.Generator().manual_seed(1))
-        latent = TargetBuilder("latent", edar, table)(batch.clone())
-        assert latent.get(K.LATENT_KEY).shape == (5, edar.config.num_latent_tokens, edar.config.latent_dim)
-        with torch.no_grad():
-            ctx = batch.get(K.VISUAL_TOKENS_KEY) if edar.config.encoder_context else None
-            torch.testing.assert_close(latent.get(K.LATENT_KEY), edar.encode(batch.get(K.ACTION_CHUNK_KEY), ctx))
-        torch.testing.assert_close(latent.get(K.INSTRUCTION_EMBEDDING_KEY), table[batch.get(K.TASK_KEY).long()])
-        raw = TargetBuilder("raw_chunk", None, table)
-        assert raw.key == K.ACTION_CHUNK_KEY and K.LATENT_KEY not in raw(batch.clone()).keys(True)
-
-    def test_latent_table_targets_equal_encoding_every_batch(self, data_dir):
-        spec = ContextSpec(kind="sim_state")
-        ds = make_chunk_dataset(data_dir, spec, chunk_size=H, seed=0)
-        edar = _edar(context_shape(ds, spec)).eval()
-        table = torch.randn(len(ds.instructions), 6)
-        latents = encode_latent_table(ds, spec, edar, block=7)  # blocks that cut episodes
-        assert latents.shape == (ds.meta.num_frames, edar.config.num_latent_tokens, edar.config.latent_dim)
-        torch.testing.assert_close(encode_latent_table(ds, spec, edar, block=64), latents, atol=1e-6, rtol=1e-6)
-        plain = TargetBuilder("latent", edar, table)
-        looked_up = TargetBuilder("latent", edar, table, latent_table=latents)
-        gen = torch.Generator().manual_seed(3)
-        for _ in range(3):
-            batch = sample_batch(ds, spec, 32, gen)
-            a, b = looked_up(batch.clone()), plain(batch.clone())
-            torch.testing.assert_close(a.get(K.LATENT_KEY), b.get(K.LATENT_KEY), atol=1e-5, rtol=1e-5)
-            assert torch.equal(a.get(K.INSTRUCTION_EMBEDDING_KEY), b.get(K.INSTRUCTION_EMBEDDING_KEY))
 
 
 class _ReachStandIn(EnvBase):
@@ -305,7 +182,7 @@ def _seven_dof_agent(context: ContextSpec, context_tokens: tuple[int, int], stat
 
 class TestAgentBenchmarks:
     def test_dispatch_and_refusals(self, tmp_path):
-        from edar_rl.pipeline import AgentEnvFactory
+        from edar_rl.agent import AgentEnvFactory
 
         agent = _seven_dof_agent(ContextSpec(kind="sim_state"), (5, 18), 8)
         with pytest.raises(ValueError, match="Unknown benchmark 'maniskill'"):
@@ -349,8 +226,8 @@ class TestAgentBenchmarks:
     @pytest.mark.slow
     @pytest.mark.skipif(importlib.util.find_spec("calvin_env") is None, reason="needs calvin_env (README)")
     def test_calvin_chain_through_the_agent(self, tmp_path):
+        from edar_rl.agent import AgentEnvFactory, AgentPolicyFactory
         from edar_rl.eval.calvin import evaluate_calvin
-        from edar_rl.pipeline import AgentEnvFactory, AgentPolicyFactory
         from edar_rl.vision import CALVIN_STATE_SEGMENTS
 
         spec = ContextSpec(kind="sim_state", segments=CALVIN_STATE_SEGMENTS)
@@ -366,8 +243,8 @@ class TestAgentBenchmarks:
     @pytest.mark.slow
     @pytest.mark.skipif(importlib.util.find_spec("libero") is None, reason="needs LIBERO (the libero extra)")
     def test_libero_episode_through_the_agent(self, tmp_path):
+        from edar_rl.agent import AgentEnvFactory, AgentPolicyFactory
         from edar_rl.eval.libero import evaluate_libero
-        from edar_rl.pipeline import AgentEnvFactory, AgentPolicyFactory
 
         # LeRobot's LIBERO view names: rendered by the cameras agentview / robot0_eye_in_hand
         spec = ContextSpec(kind="images", camera_names=("image", "wrist_image"), image_size=32,
