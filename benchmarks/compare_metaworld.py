@@ -599,6 +599,7 @@ def run_comparison(
                                 camera_names=tuple(ctx.get("camera_names", ("corner", "corner2"))),
                                 num_workers=max(1, eval_workers), seed=0, progress=False,
                                 teleop_noise_scale=teleop_noise,
+                                goal_marker_size=float(ctx.get("goal_marker_size", 0.0)),
                                 max_attempts_per_task=5 * demos if teleop_noise > 0 else None)
         timings["collect_s"] = time.perf_counter() - t0
     if (Path(data_dir) / "meta.json").exists():  # what the data is, also for a reused --data-dir

@@ -33,7 +33,7 @@ from edar_rl.context import ContextSpec
 from edar_rl.normalization import NormalizationStats
 from edar_rl.policies.instruction import InstructionEmbedding, make_instruction_encoder
 from edar_rl.precision import Precision, check_precision
-from edar_rl.vision import VisualTokens
+from edar_rl.vision import AppendStateSegments, VisualTokens
 
 __all__ = [
     "Benchmark",
@@ -164,8 +164,11 @@ class Agent:
             FiniteObservationCheck(),  # NaN/inf from the simulator is reported, never fed to the policy
             normalization_transform(self.normalization, "state", K.STATE_KEY, K.STATE_NORM_KEY),
         ]
-        if self.context.kind == "sim_state":
+        if self.context.kind == "sim_state" or self.context.state_extra:
             out.append(normalization_transform(self.normalization, "sim_state", K.SIM_STATE_KEY, K.SIM_STATE_NORM_KEY))
+        if self.context.state_extra:  # an isolation option: privileged state in the policy's proprio input
+            out.append(AppendStateSegments(self.context.state_extra))
+        if self.context.kind == "sim_state":
             out.append(self.context.state_tokens())
         else:
             out.append(VisualTokens(self.context.image_encoder))
@@ -219,6 +222,7 @@ class Agent:
             camera_names=self.context.camera_names if images else (DEFAULT_CAMERAS if film else None),
             image_size=self.context.image_size if images else int(film_size),
             render=render,
+            goal_marker_size=self.context.goal_marker_size,
             max_episode_steps=max_episode_steps,
             terminate_on_success=terminate_on_success,
         )

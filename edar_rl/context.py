@@ -30,6 +30,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
 
+import torch
 from tensordict import TensorDict, TensorDictBase
 
 from edar_rl import keys as K
@@ -68,6 +69,15 @@ class ContextSpec:
         encoder: image encoder name for :func:`~edar_rl.vision.make_image_encoder`.
         encoder_kwargs: its keyword arguments (e.g. ``pretrained_path``, ``token_grid``).
         segments: ``(start, stop)`` state ranges, one token each, for ``"sim_state"``.
+        state_extra: ``(start, stop)`` ranges of the privileged simulator state appended to the
+            proprio state the policy reads (normalised with the dataset's simulator-state statistics;
+            :class:`~edar_rl.vision.AppendStateSegments`). Default ``()``: none. **A departure from the
+            benchmark's observation**, for isolation experiments: ``((36, 39),)`` hands a Meta-World
+            image policy the goal position, which its cameras barely show (benchmarks/RESULTS.md).
+        goal_marker_size: radius in metres of Meta-World's goal marker in the rendered views (the
+            dataset's and the evaluation env's, which must agree); ``0`` (default): the benchmark's
+            own 2-cm marker. **A departure from the benchmark** when > 0: it makes the goal visible
+            to the cameras (:class:`~edar_rl.envs.MetaWorldWrapper`).
     """
 
     kind: ContextKind = "sim_state"
@@ -76,12 +86,26 @@ class ContextSpec:
     encoder: str = "offline"
     encoder_kwargs: dict[str, Any] = field(default_factory=dict)
     segments: tuple[tuple[int, int], ...] = METAWORLD_STATE_SEGMENTS
+    state_extra: tuple[tuple[int, int], ...] = ()
+    goal_marker_size: float = 0.0
 
     def __post_init__(self) -> None:
         if self.kind not in ("sim_state", "images"):
             raise ValueError(f"context kind must be 'sim_state' or 'images', got {self.kind!r}.")
         self.camera_names = tuple(self.camera_names)
         self.segments = tuple((int(a), int(b)) for a, b in self.segments)
+        self.state_extra = tuple((int(a), int(b)) for a, b in self.state_extra)
+        if any(a < 0 or b <= a for a, b in self.state_extra):
+            raise ValueError(f"state_extra must be (start, stop) ranges with 0 <= start < stop, got {self.state_extra}.")
+
+    @property
+    def state_extra_dim(self) -> int:
+        """Width :attr:`state_extra` adds to the proprio state."""
+        return sum(b - a for a, b in self.state_extra)
+
+    def policy_state_dim(self, state_dim: int) -> int:
+        """Width of the state the policy conditions on: the dataset's ``state_dim`` plus :attr:`state_extra`."""
+        return int(state_dim) + self.state_extra_dim
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -103,6 +127,8 @@ class ContextSpec:
             image_size=int(values.get("image_size", 64)),
             encoder=values.get("encoder", "offline"),
             encoder_kwargs=dict(values.get("encoder_kwargs") or {}),
+            state_extra=tuple(tuple(r) for r in (values.get("state_extra") or ())),
+            goal_marker_size=float(values.get("goal_marker_size", 0.0)),
         )
         return cls.for_dataset(data_dir, **fields) if data_dir is not None else cls(**fields)
 
@@ -148,13 +174,19 @@ def prepare_context(batch: TensorDictBase, spec: ContextSpec) -> TensorDictBase:
     For ``"sim_state"`` the dataset returns the normalised state as one token
     ``[B, 1, S]`` for ``X_t`` and ``X_{t+H}``; it is cut into the spec's entity
     tokens exactly as :class:`~edar_rl.vision.StateTokens` does on the env.
-    ``"images"`` batches already hold cached encoder tokens.
+    ``"images"`` batches already hold cached encoder tokens. With :attr:`ContextSpec.state_extra`
+    the normalised state gets those simulator-state ranges appended, as
+    :class:`~edar_rl.vision.AppendStateSegments` does on the env.
     """
     if spec.kind == "sim_state":
         tok = spec.batch_state_tokens
         for key in (K.VISUAL_TOKENS_KEY, K.FUTURE_VISUAL_TOKENS_KEY):
             flat = batch.get(key).squeeze(-2)  # (B, S)
             batch.set(key, tok(TensorDict({"s": flat}, batch_size=flat.shape[:-1])).get(K.VISUAL_TOKENS_KEY))
+    if spec.state_extra:  # what AppendStateSegments does on the env
+        sim = batch.get(K.SIM_STATE_NORM_KEY)
+        parts = [batch.get(K.STATE_NORM_KEY), *(sim[..., a:b] for a, b in spec.state_extra)]
+        batch.set(K.STATE_NORM_KEY, torch.cat(parts, dim=-1))
     return batch
 
 
@@ -173,6 +205,11 @@ def check_context(spec: ContextSpec, meta: DatasetMeta, *, where: str = "the dat
     Raises:
         UserValueError: the dataset does not hold what ``spec`` needs.
     """
+    if spec.state_extra and max(b for _, b in spec.state_extra) > meta.sim_state_dim:
+        raise UserValueError(
+            f"context.state_extra={[list(r) for r in spec.state_extra]} reads the simulator state up to index "
+            f"{max(b for _, b in spec.state_extra)}, but {where} stores a {meta.sim_state_dim}-d simulator state",
+            hint="leave context.state_extra empty, or collect the dataset with its simulator state")
     if spec.kind == "images":
         if not meta.views:
             raise UserValueError(f"context.kind=images but {where} holds no images",
@@ -184,6 +221,13 @@ def check_context(spec: ContextSpec, meta: DatasetMeta, *, where: str = "the dat
                 hint=f"pass context.camera_names=[{','.join(meta.views)}], or leave the option unset to take them "
                 "from the dataset",
             )
+        drawn = float((meta.collection or {}).get("goal_marker_size", 0.0))
+        if spec.goal_marker_size != drawn:
+            raise UserValueError(
+                f"context.goal_marker_size={spec.goal_marker_size} but {where} was rendered with goal markers of "
+                f"{drawn} m (the env would draw other goals than the model was trained on)",
+                hint=f"pass context.goal_marker_size={drawn}, or collect the dataset with goal_marker_size="
+                f"{spec.goal_marker_size}")
         stored = list(meta.image_size or [])
         if len(stored) == 2 and stored[0] == stored[1] and spec.image_size != stored[0]:
             raise UserValueError(

@@ -523,6 +523,7 @@ def train_policy(
     progress: bool = True,
     precision: Precision = "fp32",
     compile: bool = False,
+    time_sampling: str = "uniform",
 ) -> dict[str, Any]:
     """Stage 2: train the flow-matching policy (EDAR frozen) or a baseline interface; save the agent.
 
@@ -557,6 +558,8 @@ def train_policy(
             (e.g. :class:`MetaWorldPeriodicEval`), logged under ``eval/``.
         log_every / checkpoint_every / tensorboard / progress: see :class:`Trainer`.
         precision / compile: bf16 autocast and ``torch.compile`` of the step, see :class:`Trainer`.
+        time_sampling: the flow-matching time law, ``"uniform"`` (the paper's) or ``"beta"`` (pi0's), see
+            :class:`~edar_rl.objectives.FlowMatchingLoss`.
 
     Returns:
         ``{"agent_dir", "interface", "steps", "train/...", "time/seconds"}`` (also
@@ -598,7 +601,8 @@ def train_policy(
                          else (edar.config.num_latent_tokens, edar.config.latent_dim))
     config = FlowBackboneConfig.from_preset(
         preset, num_tokens=tokens, token_dim=token_dim, context_dim=d_ctx, num_context_tokens=n_ctx,
-        state_dim=dataset.normalizer.features["state"].dim, instruction_dim=table.shape[-1], **dict(backbone or {}),
+        state_dim=context.policy_state_dim(dataset.normalizer.features["state"].dim), instruction_dim=table.shape[-1],
+        **dict(backbone or {}),
     )
 
     def build() -> LatentFlowPolicy:
@@ -609,7 +613,7 @@ def train_policy(
     fit = targets(sample_batch(dataset, context, int(stats_samples), gen))
     policy.fit_target_statistics(fit.get(targets.key), per_token=target_statistics == "per_coordinate")
 
-    loss_fn = FlowMatchingLoss(policy)
+    loss_fn = FlowMatchingLoss(policy, time_sampling=time_sampling)
     loss_fn.set_keys(target=targets.key, state=K.STATE_NORM_KEY)
     # Wrapped before the optimiser is built (FSDP replaces the parameters). Every rank fitted the
     # same target statistics from the same sample; from here on each samples its own batches.
@@ -706,7 +710,7 @@ def train_mlp(
     instruction = dict(instruction or _DEFAULT_INSTRUCTION)
     table = make_instruction_encoder(**instruction).encode(list(dataset.instructions)).float()
     targets = TargetBuilder("raw_chunk", None, table)  # adds the instruction embedding only
-    policy = MLPChunkPolicy(dataset.normalizer.features["state"].dim, context_shape(dataset, context),
+    policy = MLPChunkPolicy(context.policy_state_dim(dataset.normalizer.features["state"].dim), context_shape(dataset, context),
                             table.shape[-1], dataset.chunk_size, action_dim, hidden_dim=hidden_dim, depth=depth)
     loss_fn = BCLoss(MLPChunkActor(policy, state_key=K.STATE_NORM_KEY), loss_function="mse")
     # mean over the valid (step, action) elements: the padded steps past an episode's end are not targets

@@ -37,6 +37,7 @@ def main(cfg: DictConfig) -> dict[str, Any]:
         keep_failed=bool(c.get("keep_failed", False)),
         max_attempts_per_task=c.get("max_attempts_per_task"),
         teleop_noise_scale=float(c.get("teleop_noise_scale", 0.0)),
+        goal_marker_size=float(c.get("goal_marker_size", 0.0)),
         max_episode_steps=int(c.get("max_episode_steps", 500)),
         progress=bool(c.get("progress", True)),
     )

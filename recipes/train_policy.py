@@ -19,6 +19,7 @@ from the config.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from pathlib import Path
 from typing import Any
@@ -50,6 +51,10 @@ def main(cfg: DictConfig) -> dict[str, Any]:
                               key="edar_dir")
         edar = EDAR.from_pretrained(cfg.edar_dir).eval().requires_grad_(False)
         spec = ContextSpec.from_dict(edar.metadata["context"])
+        # state_extra shapes only the policy's state input (EDAR never reads it): stage 2's config decides
+        spec = dataclasses.replace(spec, state_extra=make_context_spec(cfg.context).state_extra)
+        # state_extra shapes only the policy's state input (EDAR never reads it): stage 2's config decides
+        spec = dataclasses.replace(spec, state_extra=make_context_spec(cfg.context).state_extra)
         if interface == "latent" and edar.config.variant == "action_only":
             logger.warning("interface=latent with an action_only EDAR: use interface=action_only_latent to label it.")
     else:
@@ -66,7 +71,8 @@ def main(cfg: DictConfig) -> dict[str, Any]:
             max_episode_steps=int(ev.get("max_episode_steps", 500)),
         )
     # the attention layout and size overrides of the preset, e.g. {hidden_dim: 64}
-    backbone = {"attention": str(p.get("attention", "prefix")), **(to_container(p).get("backbone") or {})}
+    backbone = {"attention": str(p.get("attention", "prefix")), "conditioning": str(p.get("conditioning", "tokens")),
+                **(to_container(p).get("backbone") or {})}
     return train_policy(
         ds, context=spec, out_dir=cfg.out_dir, edar=edar, interface=interface, preset=str(p.preset),
         backbone=backbone, num_inference_steps=int(p.num_inference_steps), instruction=make_instruction_config(p),
@@ -76,4 +82,5 @@ def main(cfg: DictConfig) -> dict[str, Any]:
         target_statistics=str(p.get("target_statistics", "per_dimension")), seed=int(cfg.seed), distributed=dctx,
         periodic_eval=periodic, eval_every=int(ev.get("every", 0)), **logger_kwargs(cfg.logger),
         precision=str(o.get("precision", "fp32")), compile=bool(o.get("compile", False)),
+        time_sampling=str(p.get("time_sampling", "uniform")),
     )

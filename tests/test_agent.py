@@ -126,6 +126,30 @@ class TestAgent:
         raw = td.get(K.STATE_KEY)
         torch.testing.assert_close(td.get(K.STATE_NORM_KEY), agent.normalization.normalize_state(raw))
 
+    def test_state_extra_appends_the_same_normalised_goal_in_training_and_acting(self, data_dir):
+        from edar_rl.data.training_batches import sample_batch
+
+        spec = ContextSpec(kind="images", camera_names=("corner", "corner2"), image_size=16, state_extra=((36, 39),))
+        ds = make_chunk_dataset(data_dir, ContextSpec(kind="sim_state"), chunk_size=H, seed=0)
+        batch = sample_batch(ds, spec, 5, torch.Generator().manual_seed(0))
+        norm = ds.normalizer
+        torch.testing.assert_close(batch.get(K.STATE_NORM_KEY), torch.cat(
+            [norm.normalize_state(batch.get(K.STATE_KEY)), norm.normalize("sim_state", batch.get(K.SIM_STATE_KEY))[:, 36:39]], -1))
+        assert spec.policy_state_dim(4) == 7
+        # on the env: the same layout after the ObservationNorms (here a sim_state agent with the option)
+        agent = _agent(data_dir, "raw_chunk")
+        agent.context = ContextSpec(kind="sim_state", state_extra=((36, 39),))
+        cfg = agent.policy.backbone_config.replace(state_dim=7)
+        agent.policy = LatentFlowPolicy(cfg, interface="raw_chunk", num_inference_steps=2)
+        env = agent.wrap_env(_ReachStandIn())
+        check_env_specs(env)
+        assert env.observation_spec[K.STATE_NORM_KEY].shape == (7,)
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            td = env.rollout(2, agent.actor(), break_when_any_done=False)
+        sim = norm.normalize("sim_state", td.get(K.SIM_STATE_KEY))
+        torch.testing.assert_close(td.get(K.STATE_NORM_KEY),
+                                   torch.cat([norm.normalize_state(td.get(K.STATE_KEY)), sim[..., 36:39]], -1))
+
     def test_wrap_env_refuses_other_action_dim(self, data_dir):
         agent = _agent(data_dir, "raw_chunk")
         agent.action_dim = 7

@@ -57,3 +57,49 @@ class TestPrepareContext:
         td = TensorDict({K.VISUAL_TOKENS_KEY: torch.ones(2, 3, 5), K.FUTURE_VISUAL_TOKENS_KEY: torch.ones(2, 3, 5)}, [2])
         out = prepare_context(td.clone(), ContextSpec(kind="images"))
         assert (out == td).all()
+
+
+class TestStateExtra:
+    def test_option_round_trip_and_errors(self, tmp_path):
+        import json
+
+        from types import SimpleNamespace
+
+        from edar_rl.context import check_context
+        from edar_rl.errors import UserValueError
+
+        spec = ContextSpec.from_config({"kind": "images", "state_extra": [[36, 39]]})
+        assert spec.state_extra == ((36, 39),) and spec.state_extra_dim == 3
+        assert ContextSpec.from_dict(json.loads(json.dumps(spec.to_dict()))) == spec
+        old = {k: v for k, v in spec.to_dict().items() if k != "state_extra"}  # a checkpoint from before
+        assert ContextSpec.from_dict(old).state_extra == ()
+        with pytest.raises(ValueError, match="state_extra must be"):
+            ContextSpec(state_extra=((5, 2),))
+        meta = SimpleNamespace(views=["corner", "corner2"], image_size=[64, 64], sim_state_dim=0)  # check_context reads these
+        with pytest.raises(UserValueError, match=r"state_extra=\[\[36, 39\]\].*0-d simulator state"):
+            check_context(ContextSpec(kind="images", camera_names=("corner", "corner2"), state_extra=((36, 39),)),
+                          meta)
+
+    def test_prepare_context_appends_the_normalised_ranges(self):
+        td = TensorDict({K.VISUAL_TOKENS_KEY: torch.ones(2, 3, 5), K.STATE_NORM_KEY: torch.zeros(2, 4),
+                         K.SIM_STATE_NORM_KEY: torch.arange(78.0).reshape(2, 39)}, [2])
+        out = prepare_context(td.clone(), ContextSpec(kind="images", state_extra=((36, 39), (0, 1))))
+        assert torch.equal(out.get(K.STATE_NORM_KEY)[0], torch.tensor([0, 0, 0, 0, 36.0, 37, 38, 0]))
+
+
+class TestGoalMarker:
+    def test_must_match_the_dataset_rendering(self):
+        from types import SimpleNamespace
+
+        from edar_rl.context import check_context
+        from edar_rl.errors import UserValueError
+
+        views = ("corner", "corner2")
+        meta = SimpleNamespace(views=list(views), image_size=[64, 64], sim_state_dim=39,
+                               collection={"goal_marker_size": 0.05})
+        check_context(ContextSpec(kind="images", camera_names=views, goal_marker_size=0.05), meta)
+        with pytest.raises(UserValueError, match="goal_marker_size=0.0 but the dataset was rendered with goal markers of 0.05"):
+            check_context(ContextSpec(kind="images", camera_names=views), meta)
+        assert ContextSpec.from_config({"kind": "images", "goal_marker_size": 0.05}).goal_marker_size == 0.05
+        old = {k: v for k, v in ContextSpec().to_dict().items() if k != "goal_marker_size"}
+        assert ContextSpec.from_dict(old).goal_marker_size == 0.0

@@ -71,6 +71,7 @@ class CollectConfig:
     max_episode_steps: int = 500
     noise_std: float = 0.0
     teleop_noise_scale: float = 0.0
+    goal_marker_size: float = 0.0
 
     def __post_init__(self):
         self.teleop_noise  # noqa: B018 - built to check the scale before any worker starts
@@ -136,6 +137,7 @@ def _collect_task(task: str, cfg: CollectConfig, shard_dir: Path, progress) -> d
         image_size=cfg.image_size,
         render=cfg.render,
         max_episode_steps=cfg.max_episode_steps,
+        goal_marker_size=cfg.goal_marker_size,
     )
     writer = DatasetWriter(shard_dir, overwrite=True)
     kept = dropped = steps = attempt = 0
@@ -216,6 +218,7 @@ def collect_metaworld_demos(
     max_episode_steps: int = 500,
     noise_std: float = 0.0,
     teleop_noise_scale: float = 0.0,
+    goal_marker_size: float = 0.0,
     keep_shards: bool = False,
     overwrite: bool = False,
     progress: bool = True,
@@ -241,6 +244,8 @@ def collect_metaworld_demos(
             its other parameters at their defaults), a stand-in for human demonstrations. ``0``: clean.
             Only successful episodes are kept unless ``keep_failed``; noisier experts fail more, so
             raise ``max_attempts_per_task`` with it.
+        goal_marker_size: radius (m) of the goal marker in the rendered views, ``0``: the benchmark's
+            (a departure from the benchmark otherwise; :class:`~edar_rl.envs.MetaWorldWrapper`).
         keep_shards: keep ``<out_dir>.shards`` after the merge.
         overwrite: replace an existing ``out_dir``.
         progress: show a tqdm progress bar over kept episodes.
@@ -273,6 +278,7 @@ def collect_metaworld_demos(
         max_episode_steps=int(max_episode_steps),
         noise_std=float(noise_std),
         teleop_noise_scale=float(teleop_noise_scale),
+        goal_marker_size=float(goal_marker_size),
     )
     shards_root = out_dir.with_name(out_dir.name + ".shards")
     shards_root.mkdir(parents=True, exist_ok=True)

@@ -144,10 +144,18 @@ class TransformerBlock(nn.Module):
         self.norm_ffn = nn.RMSNorm(dim)
         self.ffn = FeedForward(dim, ffn_ratio)
 
-    def forward(self, x: torch.Tensor, mask: torch.Tensor | None = None, *, past_kv: KeyValue | None = None
-                ) -> torch.Tensor:
-        x = x + self.attn(self.norm_attn(x), mask, past_kv=past_kv)
-        return x + self.ffn(self.norm_ffn(x))
+    def forward(self, x: torch.Tensor, mask: torch.Tensor | None = None, *, past_kv: KeyValue | None = None,
+                modulation: torch.Tensor | None = None) -> torch.Tensor:
+        """The block; ``modulation`` ``(B, 6, D)`` (shift, scale, gate of the attention, then of the FFN)
+        conditions it adaLN-style: ``x + (1 + gate) * Attn(RMSNorm(x) * (1 + scale) + shift)``, the same for
+        the FFN. All-zero modulation is the plain block (how :class:`~edar_rl.policies.FlowTransformer`
+        initialises it)."""
+        if modulation is None:
+            x = x + self.attn(self.norm_attn(x), mask, past_kv=past_kv)
+            return x + self.ffn(self.norm_ffn(x))
+        shift1, scale1, gate1, shift2, scale2, gate2 = modulation[:, :, None].unbind(1)  # each (B, 1, D)
+        x = x + (1 + gate1) * self.attn(self.norm_attn(x) * (1 + scale1) + shift1, mask, past_kv=past_kv)
+        return x + (1 + gate2) * self.ffn(self.norm_ffn(x) * (1 + scale2) + shift2)
 
     def key_value(self, x: torch.Tensor) -> KeyValue:
         """The keys and values this block's attention computes for ``x`` (what a prefix cache stores).

@@ -17,7 +17,7 @@ from edar_rl.keys import (
     STATE_KEY,
     VISUAL_TOKENS_KEY,
 )
-from edar_rl.policies.flow_matching import interpolate, sample_time, target_velocity
+from edar_rl.policies.flow_matching import TIME_SAMPLINGS, TimeSampling, interpolate, sample_time, target_velocity
 from edar_rl.policies.latent_flow import LatentFlowPolicy
 
 __all__ = ["FlowMatchingLoss"]
@@ -46,6 +46,8 @@ class FlowMatchingLoss(LossModule):
 
     Keyword Args:
         reduction: ``"mean"`` (default) or ``"sum"`` over the valid elements.
+        time_sampling: the law of ``tau``: ``"uniform"`` (default, the paper's) or ``"beta"`` (pi0's,
+            weighted toward the noise end; :func:`~edar_rl.policies.flow_matching.sample_time`).
 
     Returns (from :meth:`forward`): a TensorDict with ``loss_flow`` (differentiable) and the
     detached diagnostics ``target_norm`` (RMS of the normalised target: ~1 when the
@@ -84,12 +86,16 @@ class FlowMatchingLoss(LossModule):
     default_keys = _AcceptedKeys
     out_keys = ["loss_flow", "target_norm", "velocity_rms"]
 
-    def __init__(self, policy: LatentFlowPolicy, *, reduction: str = "mean") -> None:
+    def __init__(self, policy: LatentFlowPolicy, *, reduction: str = "mean",
+                 time_sampling: TimeSampling = "uniform") -> None:
         if reduction not in ("mean", "sum"):
             raise ValueError(f"reduction must be 'mean' or 'sum', got {reduction!r}.")
+        if time_sampling not in TIME_SAMPLINGS:
+            raise ValueError(f"time_sampling must be one of {TIME_SAMPLINGS}, got {time_sampling!r}.")
         super().__init__()
         self.policy = policy
         self.reduction = reduction
+        self.time_sampling: TimeSampling = time_sampling
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         pass
@@ -138,7 +144,7 @@ class FlowMatchingLoss(LossModule):
 
         z1 = self.policy.normalize_target(target.reshape(n, *shape))  # (n, T, d)
         z0 = torch.randn_like(z1)
-        tau = sample_time(n, device=z1.device, dtype=z1.dtype)
+        tau = sample_time(n, device=z1.device, dtype=z1.dtype, distribution=self.time_sampling)
         v = self.policy.velocity(interpolate(z0, z1, tau), tau, **cond)  # (n, T, d)
         err = (v - target_velocity(z0, z1)).pow(2)  # (n, T, d)
 

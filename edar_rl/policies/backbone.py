@@ -1,4 +1,4 @@
-"""The policy backbone: a compact transformer velocity field ``v_psi(Z_tau, tau, c)``.
+r"""The policy backbone: a compact transformer velocity field ``v_psi(Z_tau, tau, c)``.
 
 One network serves every action interface of the paper's controlled comparison
 (EDAR latents ``[K, d_latent]``, raw chunks ``[H, A]``, the action-only
@@ -27,6 +27,20 @@ Token sequence (RMSNorm pre-norm blocks shared with EDAR, :mod:`edar_rl.modules.
   ``attention`` field are this layout and load as such
   (:meth:`FlowBackboneConfig.from_dict`), with unchanged outputs.
 
+**Conditioning of the action tokens** (:attr:`FlowBackboneConfig.conditioning`):
+
+- ``"tokens"`` (the layout above alone): the action tokens see the observation only through
+  attention to the condition prefix.
+- ``"adaln"``: also an adaLN modulation of the time and action tokens, as DiT conditions its
+  tokens on the class and time and pi0.5's action expert on the time: every block's two RMSNorms
+  get a per-sample shift, scale and gate from ``c = time + Pool(observation)``, where ``Pool`` is
+  an MLP over the concatenated raw conditions (flattened visual tokens, state, instruction: the
+  input of the MLP peer, :class:`~edar_rl.policies.mlp.MLPChunkPolicy`), and the output norm a
+  shift and scale. The modulation layers start at zero, so the untrained field is the
+  ``"tokens"`` one (gates enter as ``1 + g``, not DiT's zero gates: the block starts as a plain
+  block, not as the identity). The condition prefix is not modulated, so the prefix cache holds.
+  Checkpoints saved before the option existed are ``"tokens"``.
+
 Every condition is optional (dimension 0 disables it), so the same class is also
 an unconditional flow for tests.
 """
@@ -42,11 +56,13 @@ from torch import nn
 
 from edar_rl.modules.blocks import KeyValue, TransformerBlock
 
-__all__ = ["AttentionLayout", "ConditionCache", "FlowBackboneConfig", "FlowTransformer", "timestep_embedding"]
+__all__ = ["AttentionLayout", "Conditioning", "ConditionCache", "FlowBackboneConfig", "FlowTransformer", "timestep_embedding"]
 
 PresetName = Literal["paper", "cpu_small", "cpu_tiny"]
 AttentionLayout = Literal["prefix", "full"]
 _LAYOUTS = ("prefix", "full")
+Conditioning = Literal["tokens", "adaln"]
+_CONDITIONINGS = ("tokens", "adaln")
 
 _PRESETS: dict[str, dict[str, int]] = {
     # The paper's policies are SmolVLA / FLOWER (hundreds of M parameters); "paper"
@@ -76,6 +92,9 @@ class FlowBackboneConfig:
             steps, the pi0 / SmolVLA layout) or ``"full"`` (bidirectional over conditions, time and
             actions: the layout of checkpoints saved before this option existed). See the module
             docstring.
+        conditioning: ``"tokens"`` (attention to the condition prefix only) or ``"adaln"`` (plus an
+            adaLN modulation of the time and action tokens by ``time + Pool(observation)``; needs
+            ``attention="prefix"``). See the module docstring.
     """
 
     num_tokens: int
@@ -89,10 +108,17 @@ class FlowBackboneConfig:
     num_heads: int = 4
     ffn_ratio: int = 4
     attention: AttentionLayout = "prefix"
+    conditioning: Conditioning = "tokens"
 
     def __post_init__(self) -> None:
         if self.attention not in _LAYOUTS:
             raise ValueError(f"attention must be one of {_LAYOUTS}, got {self.attention!r}.")
+        if self.conditioning not in _CONDITIONINGS:
+            raise ValueError(f"conditioning must be one of {_CONDITIONINGS}, got {self.conditioning!r}.")
+        if self.conditioning == "adaln" and self.attention != "prefix":
+            # with "full" the condition tokens share the sequence with the modulated suffix
+            raise ValueError("conditioning='adaln' modulates the suffix of the 'prefix' layout; "
+                             "use attention='prefix' with it.")
         if self.num_tokens < 1 or self.token_dim < 1:
             raise ValueError(
                 f"num_tokens and token_dim must be >= 1, got {self.num_tokens} and {self.token_dim}."
@@ -124,13 +150,19 @@ class FlowBackboneConfig:
         """Returns a copy with ``fields`` changed."""
         return replace(self, **fields)
 
+    @property
+    def pooled_dim(self) -> int:
+        """Width of the concatenated raw conditions ``Pool`` reads (``"adaln"``)."""
+        return self.num_context_tokens * self.context_dim + self.state_dim + self.instruction_dim
+
     def to_dict(self) -> dict[str, int | str]:
         """JSON-serialisable fields."""
         return asdict(self)
 
     @classmethod
     def from_dict(cls, fields: dict[str, Any]) -> FlowBackboneConfig:
-        """Inverse of :meth:`to_dict`; a dict without ``attention`` (saved before the option existed) is ``"full"``.
+        """Inverse of :meth:`to_dict`; a dict without ``attention`` (saved before the option existed) is ``"full"``,
+        one without ``conditioning`` is ``"tokens"``.
 
         Args:
             fields: a :meth:`to_dict` result, e.g. from a checkpoint's ``config.json``.
@@ -146,10 +178,12 @@ class ConditionCache(NamedTuple):
             or ``None``.
         kv: per block, the condition prefix's keys and values, each ``(B, heads, P, d / heads)``
             (``"prefix"`` layout), or ``()``.
+        pooled: ``Pool(observation)`` ``(B, d)`` (``"adaln"`` conditioning), or ``None``.
     """
 
     prefix: torch.Tensor | None
     kv: tuple[KeyValue, ...]
+    pooled: torch.Tensor | None = None
 
 
 def timestep_embedding(tau: torch.Tensor, dim: int, max_period: float = 10_000.0) -> torch.Tensor:
@@ -212,6 +246,16 @@ class FlowTransformer(nn.Module):
         )
         self.norm_out = nn.RMSNorm(d)
         self.head = nn.Linear(d, config.token_dim)
+        self.pool = self.modulation = self.out_modulation = None
+        if config.conditioning == "adaln":
+            if config.pooled_dim:
+                self.pool = nn.Sequential(nn.Linear(config.pooled_dim, d), nn.SiLU(), nn.Linear(d, d))
+            # per block: shift, scale, gate of attention and FFN; the output norm: shift, scale
+            self.modulation = nn.ModuleList(nn.Linear(d, 6 * d) for _ in range(config.depth))
+            self.out_modulation = nn.Linear(d, 2 * d)
+            for layer in (*self.modulation, self.out_modulation):
+                nn.init.zeros_(layer.weight)
+                nn.init.zeros_(layer.bias)
         nn.init.normal_(self.action_pos, std=0.02)
         if self.context_pos is not None:
             nn.init.normal_(self.context_pos, std=0.02)
@@ -261,8 +305,12 @@ class FlowTransformer(nn.Module):
             A :class:`ConditionCache` for :meth:`velocity_from`.
         """
         prefix = self._condition_tokens(context, state, instruction)
+        pooled = None
+        if self.pool is not None:
+            flat = [c.flatten(1) for c in (context, state, instruction) if c is not None]
+            pooled = self.pool(torch.cat(flat, dim=-1))  # (B, d)
         if self.config.attention == "full" or prefix is None:
-            return ConditionCache(prefix, ())
+            return ConditionCache(prefix, (), pooled)
         kv = []
         x = prefix  # (B, P, d)
         last = len(self.blocks) - 1
@@ -272,7 +320,7 @@ class FlowTransformer(nn.Module):
             else:
                 x, layer_kv = block.forward_with_kv(x)
                 kv.append(layer_kv)
-        return ConditionCache(None, tuple(kv))
+        return ConditionCache(None, tuple(kv), pooled)
 
     def velocity_from(self, condition: ConditionCache, z_tau: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
         """The field at ``(Z_tau, tau)`` given the observation's :meth:`encode_condition`.
@@ -286,16 +334,25 @@ class FlowTransformer(nn.Module):
         # alone makes the field's tau-dependence pass through attention only.
         actions = self.action_in(z_tau) + self.action_pos + time[:, None]  # (B, T, d)
         suffix = [time[:, None], actions]  # (B, 1, d), (B, T, d)
+        mods: list[torch.Tensor | None] = [None] * len(self.blocks)
+        out_shift = out_scale = None
+        if self.modulation is not None:
+            c = nn.functional.silu(time if condition.pooled is None else time + condition.pooled)  # (B, d)
+            mods = [m(c).unflatten(-1, (6, -1)) for m in self.modulation]  # each (B, 6, d)
+            out_shift, out_scale = self.out_modulation(c)[:, None].chunk(2, dim=-1)  # (B, 1, d) each
         if condition.kv:
             x = torch.cat(suffix, dim=1)  # (B, 1 + T, d)
-            for block, kv in zip(self.blocks, condition.kv, strict=True):
-                x = block(x, past_kv=kv)  # the suffix attends to the cached prefix and itself
+            for block, kv, mod in zip(self.blocks, condition.kv, mods, strict=True):
+                x = block(x, past_kv=kv, modulation=mod)  # the suffix attends to the cached prefix and itself
         else:
             prefix = [] if condition.prefix is None else [condition.prefix]
             x = torch.cat([*prefix, *suffix], dim=1)  # (B, L, d)
-            for block in self.blocks:
-                x = block(x)
-        return self.head(self.norm_out(x[:, -cfg.num_tokens :]))  # (B, T, token_dim)
+            for block, mod in zip(self.blocks, mods, strict=True):
+                x = block(x, modulation=mod)  # modulated only without a prefix ("adaln" needs "prefix")
+        h = self.norm_out(x[:, -cfg.num_tokens :])  # (B, T, d)
+        if out_scale is not None:
+            h = h * (1 + out_scale) + out_shift
+        return self.head(h)  # (B, T, token_dim)
 
     def forward(
         self,

@@ -29,12 +29,23 @@ Examples:
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import Literal
 
 import torch
 
-__all__ = ["sample_time", "interpolate", "target_velocity", "euler_integrate"]
+__all__ = ["TIME_SAMPLINGS", "TimeSampling", "sample_time", "interpolate", "target_velocity", "euler_integrate"]
 
 VelocityFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+
+
+TimeSampling = Literal["uniform", "beta"]
+TIME_SAMPLINGS: tuple[str, ...] = ("uniform", "beta")
+
+#: pi0's time distribution (Black et al., 2024, Sec. "Flow matching"): ``(s - tau) / s ~ Beta(1.5, 1)``
+#: in our convention (``tau = 0`` is noise), so noisier times are drawn more often; ``s = 0.999``
+#: keeps ``tau`` off the data endpoint.
+_BETA_ALPHA = 1.5
+_BETA_CUTOFF = 0.999
 
 
 def sample_time(
@@ -43,19 +54,28 @@ def sample_time(
     device: torch.device | str | None = None,
     dtype: torch.dtype = torch.float32,
     generator: torch.Generator | None = None,
+    distribution: TimeSampling = "uniform",
 ) -> torch.Tensor:
-    """Draws one interpolation time per sample, ``tau ~ U[0, 1)``.
+    """Draws one interpolation time per sample.
 
     Args:
         batch_size: number of samples ``B``.
         device: device of the result.
         dtype: floating dtype of the result.
         generator: optional RNG for reproducible draws.
+        distribution: ``"uniform"`` (``tau ~ U[0, 1)``, the rectified-flow default and the paper's) or
+            ``"beta"`` (pi0's: ``tau = s * (1 - u)``, ``u ~ Beta(1.5, 1)``, ``s = 0.999``, which weights
+            the noisy end; drawn by inverting the CDF ``u^1.5``, so ``generator`` is honoured).
 
     Returns:
         ``tau`` of shape ``(B,)``.
     """
-    return torch.rand(batch_size, device=device, dtype=dtype, generator=generator)
+    if distribution not in TIME_SAMPLINGS:
+        raise ValueError(f"distribution must be one of {TIME_SAMPLINGS}, got {distribution!r}.")
+    u = torch.rand(batch_size, device=device, dtype=dtype, generator=generator)
+    if distribution == "uniform":
+        return u
+    return _BETA_CUTOFF * (1.0 - u.pow(1.0 / _BETA_ALPHA))
 
 
 def _expand_time(tau: torch.Tensor, like: torch.Tensor) -> torch.Tensor:

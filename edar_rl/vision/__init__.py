@@ -39,6 +39,7 @@ from edar_rl.vision.registry import available_encoders, make_image_encoder
 from edar_rl.vision.transforms import (
     CALVIN_STATE_SEGMENTS,
     METAWORLD_STATE_SEGMENTS,
+    AppendStateSegments,
     StateTokens,
     VisualTokens,
     split_state_into_tokens,
@@ -60,6 +61,7 @@ __all__ = [
     "available_encoders",
     "VisualTokens",
     "StateTokens",
+    "AppendStateSegments",
     "METAWORLD_STATE_SEGMENTS",
     "CALVIN_STATE_SEGMENTS",
     "state_segments_for",

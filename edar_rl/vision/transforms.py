@@ -6,8 +6,10 @@
 * :class:`StateTokens` splits a flat privileged state (``SIM_STATE_KEY``, e.g.
   Meta-World's 39-d observation) into segment tokens ``[*B, N, D]``: the
   "privileged-state" environment context.
+* :class:`AppendStateSegments` appends ranges of the privileged state to the proprio state (an
+  isolation option that departs from the benchmark's observation, e.g. the goal position).
 
-Both work in an env (``env = env.append_transform(...)``, after the transform that
+They work in an env (``env = env.append_transform(...)``, after the transform that
 renders pixels), inside ``SerialEnv``/``ParallelEnv`` and on replay-buffer
 samples (``ReplayBuffer(transform=...)``), where they also encode the ``"next"``
 entry of a transition when it is present.
@@ -25,7 +27,7 @@ from torchrl.data.tensor_specs import Composite, TensorSpec, Unbounded
 from torchrl.envs.transforms import Transform
 
 from edar_rl.errors import missing_key_error
-from edar_rl.keys import IMAGE_KEY, SIM_STATE_KEY, VISUAL_TOKENS_KEY
+from edar_rl.keys import IMAGE_KEY, SIM_STATE_KEY, SIM_STATE_NORM_KEY, STATE_NORM_KEY, VISUAL_TOKENS_KEY
 from edar_rl.vision.encoders import ImageEncoder, check_images
 
 __all__ = [
@@ -35,6 +37,7 @@ __all__ = [
     "VisualTokens",
     "StateTokens",
     "split_state_into_tokens",
+    "AppendStateSegments",
 ]
 
 logger = logging.getLogger(__name__)
@@ -369,3 +372,73 @@ class StateTokens(_ContextTokens):
             f"{type(self).__name__}(segments={self.segments}, state_key={self.state_key}, "
             f"tokens_key={self.tokens_key})"
         )
+
+
+class AppendStateSegments(Transform):
+    """Appends ranges of the (normalised) privileged state to the proprio state the policy reads.
+
+    ``state_key`` ``[*B, S]`` becomes ``[*B, S + sum(stop - start)]``: the state followed by
+    ``sim_state[..., start:stop]`` for every segment, in order. This hands the policy privileged
+    information the benchmark's observation does not carry, e.g. Meta-World's goal position
+    (``segments=((36, 39),)``) to an image policy: the goal-isolation row of the comparison
+    (:attr:`~edar_rl.context.ContextSpec.state_extra`), a departure from the benchmark.
+
+    Args:
+        segments: ``(start, stop)`` ranges of the flat state at ``sim_state_key``.
+
+    Keyword Args:
+        state_key: the state to extend, in place (default :data:`~edar_rl.keys.STATE_NORM_KEY`).
+        sim_state_key: the flat privileged state (default :data:`~edar_rl.keys.SIM_STATE_NORM_KEY`).
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> t = AppendStateSegments([(36, 39)])
+        >>> td = TensorDict({"observation": {"state_norm": torch.zeros(2, 4), "sim_state_norm": torch.ones(2, 39)}}, [2])
+        >>> t(td)["observation", "state_norm"].shape
+        torch.Size([2, 7])
+    """
+
+    def __init__(self, segments: Sequence[tuple[int, int]], *, state_key: NestedKey = STATE_NORM_KEY,
+                 sim_state_key: NestedKey = SIM_STATE_NORM_KEY) -> None:
+        segments = [(int(a), int(b)) for a, b in segments]
+        if not segments or any(a < 0 or b <= a for a, b in segments):
+            raise ValueError(f"AppendStateSegments: segments must be non-empty (start, stop) ranges with "
+                             f"0 <= start < stop, got {segments}")
+        super().__init__(in_keys=[state_key, sim_state_key], out_keys=[state_key])
+        self.segments = segments
+        self.extra_dim = sum(b - a for a, b in segments)
+
+    @property
+    def state_key(self) -> NestedKey:
+        return self.in_keys[0]
+
+    @property
+    def sim_state_key(self) -> NestedKey:
+        return self.in_keys[1]
+
+    def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
+        for key in (self.state_key, self.sim_state_key):
+            if key not in next_tensordict.keys(include_nested=True):
+                raise missing_key_error(
+                    f"AppendStateSegments needs {key!r}", next_tensordict,
+                    hint="place it after the ObservationNorm transforms that write the state and the simulator state",
+                )
+        sim = next_tensordict.get(self.sim_state_key)
+        parts = [next_tensordict.get(self.state_key), *(sim[..., a:b] for a, b in self.segments)]
+        return next_tensordict.set(self.state_key, torch.cat(parts, dim=-1))
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        return self._call(tensordict_reset)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Outside an env (replay-buffer samples): the entry itself and its ``"next"`` when that holds the state."""
+        nxt = tensordict.get("next", None)
+        if isinstance(nxt, TensorDictBase) and self.state_key in nxt.keys(include_nested=True):
+            self._call(nxt)
+        return self._call(tensordict)
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        spec = observation_spec[self.state_key]
+        observation_spec[self.state_key] = Unbounded(
+            shape=(*spec.shape[:-1], spec.shape[-1] + self.extra_dim), dtype=spec.dtype, device=spec.device)
+        return observation_spec

@@ -200,6 +200,28 @@ class TestMetaWorldEnv:
 
 @needs_metaworld
 @pytest.mark.metaworld
+@needs_metaworld
+class TestGoalMarker:
+    def test_marker_drawn_larger_only_where_the_task_has_a_goal_site(self):
+        from edar_rl.envs import MetaWorldEnv
+
+        def first_frame(task, size):
+            env = MetaWorldEnv(task, camera_names=("corner",), image_size=64, goal_marker_size=size)
+            try:
+                return env.reset()[IMAGE_KEY].int(), env.reset()[SIM_STATE_KEY]
+            finally:
+                env.close()
+
+        plain, sim_plain = first_frame("reach-v3", 0.0)
+        big, sim_big = first_frame("reach-v3", 0.05)
+        assert torch.equal(sim_plain, sim_big)  # rendering only: the simulation is the same
+        assert ((plain - big).abs().sum(-3) > 30).sum() >= 4  # a blob of changed pixels
+        # no "goal" site in button-press-topdown: the views are the benchmark's
+        assert torch.equal(first_frame("button-press-topdown-v3", 0.0)[0], first_frame("button-press-topdown-v3", 0.05)[0])
+        with pytest.raises(ValueError, match="goal_marker_size must be >= 0"):
+            MetaWorldEnv("reach-v3", goal_marker_size=-0.1)
+
+
 class TestScriptedExpert:
     @pytest.mark.parametrize("task", ["reach-v3", "button-press-topdown-v3"])
     def test_solves_through_env(self, task):

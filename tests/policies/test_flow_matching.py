@@ -75,3 +75,16 @@ def test_sample_time_is_uniform_on_unit_interval():
     assert abs(tau.mean().item() - 0.5) < 0.01
     assert torch.equal(sample_time(5, generator=torch.Generator().manual_seed(1)),
                        sample_time(5, generator=torch.Generator().manual_seed(1)))
+
+
+def test_beta_time_sampling_follows_pi0s_law():
+    # (s - tau) / s ~ Beta(1.5, 1): P(tau <= t) = 1 - (1 - t / s) ** 1.5, against the empirical CDF
+    g = torch.Generator().manual_seed(0)
+    tau = sample_time(50_000, generator=g, distribution="beta")
+    assert tau.min() >= 0 and tau.max() <= 0.999
+    for t in (0.1, 0.3, 0.5, 0.9):
+        expected = 1 - (1 - t / 0.999) ** 1.5
+        assert abs((tau <= t).float().mean().item() - expected) < 0.01
+    assert abs(tau.mean().item() - 0.999 * 0.4) < 0.01  # E[u] = 1.5 / 2.5
+    with pytest.raises(ValueError, match="distribution must be one of"):
+        sample_time(2, distribution="logit_normal")

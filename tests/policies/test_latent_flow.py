@@ -103,6 +103,70 @@ class TestFlowTransformer:
         assert FlowBackboneConfig.from_dict(old).attention == "full"
         assert FlowBackboneConfig.from_dict(_cfg().to_dict()) == _cfg()
 
+    def test_adaln_starts_as_the_token_field_and_conditions_the_actions(self):
+        torch.manual_seed(0)
+        plain = FlowTransformer(_cfg())
+        torch.nn.init.normal_(plain.head.weight, std=0.5)
+        ada = FlowTransformer(_cfg(conditioning="adaln"))
+        missing, unexpected = ada.load_state_dict(plain.state_dict(), strict=False)
+        assert not unexpected and all(k.startswith(("pool.", "modulation.", "out_modulation.")) for k in missing)
+        args = [torch.randn(3, K, D_LAT), torch.rand(3), torch.randn(3, N, D), torch.randn(3, S), torch.randn(3, E)]
+        # zero-initialised modulation: the untrained adaLN field is the token-prefix field
+        torch.testing.assert_close(ada(*args), plain(*args))
+        assert ada.pool[0].in_features == N * D + S + E
+        for m in (*ada.modulation, ada.out_modulation):
+            torch.nn.init.normal_(m.weight, std=0.2)
+        ref = self._naive_adaln(ada, *args)
+        torch.testing.assert_close(ada(*args), ref, atol=1e-5, rtol=1e-5)
+        # the modulation path alone carries the observation to the action tokens
+        cut = FlowTransformer(_cfg(conditioning="adaln", depth=1))
+        torch.nn.init.normal_(cut.head.weight)
+        for m in (*cut.modulation, cut.out_modulation):
+            torch.nn.init.normal_(m.weight, std=0.2)
+        with torch.no_grad():
+            cut.blocks[0].attn.proj.weight.zero_()  # no information through attention
+        changed = list(args)
+        changed[3] = args[3] + 1.0
+        assert not torch.allclose(cut(*changed), cut(*args))
+
+    @staticmethod
+    def _naive_adaln(net: FlowTransformer, z, tau, ctx, s, e) -> torch.Tensor:
+        """Masked full sequence; the suffix rows modulated by ``time + Pool(obs)`` written out per block."""
+        cfg = net.config
+        time = net.time_mlp(timestep_embedding(tau, cfg.hidden_dim))
+        c = torch.nn.functional.silu(time + net.pool(torch.cat([ctx.flatten(1), s, e], dim=-1)))
+        cond = [net.context_in(ctx) + net.context_pos, net.state_in(s)[:, None], net.instruction_in(e)[:, None]]
+        p = sum(t.shape[1] for t in cond)
+        x = torch.cat([*cond, time[:, None], net.action_in(z) + net.action_pos + time[:, None]], dim=1)
+        mask = torch.ones(x.shape[1], x.shape[1], dtype=torch.bool)
+        mask[:p, p:] = False
+        for block, mod in zip(net.blocks, net.modulation, strict=True):
+            sh1, sc1, g1, sh2, sc2, g2 = (t[:, None] for t in mod(c).chunk(6, dim=-1))
+            one = torch.ones(1, x.shape[1], 1)
+            is_suffix = torch.zeros(1, x.shape[1], 1)
+            is_suffix[:, p:] = 1.0
+            def m(a):  # the modulation applies to the suffix rows only
+                return one + is_suffix * a
+            h = block.norm_attn(x) * m(sc1) + is_suffix * sh1
+            x = x + m(g1) * block.attn(h, mask)
+            h = block.norm_ffn(x) * m(sc2) + is_suffix * sh2
+            x = x + m(g2) * block.ffn(h)
+        shift, scale = net.out_modulation(c)[:, None].chunk(2, dim=-1)
+        return net.head(net.norm_out(x[:, -cfg.num_tokens:]) * (1 + scale) + shift)
+
+    def test_conditioning_option_and_old_configs(self):
+        assert _cfg().conditioning == "tokens"
+        with pytest.raises(ValueError, match="conditioning must be one of"):
+            _cfg(conditioning="film")
+        with pytest.raises(ValueError, match="use attention='prefix'"):
+            _cfg(conditioning="adaln", attention="full")
+        old = {k: v for k, v in _cfg().to_dict().items() if k != "conditioning"}  # a config.json from before
+        assert FlowBackboneConfig.from_dict(old).conditioning == "tokens"
+        unconditional = FlowTransformer(FlowBackboneConfig.from_preset("cpu_tiny", num_tokens=K, token_dim=D_LAT,
+                                                                       conditioning="adaln"))
+        assert unconditional.pool is None  # time alone modulates
+        assert unconditional(torch.randn(2, K, D_LAT), torch.rand(2)).shape == (2, K, D_LAT)
+
     def test_shapes_and_zero_init(self):
         net = FlowTransformer(_cfg())
         v = net(torch.randn(2, K, D_LAT), torch.rand(2), torch.randn(2, N, D), torch.randn(2, S), torch.randn(2, E))
@@ -298,6 +362,24 @@ class TestFlowMatchingLoss:
         assert not out["target_norm"].requires_grad and not out["velocity_rms"].requires_grad
         out["loss_flow"].backward()
         assert policy.net.head.weight.grad is not None
+
+    def test_beta_time_sampling_draws_pi0s_times(self):
+        torch.manual_seed(0)
+        policy = LatentFlowPolicy(_cfg())
+        torch.nn.init.normal_(policy.net.head.weight, std=0.1)
+        loss = FlowMatchingLoss(policy, time_sampling="beta")
+        td = _batch(5)
+        torch.manual_seed(1)
+        out = loss(td)
+        torch.manual_seed(1)
+        z1 = td[LATENT_KEY]
+        z0 = torch.randn_like(z1)
+        tau = 0.999 * (1 - torch.rand(5).pow(1 / 1.5))
+        zt = (1 - tau[:, None, None]) * z0 + tau[:, None, None] * z1
+        v = policy.velocity(zt, tau, td[VISUAL_TOKENS_KEY], td[STATE_KEY], td[INSTRUCTION_EMBEDDING_KEY])
+        torch.testing.assert_close(out["loss_flow"], ((v - (z1 - z0)) ** 2).mean())
+        with pytest.raises(ValueError, match="time_sampling must be one of"):
+            FlowMatchingLoss(policy, time_sampling="cosine")
 
     def test_pad_mask_excludes_padded_chunk_steps(self):
         torch.manual_seed(0)

@@ -12,6 +12,7 @@ from torchrl.envs.transforms import RenameTransform
 
 from edar_rl.keys import IMAGE_KEY, SIM_STATE_KEY, VISUAL_TOKENS_KEY
 from edar_rl.vision import (
+    AppendStateSegments,
     METAWORLD_STATE_SEGMENTS,
     RandomConvEncoder,
     StateTokens,
@@ -164,3 +165,18 @@ class TestStateTokens:
             t(TensorDict({"x": torch.zeros(2, 39)}, batch_size=[2]))
         with pytest.raises(ValueError, match="fewer than the largest segment stop"):
             TransformedEnv(StandInImageEnv(state_dim=20), StateTokens()).observation_spec
+
+
+class TestAppendStateSegments:
+    def test_nested_keys_replay_buffer_and_missing_key(self):
+        t = AppendStateSegments([(1, 3), (5, 6)], state_key=("obs", "proprio"), sim_state_key=("priv", "sim"))
+        td = TensorDict({("obs", "proprio"): torch.zeros(4, 2), ("priv", "sim"): torch.arange(28.0).reshape(4, 7)}, [4])
+        out = t(td.clone())
+        assert torch.equal(out.get(("obs", "proprio"))[1], torch.tensor([0.0, 0.0, 8.0, 9.0, 12.0]))
+        rb = ReplayBuffer(storage=LazyTensorStorage(8), transform=t)
+        rb.extend(td)
+        assert rb.sample(3).get(("obs", "proprio")).shape == (3, 5)
+        with pytest.raises(KeyError, match=r"needs \('priv', 'sim'\).*Keys present.*ObservationNorm"):
+            t(td.exclude(("priv", "sim")))
+        with pytest.raises(ValueError, match="0 <= start < stop"):
+            AppendStateSegments([(3, 3)])

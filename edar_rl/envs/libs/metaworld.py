@@ -143,6 +143,11 @@ class MetaWorldWrapper(SimulatorLayout, _EnvWrapper):
             (10x faster on CPU); ``"default"`` keeps the simulator's settings. Defaults to ``"fast"``.
         upright (bool): rotate the corner cameras by 180 degrees so the table is at the bottom.
             Defaults to ``True``.
+        goal_marker_size (float): radius in metres of the task's goal marker (the ``"goal"`` site) in
+            the rendered views; ``0`` keeps the benchmark's own (2 cm: about a pixel at 64 px, which no
+            image encoder we probed reads). **A departure from the benchmark**, for isolating how much
+            an image policy loses to the unseen goal; rendering only (sites do not collide). Tasks
+            without a goal site (button-press-topdown, coffee-push) are unchanged. Defaults to ``0``.
         max_episode_steps (int): truncation horizon. Defaults to ``500`` (Meta-World's).
         terminate_on_success (bool): set ``terminated`` at the first successful step. Defaults
             to ``False`` (the episode runs to the horizon; ``success`` stays latched).
@@ -180,6 +185,7 @@ class MetaWorldWrapper(SimulatorLayout, _EnvWrapper):
         render: bool = True,
         render_quality: Literal["fast", "default"] = "fast",
         upright: bool = True,
+        goal_marker_size: float = 0.0,
         max_episode_steps: int = 500,
         terminate_on_success: bool = False,
         goal_seed: int = 0,
@@ -203,6 +209,9 @@ class MetaWorldWrapper(SimulatorLayout, _EnvWrapper):
         self.render = bool(render) and len(cams) > 0
         self.render_images = self.render
         self.render_quality = render_quality
+        if float(goal_marker_size) < 0:
+            raise ValueError(f"goal_marker_size must be >= 0 (metres; 0: the benchmark's marker), got {goal_marker_size}.")
+        self.goal_marker_size = float(goal_marker_size)
         self.upright = bool(upright)
         self.max_episode_steps = int(max_episode_steps)
         self.terminate_on_success = bool(terminate_on_success)
@@ -272,6 +281,11 @@ class MetaWorldWrapper(SimulatorLayout, _EnvWrapper):
             if self.render_quality == "fast":
                 # must precede the renderer's GL context: the offscreen buffer is sized then
                 model.vis.quality.offsamples = 0
+            if self.goal_marker_size > 0:
+                goal = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, "goal")
+                if goal >= 0:  # a sphere site: size[0] is its radius
+                    model.site_size[goal] = self.goal_marker_size
+                    model.site_rgba[goal, 3] = 1.0
             model.vis.global_.offwidth = max(model.vis.global_.offwidth, self.image_size)
             model.vis.global_.offheight = max(model.vis.global_.offheight, self.image_size)
             self._renderer = mujoco.Renderer(model, self.image_size, self.image_size)
