@@ -313,8 +313,6 @@ def _choices() -> dict[str, list[str]]:
         "policy.attention": ["prefix", "full"],
         "policy.conditioning": ["tokens", "adaln"],
         "policy.time_sampling": ["uniform", "beta"],
-        "policy.conditioning": ["tokens", "adaln"],
-        "policy.time_sampling": ["uniform", "beta"],
         "policy.instruction.kind": ["hashed", "minilm", "transformers"],
         "distributed": ["none", "ddp", "fsdp"],
         "method": ["self_imitation", "awr", "latent_sac"],

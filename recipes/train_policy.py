@@ -53,8 +53,6 @@ def main(cfg: DictConfig) -> dict[str, Any]:
         spec = ContextSpec.from_dict(edar.metadata["context"])
         # state_extra shapes only the policy's state input (EDAR never reads it): stage 2's config decides
         spec = dataclasses.replace(spec, state_extra=make_context_spec(cfg.context).state_extra)
-        # state_extra shapes only the policy's state input (EDAR never reads it): stage 2's config decides
-        spec = dataclasses.replace(spec, state_extra=make_context_spec(cfg.context).state_extra)
         if interface == "latent" and edar.config.variant == "action_only":
             logger.warning("interface=latent with an action_only EDAR: use interface=action_only_latent to label it.")
     else:
