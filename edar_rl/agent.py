@@ -13,6 +13,13 @@ one self-contained folder; :meth:`Agent.wrap_env` appends, in order::
 The observation transforms sit *after* the chunk executor so they run once per
 executed chunk, not on the inner steps (rendering dominates the cost of a CPU step).
 
+**Devices.** The simulator and the observation transforms run on the CPU; the policy, the frozen
+EDAR and the frozen image encoder run on the agent's device (:meth:`Agent.to`,
+``Agent.from_pretrained(device=...)``; ``"auto"``: the GPU when there is one).
+``env.rollout(..., auto_cast_to_device=True)`` and TorchRL's collectors carry each observation to
+the policy's device and its output back; the decode and the image encoding move their inputs to
+their modules and their outputs back to the env's device.
+
 :class:`MLPAgent` is the same around the MLP chunked-BC peer; :class:`AgentEnvFactory` and
 :class:`AgentPolicyFactory` are the picklable factories of the parallel evaluation, loading the
 agent once per worker (:func:`load_agent_cached`).
@@ -30,9 +37,10 @@ from torchrl.envs import EnvBase, ObservationNorm, Transform, TransformedEnv
 from edar_rl import keys as K
 from edar_rl.compilation import CompileMode, check_compile
 from edar_rl.context import ContextSpec
+from edar_rl.devices import DeviceLike, check_device_name, resolve_device
 from edar_rl.normalization import NormalizationStats
 from edar_rl.policies.instruction import InstructionEmbedding, make_instruction_encoder
-from edar_rl.precision import Precision, check_precision
+from edar_rl.precision import PrecisionOption, check_precision, module_device, resolve_precision
 from edar_rl.vision import AppendStateSegments, VisualTokens
 
 __all__ = [
@@ -66,7 +74,8 @@ class Agent:
         instruction: how instructions are embedded (``{"kind": "hashed", "dim": 64}``).
         n_exec: actions executed per chunk.
         precision: inference precision of the policy's sampling and the decoder
-            (``"fp32"`` | ``"bf16"``, :mod:`edar_rl.precision`); not saved with the agent.
+            (``"fp32"`` | ``"bf16"`` | ``"auto"``: bf16 on CUDA, :mod:`edar_rl.precision`); not saved with
+            the agent.
         compile: compile the policy's sampling and the decoder (``True``: ``torch.compile``, ``"aot"``:
             ahead of time; :mod:`edar_rl.compilation`); not saved with the agent.
     """
@@ -82,15 +91,39 @@ class Agent:
         n_exec: int,
         chunk_size: int,
         action_dim: int,
-        precision: Precision = "fp32",
+        precision: PrecisionOption = "fp32",
         compile: CompileMode = False,
     ) -> None:
         self.policy, self.edar = policy.eval(), edar
         self.context, self.normalization = context, normalization
         self.instruction, self.n_exec = dict(instruction), int(n_exec)
         self.chunk_size, self.action_dim = int(chunk_size), int(action_dim)
-        self.precision: Precision = check_precision(precision)
+        self.precision: PrecisionOption = precision if precision == "auto" else check_precision(precision)
         self.compile: CompileMode = check_compile(compile)
+
+    # -- device -----------------------------------------------------------------------
+    @property
+    def device(self):
+        """Where the policy is (read from its parameters: the agent keeps no device of its own)."""
+        return module_device(self.policy)
+
+    def to(self, device: DeviceLike) -> Agent:
+        """Moves the policy, the frozen EDAR and the frozen image encoder to ``device``; returns the agent.
+
+        Args:
+            device: ``"auto"``, ``"cpu"``, ``"cuda"``, ``"cuda:N"`` or a :class:`torch.device`
+                (:func:`~edar_rl.devices.resolve_device`).
+        """
+        target = resolve_device(device)
+        self.policy.to(target)
+        if self.edar is not None:
+            self.edar.to(target)
+        if self.context.kind == "images":
+            self.context.image_encoder.to(target)
+        return self
+
+    def _inference_precision(self):
+        return resolve_precision(self.precision, self.device)
 
     # -- persistence ------------------------------------------------------------------
     def metadata(self) -> dict[str, Any]:
@@ -113,13 +146,21 @@ class Agent:
         return path
 
     @classmethod
-    def from_pretrained(cls, path: str | Path, *, precision: Precision = "fp32", compile: CompileMode = False) -> Agent:
-        """Loads an agent folder; ``precision`` and ``compile`` are the run's inference options (see the class)."""
+    def from_pretrained(cls, path: str | Path, *, precision: PrecisionOption = "fp32", compile: CompileMode = False,
+                        device: DeviceLike = "auto") -> Agent:
+        """Loads an agent folder; ``precision`` and ``compile`` are the run's inference options (see the class).
+
+        ``device``: where the policy, EDAR and the image encoder run (:meth:`to`; ``"auto"``: the GPU when
+        there is one). Checkpoints hold CPU tensors, so a folder trained on a GPU loads on a CPU-only
+        machine and the reverse.
+        """
         from edar_rl.modules import EDAR
         from edar_rl.policies import LatentFlowPolicy
 
         path = Path(path)
-        policy = LatentFlowPolicy.from_pretrained(path, precision=precision, compile=compile)
+        # "auto" is resolved against the device when acting (actor(), action_transform())
+        policy = LatentFlowPolicy.from_pretrained(path, precision="fp32" if precision == "auto" else precision,
+                                                  compile=compile)
         meta = policy.metadata
         edar = EDAR.from_pretrained(path / "edar") if (path / "edar").exists() else None
         if meta.get("interface") != "raw_chunk" and edar is None:
@@ -135,7 +176,7 @@ class Agent:
             action_dim=meta["action_dim"],
             precision=precision,
             compile=compile,
-        )
+        ).to(device)
 
     # -- acting -------------------------------------------------------------------------
     def instruction_encoder(self):
@@ -144,7 +185,7 @@ class Agent:
     def actor(self):
         from edar_rl.policies import FlowPolicyActor
 
-        self.policy.precision, self.policy.compile = self.precision, self.compile
+        self.policy.precision, self.policy.compile = self._inference_precision(), self.compile
         return FlowPolicyActor(self.policy, state_key=K.STATE_NORM_KEY)
 
     def action_transform(self) -> Transform:
@@ -155,7 +196,7 @@ class Agent:
                 self.chunk_size, self.action_dim, n_exec=self.n_exec, normalization=self.normalization
             )
         return LatentActionTransform(self.edar, n_exec=self.n_exec, normalization=self.normalization,
-                                     precision=self.precision, compile=self.compile)
+                                     precision=self._inference_precision(), compile=self.compile)
 
     def observation_transforms(self) -> list[Transform]:
         from edar_rl.envs.checks import FiniteObservationCheck
@@ -234,9 +275,10 @@ class Agent:
     ) -> TransformedEnv:
         """The agent in LIBERO's ``task`` (``"<suite>/<task_id>"``, initial state ``episode_index % 50``).
 
-        The views are the context's cameras at its size: a dataset converted from LIBERO's HDF5
-        files names them ``agentview`` / ``robot0_eye_in_hand``, LeRobot's LIBERO datasets
-        ``image`` / ``wrist_image`` (:data:`~edar_rl.envs.libs.libero.LIBERO_VIEW_ALIASES`), both at 128 px.
+        The views are the context's cameras at its size: a converted LIBERO dataset names them
+        ``agentview`` / ``robot0_eye_in_hand``; LeRobot's LIBERO names (``image``, ``image2``,
+        ``wrist_image``) of a dataset converted before the view mapping existed are read as those
+        cameras too (:mod:`edar_rl.envs.cameras`).
 
         Args:
             task: ``"libero_spatial/3"`` and the like (:func:`~edar_rl.eval.libero.libero_task_name`).
@@ -249,8 +291,10 @@ class Agent:
 
         Raises:
             ValueError: a ``"sim_state"`` agent (LIBERO's MuJoCo state differs in size per task).
+            UserValueError: a view that no LIBERO camera renders (before the simulator is built).
         """
-        from edar_rl.envs.libs.libero import LIBERO_VIEW_ALIASES, LiberoEnv
+        from edar_rl.envs.cameras import check_views
+        from edar_rl.envs.libs.libero import LiberoEnv
         from edar_rl.eval.libero import parse_libero_task
 
         if self.context.kind != "images":
@@ -259,7 +303,7 @@ class Agent:
                 "size and layout differ per task. Train with context=images (+paper=libero) on LIBERO data."
             )
         suite, task_id = parse_libero_task(task)
-        cameras = tuple(LIBERO_VIEW_ALIASES.get(c, c) for c in self.context.camera_names)
+        cameras = check_views("libero", self.context.camera_names, where="the agent")
         # LIBERO's datasets were rendered with robosuite's own settings (MSAA, shadows, reflections): the agent is
         # evaluated on the pixels it was trained on unless the caller asks for the 2x faster "fast" renders
         env_kwargs.setdefault("render_quality", "default")
@@ -319,8 +363,10 @@ class MLPAgent(Agent):
         return MLPChunkActor(self.policy, state_key=K.STATE_NORM_KEY)
 
     @classmethod
-    def from_pretrained(cls, path: str | Path, *, precision: Precision = "fp32", compile: CompileMode = False) -> MLPAgent:
-        """Loads an MLP agent folder (``precision`` / ``compile``: accepted for the common signature, unused)."""
+    def from_pretrained(cls, path: str | Path, *, precision: PrecisionOption = "fp32", compile: CompileMode = False,
+                        device: DeviceLike = "auto") -> MLPAgent:
+        """Loads an MLP agent folder on ``device`` (``precision`` / ``compile``: accepted for the common signature,
+        unused)."""
         from edar_rl.policies.mlp import MLPChunkPolicy
 
         policy = MLPChunkPolicy.from_pretrained(path)
@@ -328,20 +374,21 @@ class MLPAgent(Agent):
         return cls(policy, None, context=ContextSpec.from_dict(meta["context"]),
                    normalization=NormalizationStats.from_dict(meta["normalization"]),
                    instruction=meta["instruction"], n_exec=meta["n_exec"], chunk_size=meta["chunk_size"],
-                   action_dim=meta["action_dim"])
+                   action_dim=meta["action_dim"]).to(device)
 
 
 @functools.lru_cache(maxsize=8)
-def load_agent_cached(path: str, agent_cls: type[Agent] | None = None, precision: Precision = "fp32",
-                      compile: CompileMode = False) -> Agent:
+def load_agent_cached(path: str, agent_cls: type[Agent] | None = None, precision: PrecisionOption = "fp32",
+                      compile: CompileMode = False, device: str = "auto") -> Agent:
     """``agent_cls.from_pretrained(path)`` (default :class:`Agent`), once per process, folder, class and options.
 
     Workers ask for the agent per task and episode. ``agent_cls`` is for :class:`Agent` subclasses
     with their own checkpoint kind (the comparison's MLP peer); it must be importable by name so
     that spawned workers can unpickle the factories below. ``precision`` / ``compile``: the
-    inference options of :class:`Agent`.
+    inference options of :class:`Agent`; ``device``: where its policy runs (a name, as the cache key:
+    ``"auto"``, ``"cpu"``, ``"cuda"``, ``"cuda:N"``). Every worker on one GPU holds its own copy there.
     """
-    return (agent_cls or Agent).from_pretrained(path, precision=precision, compile=compile)
+    return (agent_cls or Agent).from_pretrained(path, precision=precision, compile=compile, device=device)
 
 
 @dataclass(frozen=True)
@@ -355,16 +402,21 @@ class AgentEnvFactory:
     agent_dir: str
     max_episode_steps: int | None = 500
     agent_cls: type[Agent] | None = None
-    precision: Precision = "fp32"
+    precision: PrecisionOption = "fp32"
     compile: CompileMode = False
     film: frozenset[tuple[str, int]] = frozenset()
     #: which simulator: Meta-World tasks, LIBERO "<suite>/<id>" tasks or CALVIN chains
     benchmark: Benchmark = "metaworld"
     #: extra keyword arguments of the env (CALVIN's ``env_config``...), as ``(name, value)`` pairs
     env_kwargs: tuple[tuple[str, Any], ...] = ()
+    #: where the agent's models run in the worker (the same agent as :class:`AgentPolicyFactory`'s)
+    device: str = "auto"
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "device", check_device_name(self.device))
 
     def __call__(self, task: str, episode_index: int, seed: int) -> TransformedEnv:
-        agent = load_agent_cached(self.agent_dir, self.agent_cls, self.precision, self.compile)
+        agent = load_agent_cached(self.agent_dir, self.agent_cls, self.precision, self.compile, self.device)
         kwargs = dict(self.env_kwargs)
         if self.benchmark == "metaworld":
             kwargs.update(max_episode_steps=self.max_episode_steps, film=(task, int(episode_index)) in self.film)
@@ -377,12 +429,21 @@ class AgentEnvFactory:
 
 @dataclass(frozen=True)
 class AgentPolicyFactory:
-    """Picklable ``task -> actor`` for :func:`edar_rl.eval.runner.run_episodes`."""
+    """Picklable ``task -> actor`` for :func:`edar_rl.eval.runner.run_episodes`.
+
+    ``device``: where the policy runs in each worker (``"auto"``: the GPU when there is one, shared by
+    the workers of one GPU and spread over several, :func:`~edar_rl.devices.assign_worker_gpu`;
+    ``"cpu"`` keeps every worker's policy on the CPU).
+    """
 
     agent_dir: str
     agent_cls: type[Agent] | None = None
-    precision: Precision = "fp32"
+    precision: PrecisionOption = "fp32"
     compile: CompileMode = False
+    device: str = "auto"
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "device", check_device_name(self.device))
 
     def __call__(self, task: str):
-        return load_agent_cached(self.agent_dir, self.agent_cls, self.precision, self.compile).actor()
+        return load_agent_cached(self.agent_dir, self.agent_cls, self.precision, self.compile, self.device).actor()

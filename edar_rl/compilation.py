@@ -43,7 +43,8 @@ from torch.utils import _pytree as pytree
 from edar_rl.modules.blocks import explicit_attention
 
 __all__ = ["INFERENCE_OPTIONS", "SMALL_GEMM_OPTIONS", "AheadOfTimeModule", "CompileMode", "CompiledFunction",
-           "check_compile", "compile_ahead_of_time", "compiled_cache", "maybe_compile"]
+           "TrainingCompile", "check_compile", "compile_ahead_of_time", "compiled_cache", "maybe_compile",
+           "resolve_training_compile"]
 
 logger = logging.getLogger(__name__)
 
@@ -63,6 +64,28 @@ def check_compile(compile: CompileMode) -> CompileMode:
         return compile
     raise ValueError(f"compile must be False, True (torch.compile) or 'aot' (ahead of time, AOTInductor); "
                      f"got {compile!r}.")
+
+
+#: The ``compile`` option of a training step: ``False``, ``True`` or ``"auto"`` (:func:`resolve_training_compile`).
+TrainingCompile = bool | Literal["auto"]
+
+
+def resolve_training_compile(compile: TrainingCompile, device: torch.device | str) -> bool:
+    """Whether a training step on ``device`` compiles: ``"auto"`` compiles on CUDA, not on the CPU.
+
+    On a GPU a compiled step fuses the element-wise work between the matrix products (norms,
+    activations, the loss), whose kernel launches dominate an eager step of a model this size, and the
+    compilation (a minute or two) is paid back within the first thousand steps of a 100k-step recipe;
+    on a 2-core CPU it costs more than it saves on short runs (RESULTS section 3.1).
+
+    Raises:
+        ValueError: anything but a bool or ``"auto"``.
+    """
+    if compile == "auto":
+        return torch.device(device).type == "cuda"
+    if isinstance(compile, bool):
+        return compile
+    raise ValueError(f"compile must be false, true or 'auto' (compile on CUDA) for training, got {compile!r}.")
 
 
 #: TorchInductor options of the batch-1 inference paths (the flow policy's sampling, the decode in

@@ -299,7 +299,7 @@ def _choices() -> dict[str, list[str]]:
 
     from edar_rl.modules.edar import PRESETS, VARIANTS
     from edar_rl.policies.backbone import PresetName
-    from edar_rl.precision import PRECISIONS
+    from edar_rl.precision import PRECISION_OPTIONS
     from edar_rl.vision.registry import available_encoders
 
     return {
@@ -319,7 +319,8 @@ def _choices() -> dict[str, list[str]]:
         "backend": ["process", "ray"],
         "eval.backend": ["process", "ray"],
         "rollouts.exploration": ["random", "deterministic"],
-        **{k: list(PRECISIONS) for k in ("precision", "optim.precision", "policy_optim.precision")},
+        **{k: list(PRECISION_OPTIONS) for k in ("precision", "optim.precision", "policy_optim.precision")},
+        **{k: [False, True, "auto"] for k in ("optim.compile", "policy_optim.compile")},
     }
 
 
@@ -346,15 +347,18 @@ def check_config(cfg: DictConfig, *, command: str | None = None) -> DictConfig:
 
     Raises:
         ConfigError: a number outside its range (:data:`RANGES`), a name that is not one of
-            the accepted ones, or ``policy.n_exec`` larger than ``data.chunk_size``.
+            the accepted ones, a ``device`` that is not ``auto``, ``cpu``, ``cuda`` or ``cuda:N``, or
+            ``policy.n_exec`` larger than ``data.chunk_size``.
     """
     choices = _choices()
     for key, value in _leaves(cfg):
+        if key == "device":
+            _check_device(value)
         rule = next((r for pattern, r in RANGES if fnmatch.fnmatchcase(key, pattern)), None)
         if rule is not None and not rule.ok(value):
             raise ConfigError(f"{key}={value!r} is out of range", hint=f"{key} must be {rule.describe()}", key=key)
         if key in choices and value not in choices[key]:
-            close = difflib.get_close_matches(str(value), choices[key], n=1)
+            close = difflib.get_close_matches(str(value), [str(c) for c in choices[key]], n=1)
             guess = f"did you mean {close[0]!r}? " if close else ""
             raise ConfigError(f"{key}={value!r} is not one of {choices[key]}", hint=f"{guess}pass one of them",
                               key=key)
@@ -365,6 +369,16 @@ def check_config(cfg: DictConfig, *, command: str | None = None) -> DictConfig:
                           key="policy.n_exec")
     _cap_workers(cfg)
     return cfg
+
+
+def _check_device(value: Any) -> None:
+    # the spelling only: whether this machine has the device is known when the run resolves it
+    from edar_rl.devices import DEVICE_NAMES, check_device_name
+
+    try:
+        check_device_name(value)
+    except ValueError:
+        raise ConfigError(f"device={value!r} is not a device", hint=f"write {DEVICE_NAMES}", key="device") from None
 
 
 def _cap_workers(cfg: DictConfig) -> None:

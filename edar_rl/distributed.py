@@ -11,8 +11,9 @@ Both training stages run unchanged on one process; under ``torchrun`` with
 What changes with ``world_size > 1``:
 
 * :func:`init_distributed` reads torchrun's ``RANK`` / ``WORLD_SIZE`` / ``LOCAL_RANK``
-  and starts a process group (NCCL on CUDA, one GPU per local rank; gloo on CPU).
-  Without torchrun it is a no-op and returns a single-process context.
+  and starts a process group (NCCL on CUDA, one GPU per local rank; gloo on CPU, or with
+  ``device=cpu``). Without torchrun it starts nothing and returns a single-process context on
+  the run's ``device`` (``auto``: the GPU when there is one).
 * :func:`wrap_model` wraps the **loss module** (whose ``forward`` runs the model):
   ``"ddp"`` in :class:`~torch.nn.parallel.DistributedDataParallel` (gradients
   all-reduced during backward), ``"fsdp"`` with FSDP2's
@@ -49,6 +50,9 @@ import torch
 import torch.distributed as dist
 from safetensors.torch import load_file, save_file
 from torch import nn
+
+from edar_rl.devices import DeviceLike
+from edar_rl.errors import UserValueError
 
 __all__ = [
     "Strategy",
@@ -121,22 +125,32 @@ def launched_by_torchrun() -> bool:
 
 
 def init_distributed(
-    strategy: Strategy = "ddp", *, backend: str | None = None, timeout_s: float = 1800.0
+    strategy: Strategy = "ddp", *, device: DeviceLike = "auto", backend: str | None = None, timeout_s: float = 1800.0
 ) -> DistributedContext:
     """Start the process group torchrun prepared; a single-process context otherwise.
 
     Args:
         strategy: the training strategy the caller will pass to :func:`wrap_model`.
-        backend: process-group backend; default ``"nccl"`` when CUDA is available, else ``"gloo"``.
+        device: where this process computes (:func:`edar_rl.devices.resolve_device`): on one process
+            ``"auto"`` is the current GPU when CUDA is available, else the CPU; under torchrun
+            ``"auto"`` / ``"cuda"`` give each rank the GPU ``LOCAL_RANK`` (``cuda:N`` is only accepted
+            with one process per node) and ``"cpu"`` keeps every rank on the CPU with gloo.
+        backend: process-group backend; default ``"nccl"`` on CUDA, else ``"gloo"`` (``"gloo"``
+            puts the ranks on the CPU).
         timeout_s: collective timeout.
 
     Returns:
-        The :class:`DistributedContext` (``strategy="none"`` and no process group without torchrun).
+        The :class:`DistributedContext` (``strategy="none"`` and no process group without torchrun;
+        its ``device`` is where the caller puts the model and the batches).
 
     Raises:
         ValueError: unknown strategy, or torchrun started several processes with ``strategy="none"``
             (each would train the full model alone and overwrite the others' files).
+        UserValueError: a device this machine does not have (``cuda`` without CUDA, ``cuda:N`` with
+            several ranks per node).
     """
+    from edar_rl.devices import prepare_device, resolve_device
+
     if strategy not in STRATEGIES:
         raise ValueError(f"distributed must be one of {list(STRATEGIES)}, got {strategy!r}.")
     world = int(os.environ.get("WORLD_SIZE", "1"))
@@ -146,26 +160,40 @@ def init_distributed(
                 f"Launched by torchrun with WORLD_SIZE={world} but distributed=none: every process would train "
                 "alone and write the same files. Pass distributed=ddp (or fsdp), or run without torchrun."
             )
-        return DistributedContext()
+        return DistributedContext(device=prepare_device(resolve_device(device)))
     if not launched_by_torchrun():
         logger.warning(
             "distributed=%s but not launched by torchrun (no RANK/WORLD_SIZE/LOCAL_RANK): training on one "
             "process. Launch with: torchrun --standalone --nproc_per_node=N -m edar_rl.cli ...", strategy
         )
-        return DistributedContext()
+        return DistributedContext(device=prepare_device(resolve_device(device)))
     rank, local_rank = int(os.environ["RANK"]), int(os.environ["LOCAL_RANK"])
-    use_cuda = torch.cuda.is_available() and backend in (None, "nccl")
+    requested = resolve_device(device)
+    use_cuda = requested.type == "cuda" and backend in (None, "nccl")
     if backend is None:
         backend = "nccl" if use_cuda else "gloo"
-    device = torch.device("cuda", local_rank) if use_cuda else torch.device("cpu")
     if use_cuda:
-        torch.cuda.set_device(device)
+        named = _named_cuda_index(device)
+        if named is not None and int(os.environ.get("LOCAL_WORLD_SIZE", "1")) > 1:
+            raise UserValueError(f"device={device} under torchrun with several ranks per node",
+                                 hint="write device=cuda (or auto): each rank takes the GPU of its LOCAL_RANK")
+        device = prepare_device(torch.device("cuda", named if named is not None else local_rank))
+    else:
+        device = torch.device("cpu")
     if not dist.is_initialized():
         dist.init_process_group(backend=backend, timeout=datetime.timedelta(seconds=timeout_s))
     logger.info("rank %d/%d (local %d) on %s, backend %s, strategy %s", rank, world, local_rank, device,
                 backend, strategy)
     return DistributedContext(strategy=strategy, rank=rank, world_size=world, local_rank=local_rank, device=device,
                               backend=backend)
+
+
+def _named_cuda_index(device: DeviceLike) -> int | None:
+    # the N of an explicit "cuda:N" (or torch.device("cuda", N)); None for auto / cuda
+    if isinstance(device, torch.device):
+        return device.index
+    _, _, index = str(device or "").partition(":")
+    return int(index) if index else None
 
 
 def destroy_distributed() -> None:

@@ -40,12 +40,16 @@ from typing import Literal, cast
 import torch
 from torch import nn
 
-__all__ = ["PRECISIONS", "Precision", "autocast", "check_precision", "cpu_has_bf16_matmul", "module_device"]
+__all__ = ["PRECISIONS", "PRECISION_OPTIONS", "Precision", "PrecisionOption", "autocast", "check_precision",
+           "resolve_precision", "cpu_has_bf16_matmul", "module_device"]
 
 logger = logging.getLogger(__name__)
 
 Precision = Literal["fp32", "bf16"]
 PRECISIONS: tuple[Precision, ...] = ("fp32", "bf16")
+#: A precision option of the entry points: a :data:`Precision`, or ``"auto"`` (:func:`resolve_precision`).
+PrecisionOption = Literal["auto", "fp32", "bf16"]
+PRECISION_OPTIONS: tuple[str, ...] = ("auto", *PRECISIONS)
 
 
 def check_precision(precision: str) -> Precision:
@@ -66,6 +70,25 @@ def check_precision(precision: str) -> Precision:
             "or 'bf16' (bfloat16 autocast, fp32 weights)."
         )
     return cast(Precision, precision)
+
+
+def resolve_precision(precision: str, device: torch.device | str) -> Precision:
+    """A precision option on ``device``: ``"auto"`` is ``"bf16"`` on a CUDA device with bf16 support, else ``"fp32"``.
+
+    On the CPU ``"auto"`` stays fp32: bf16 pays there only on CPUs with bf16 matrix units, and only for
+    wide matrices (see the module docstring); ask for it explicitly.
+
+    Args:
+        precision: ``"auto"``, ``"fp32"`` or ``"bf16"``.
+        device: where the computation runs.
+
+    Raises:
+        ValueError: for any other name.
+    """
+    if precision == "auto":
+        cuda = torch.device(device).type == "cuda"
+        return "bf16" if cuda and torch.cuda.is_bf16_supported() else "fp32"
+    return check_precision(precision)
 
 
 def module_device(module: nn.Module) -> torch.device:

@@ -49,8 +49,9 @@ from torch import nn
 from torchrl.record.loggers import CSVLogger, Logger, TensorboardLogger
 
 from edar_rl import keys as K
-from edar_rl.compilation import maybe_compile
-from edar_rl.precision import Precision, autocast, check_precision, module_device
+from edar_rl.compilation import TrainingCompile, maybe_compile, resolve_training_compile
+from edar_rl.devices import DeviceLike, fused_optimizer, prepare_device, resolve_device, to_device
+from edar_rl.precision import PrecisionOption, autocast, module_device, resolve_precision
 
 if TYPE_CHECKING:  # typing only: the stage functions import their pieces when called
     from edar_rl.agent import Agent
@@ -133,6 +134,11 @@ def read_scalars(out_dir: str | Path) -> dict[str, list[tuple[int, float]]]:
     return out
 
 
+def _tensors(module: nn.Module):
+    yield from module.parameters()
+    yield from module.buffers()
+
+
 class _Snapshot:
     """A state dict already gathered, behind the ``state_dict()`` that ``save_training_state`` calls."""
 
@@ -182,9 +188,16 @@ class Trainer:
         eval_every: steps between periodic evaluations (0: none).
         precision: ``"fp32"`` (default) or ``"bf16"``: the loss's forward runs under bf16 autocast
             (:mod:`edar_rl.precision`); weights, gradients, optimiser state and the summed loss stay fp32.
+            ``"auto"``: bf16 on a CUDA device, fp32 elsewhere (:func:`~edar_rl.precision.resolve_precision`).
         compile: compile the loss's forward and backward with ``torch.compile`` on the first step
             (:mod:`edar_rl.compilation`; eager if the compiler is unavailable). Costs one compilation
-            per batch shape (about 20 s to 2 min on 2 cores) before it pays.
+            per batch shape (about 20 s to 2 min on 2 cores) before it pays. ``"auto"``: compile on
+            CUDA only (:func:`~edar_rl.compilation.resolve_training_compile`).
+        device: where the steps run (:func:`~edar_rl.devices.resolve_device`): ``model`` (and
+            ``loss_fn`` when it is a module) move there before the first step, and every batch
+            ``next_batch`` returns (a tensor or TensorDict) is copied there from pinned memory, without
+            blocking (:func:`~edar_rl.devices.to_device`). ``None`` (default): wherever ``model`` is.
+            Under DDP/FSDP the wrapping put the model on its rank's device already.
 
     Examples:
         >>> model = torch.nn.Linear(3, 1)
@@ -219,8 +232,9 @@ class Trainer:
         seed: int = 0,
         periodic_eval: Callable[[int], Mapping[str, float]] | None = None,
         eval_every: int = 0,
-        precision: Precision = "fp32",
-        compile: bool = False,
+        precision: PrecisionOption = "fp32",
+        compile: TrainingCompile = False,
+        device: DeviceLike = None,
     ) -> None:
         if steps < 0:
             raise ValueError(f"steps must be >= 0, got {steps}.")
@@ -234,8 +248,17 @@ class Trainer:
         self.loggers, self.tensorboard, self.progress, self.desc = loggers, bool(tensorboard), bool(progress), desc
         self.distributed, self.seed = distributed, int(seed)
         self.periodic_eval, self.eval_every = periodic_eval, int(eval_every)
-        self.precision: Precision = check_precision(precision)
-        self.compile = bool(compile)
+        if device is not None and not (distributed is not None and distributed.is_distributed):
+            target = prepare_device(resolve_device(device))
+            for module in (model, loss_fn):
+                # only what is elsewhere: a TorchRL loss moved across devices re-creates its functional
+                # parameter copies, which would then no longer be the model's
+                if isinstance(module, nn.Module) and any(t.device != target for t in _tensors(module)):
+                    module.to(target)
+        #: where the steps run (the model's device); batches are moved here
+        self.device = module_device(model)
+        self.precision = resolve_precision(precision, self.device)
+        self.compile = resolve_training_compile(compile, self.device)
         self._forward = maybe_compile(self.loss_fn, enabled=self.compile)
 
     def _lr(self) -> float:
@@ -243,8 +266,16 @@ class Trainer:
             return self.scheduler.get_last_lr()[0]
         return float(self.optimizer.param_groups[0]["lr"])
 
+    def step(self, batch: Any) -> dict[str, torch.Tensor]:
+        """One optimisation step on ``batch`` (moved to :attr:`device` first); returns the detached metrics.
+
+        Nothing in it reads a value back to the host: the metrics stay on the device until the loop
+        logs them, every ``log_every`` steps.
+        """
+        return self._update(to_device(batch, self.device))
+
     def _update(self, batch: Any) -> dict[str, torch.Tensor]:
-        with autocast(self.precision, device=module_device(self.model)):
+        with autocast(self.precision, device=self.device):
             out = self._forward(batch)
         # the loss terms are fp32 under autocast (reductions of fp32-promoted differences); float() makes it so
         total = sum(v.float() for k, v in out.items() if k.startswith("loss_"))
@@ -304,7 +335,7 @@ class Trainer:
         bar = tqdm(range(start, self.steps), initial=start, total=self.steps, desc=self.desc,
                    disable=not self.progress or not ctx.is_main)
         for step in bar:
-            metrics = self._update(self.next_batch())
+            metrics = self.step(self.next_batch())
             done = step + 1
             if done % self.log_every == 0 or done == self.steps:
                 metrics = ctx.all_reduce_mean(metrics)
@@ -342,12 +373,14 @@ class MetaWorldPeriodicEval:
         episodes_per_task: episodes per task.
         seed: evaluation seed of episode 0.
         max_episode_steps: env steps per episode.
+        device: where the snapshot's policy runs (:func:`~edar_rl.devices.resolve_device`).
     """
 
     def __init__(self, out_dir: str | Path, *, tasks: Sequence[str], episodes_per_task: int = 2, seed: int = 1000,
-                 max_episode_steps: int = 500) -> None:
+                 max_episode_steps: int = 500, device: DeviceLike = "auto") -> None:
         self.out_dir, self.tasks = Path(out_dir), list(tasks)
         self.episodes_per_task, self.seed, self.max_episode_steps = int(episodes_per_task), int(seed), int(max_episode_steps)
+        self.device = str(resolve_device(device))
 
     def __call__(self, agent: Agent, step: int) -> dict[str, float]:
         from edar_rl.agent import AgentEnvFactory, AgentPolicyFactory
@@ -356,8 +389,8 @@ class MetaWorldPeriodicEval:
         snapshot = self.out_dir / f"step_{step:07d}"
         agent.save_pretrained(snapshot / "agent")
         summary = evaluate_metaworld(
-            AgentEnvFactory(str(snapshot / "agent"), max_episode_steps=self.max_episode_steps),
-            policy_factory=AgentPolicyFactory(str(snapshot / "agent")),
+            AgentEnvFactory(str(snapshot / "agent"), max_episode_steps=self.max_episode_steps, device=self.device),
+            policy_factory=AgentPolicyFactory(str(snapshot / "agent"), device=self.device),
             tasks=self.tasks, episodes_per_task=self.episodes_per_task, seed=self.seed,
             max_steps=self.max_episode_steps // agent.n_exec + 1, num_workers=0, out_dir=snapshot / "eval",
         )
@@ -371,10 +404,12 @@ def _write_summary(out_dir: Path, summary: dict[str, Any]) -> None:
 
 
 def _adamw_cosine(
-    model: nn.Module, *, steps: int, lr: float, final_lr: float, betas: tuple[float, float], weight_decay: float
+    model: nn.Module, *, steps: int, lr: float, final_lr: float, betas: tuple[float, float], weight_decay: float,
+    device: torch.device,
 ) -> tuple[torch.optim.Optimizer, torch.optim.lr_scheduler.LRScheduler]:
-    """Stage 2's optimiser: AdamW with a cosine decay ``lr -> final_lr`` over ``steps``."""
-    optim = torch.optim.AdamW(model.parameters(), lr=float(lr), betas=tuple(betas), weight_decay=float(weight_decay))
+    """Stage 2's optimiser: AdamW with a cosine decay ``lr -> final_lr`` over ``steps`` (fused on CUDA)."""
+    optim = torch.optim.AdamW(model.parameters(), lr=float(lr), betas=tuple(betas), weight_decay=float(weight_decay),
+                              fused=fused_optimizer(device))
     return optim, torch.optim.lr_scheduler.CosineAnnealingLR(optim, T_max=int(steps), eta_min=float(final_lr))
 
 
@@ -398,8 +433,9 @@ def train_edar(
     tensorboard: bool = False,
     progress: bool = True,
     metadata: dict[str, Any] | None = None,
-    precision: Precision = "fp32",
-    compile: bool = False,
+    precision: PrecisionOption = "fp32",
+    compile: TrainingCompile = False,
+    device: DeviceLike = "auto",
 ) -> dict[str, Any]:
     """Stage 1: train ``edar`` on ``dataset`` with :class:`~edar_rl.objectives.EDARLoss`, save it to ``out_dir/edar``.
 
@@ -423,7 +459,10 @@ def train_edar(
         distributed: the torchrun job's context (default: one process).
         log_every / checkpoint_every / tensorboard / progress: see :class:`Trainer`.
         metadata: extra checkpoint metadata (e.g. the recipe's config as ``train_config``).
-        precision / compile: bf16 autocast and ``torch.compile`` of the step, see :class:`Trainer`.
+        precision / compile: bf16 autocast and ``torch.compile`` of the step, see :class:`Trainer`
+            (``"auto"``: both on CUDA, neither on the CPU).
+        device: where EDAR trains (``"auto"``: the GPU when there is one; see :mod:`edar_rl.devices`);
+            ``edar`` is moved there and stays there. Under torchrun the ``distributed`` context's device.
 
     Returns:
         ``{"edar_dir", "steps", "train/...", "time/seconds"}`` (also ``out_dir/summary.json``).
@@ -434,26 +473,28 @@ def train_edar(
     from edar_rl.objectives import EDARLoss, make_edar_optimizer
 
     dctx = distributed or D.DistributedContext()
+    device = _training_device(dctx, device)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
+    edar.to(device)
     loss_fn = EDARLoss(edar, effect_weight=float(effect_weight), latent_noise=float(latent_noise))
     # Wrapped before the optimiser is built (FSDP replaces the parameters); same init on every rank.
     train_loss = D.wrap_model(loss_fn, dctx.strategy, context=dctx)
     if dctx.rank > 0:
         torch.manual_seed(D.rank_seed(int(seed), dctx.rank))
+    # the fused kernel exists for CPU and CUDA parameters only (the device tests run on "meta")
     optim, sched = make_edar_optimizer(edar, total_steps=int(steps), lr=float(lr), final_lr=float(final_lr),
-                                       betas=tuple(betas))
+                                       betas=tuple(betas), fused=device.type in ("cpu", "cuda"))
     gen = torch.Generator().manual_seed(D.rank_seed(int(seed), dctx.rank))
 
-    def next_batch():
-        batch = sample_batch(dataset, context, int(batch_size), gen)
-        return batch if dctx.device.type == "cpu" else batch.to(dctx.device)
+    def next_batch():  # drawn on the CPU; the Trainer copies it to the device
+        return sample_batch(dataset, context, int(batch_size), gen)
 
     last = Trainer(
         model=edar, loss_fn=train_loss, optimizer=optim, scheduler=sched, next_batch=next_batch, steps=int(steps),
         out_dir=out_dir, generators={"data": gen}, log_every=log_every, checkpoint_every=checkpoint_every,
         tensorboard=tensorboard, progress=progress, desc="train-edar", distributed=dctx, seed=int(seed),
-        precision=precision, compile=compile,
+        precision=precision, compile=compile, device=device,
     ).train()
     final = D.export_module(edar, dctx, lambda: EDAR(edar.config))
     summary = {"edar_dir": str(out_dir / "edar"), "steps": int(steps), **last}
@@ -473,6 +514,11 @@ def train_edar(
     _write_summary(out_dir, summary)
     D.barrier()
     return summary
+
+
+def _training_device(dctx: DistributedContext, device: DeviceLike) -> torch.device:
+    # a torchrun job's rank has its device from init_distributed; one process resolves the option
+    return dctx.device if dctx.is_distributed else prepare_device(resolve_device(device))
 
 
 def _latent_targets(dataset, context, edar, steps: int, batch_size: int, max_bytes: int = 1 << 30):
@@ -521,9 +567,10 @@ def train_policy(
     checkpoint_every: int = 500,
     tensorboard: bool = False,
     progress: bool = True,
-    precision: Precision = "fp32",
-    compile: bool = False,
+    precision: PrecisionOption = "fp32",
+    compile: TrainingCompile = False,
     time_sampling: str = "uniform",
+    device: DeviceLike = "auto",
 ) -> dict[str, Any]:
     """Stage 2: train the flow-matching policy (EDAR frozen) or a baseline interface; save the agent.
 
@@ -560,6 +607,10 @@ def train_policy(
         precision / compile: bf16 autocast and ``torch.compile`` of the step, see :class:`Trainer`.
         time_sampling: the flow-matching time law, ``"uniform"`` (the paper's) or ``"beta"`` (pi0's), see
             :class:`~edar_rl.objectives.FlowMatchingLoss`.
+        device: where the policy trains (``"auto"``: the GPU when there is one; see :mod:`edar_rl.devices`).
+            The frozen ``edar`` moves there too, with the instruction table and the latent-target table;
+            the target statistics are fitted from a sample encoded there. Under torchrun the
+            ``distributed`` context's device.
 
     Returns:
         ``{"agent_dir", "interface", "steps", "train/...", "time/seconds"}`` (also
@@ -579,6 +630,7 @@ def train_policy(
     from edar_rl.policies.instruction import make_instruction_encoder
 
     dctx = distributed or D.DistributedContext()
+    device = _training_device(dctx, device)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     action_dim = dataset.normalizer.features["action"].dim
@@ -591,10 +643,10 @@ def train_policy(
             f"gives {dataset.chunk_size}x{action_dim}; use the same chunk size or retrain EDAR."
         )
     if edar is not None:
-        edar = edar.eval().requires_grad_(False)
+        edar = edar.eval().requires_grad_(False).to(device)
     instruction = dict(instruction or _DEFAULT_INSTRUCTION)
     table = make_instruction_encoder(**instruction).encode(list(dataset.instructions)).float()  # (tasks, E)
-    targets = TargetBuilder(interface, edar, table)
+    targets = TargetBuilder(interface, edar, table.to(device))
 
     n_ctx, d_ctx = context_shape(dataset, context)
     tokens, token_dim = ((dataset.chunk_size, action_dim) if interface == "raw_chunk"
@@ -608,9 +660,9 @@ def train_policy(
     def build() -> LatentFlowPolicy:
         return LatentFlowPolicy(config, interface=interface, num_inference_steps=int(num_inference_steps))
 
-    policy = build()
+    policy = build().to(device)
     gen = torch.Generator().manual_seed(int(seed) + 1)
-    fit = targets(sample_batch(dataset, context, int(stats_samples), gen))
+    fit = targets(to_device(sample_batch(dataset, context, int(stats_samples), gen), device))
     policy.fit_target_statistics(fit.get(targets.key), per_token=target_statistics == "per_coordinate")
 
     loss_fn = FlowMatchingLoss(policy, time_sampling=time_sampling)
@@ -621,22 +673,17 @@ def train_policy(
     if dctx.rank > 0:
         torch.manual_seed(D.rank_seed(int(seed), dctx.rank))
         gen.manual_seed(D.rank_seed(int(seed) + 1, dctx.rank))
-    if dctx.device.type != "cpu":
-        targets.table = table.to(dctx.device)
-        if edar is not None:
-            edar.to(dctx.device)
-    # built where EDAR now is (the training device), for the training batches; the statistics above
-    # were fitted from batches encoded on the CPU
+    # built where EDAR is (the training device), for the training batches
     targets.latent_table = _latent_targets(dataset, context, edar, steps, batch_size)
-    optim, sched = _adamw_cosine(policy, steps=steps, lr=lr, final_lr=final_lr, betas=betas, weight_decay=weight_decay)
+    optim, sched = _adamw_cosine(policy, steps=steps, lr=lr, final_lr=final_lr, betas=betas, weight_decay=weight_decay,
+                                 device=device)
 
     def make_agent(p: nn.Module) -> Agent:
         return Agent(p, edar, context=context, normalization=dataset.normalizer, instruction=instruction,
                      n_exec=int(n_exec), chunk_size=dataset.chunk_size, action_dim=action_dim)
 
-    def next_batch():
-        batch = sample_batch(dataset, context, int(batch_size), gen)
-        return targets(batch if dctx.device.type == "cpu" else batch.to(dctx.device))
+    def next_batch():  # the targets are looked up (or encoded) on the device, where their tables are
+        return targets(to_device(sample_batch(dataset, context, int(batch_size), gen), device))
 
     def evaluate(step: int) -> Mapping[str, float]:
         return periodic_eval(make_agent(policy), step)
@@ -647,7 +694,7 @@ def train_policy(
         checkpoint_every=checkpoint_every, tensorboard=tensorboard, progress=progress,
         desc=f"train-policy[{interface}]", distributed=dctx, seed=int(seed),
         periodic_eval=evaluate if periodic_eval is not None and eval_every > 0 else None, eval_every=eval_every,
-        precision=precision, compile=compile,
+        precision=precision, compile=compile, device=device,
     ).train()
     policy = D.export_module(policy, dctx, build)
     summary = {"agent_dir": str(out_dir / "agent"), "interface": interface, "steps": int(steps), **last}
@@ -680,6 +727,7 @@ def train_mlp(
     checkpoint_every: int = 500,
     tensorboard: bool = False,
     progress: bool = True,
+    device: DeviceLike = "auto",
 ) -> dict[str, Any]:
     """The MLP peer: chunked behaviour cloning with TorchRL's ``BCLoss`` (MSE over valid chunk steps).
 
@@ -693,6 +741,7 @@ def train_mlp(
         hidden_dim / depth: the MLP's hidden width and number of hidden layers.
         steps / batch_size / lr / final_lr / betas / weight_decay / seed: as in :func:`train_policy`.
         log_every / checkpoint_every / tensorboard / progress: see :class:`Trainer`.
+        device: where the MLP trains (``"auto"``: the GPU when there is one), with its instruction table.
 
     Returns:
         ``{"agent_dir", "interface": "mlp", "steps", "train/loss_bc", ...}`` (also ``out_dir/summary.json``).
@@ -704,25 +753,28 @@ def train_mlp(
     from edar_rl.policies.instruction import make_instruction_encoder
     from edar_rl.policies.mlp import MLPChunkActor, MLPChunkPolicy
 
+    device = prepare_device(resolve_device(device))
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     action_dim = dataset.normalizer.features["action"].dim
     instruction = dict(instruction or _DEFAULT_INSTRUCTION)
     table = make_instruction_encoder(**instruction).encode(list(dataset.instructions)).float()
-    targets = TargetBuilder("raw_chunk", None, table)  # adds the instruction embedding only
+    targets = TargetBuilder("raw_chunk", None, table.to(device))  # adds the instruction embedding only
     policy = MLPChunkPolicy(context.policy_state_dim(dataset.normalizer.features["state"].dim), context_shape(dataset, context),
-                            table.shape[-1], dataset.chunk_size, action_dim, hidden_dim=hidden_dim, depth=depth)
+                            table.shape[-1], dataset.chunk_size, action_dim, hidden_dim=hidden_dim,
+                            depth=depth).to(device)
     loss_fn = BCLoss(MLPChunkActor(policy, state_key=K.STATE_NORM_KEY), loss_function="mse")
     # mean over the valid (step, action) elements: the padded steps past an episode's end are not targets
     loss_fn.set_keys(action=K.ACTION_CHUNK_KEY, pad_mask=K.ACTION_IS_PAD_KEY)
-    optim, sched = _adamw_cosine(policy, steps=steps, lr=lr, final_lr=final_lr, betas=betas, weight_decay=weight_decay)
+    optim, sched = _adamw_cosine(policy, steps=steps, lr=lr, final_lr=final_lr, betas=betas, weight_decay=weight_decay,
+                                 device=device)
     gen = torch.Generator().manual_seed(int(seed) + 1)
     last = Trainer(
         model=policy, loss_fn=loss_fn, optimizer=optim, scheduler=sched,
-        next_batch=lambda: targets(sample_batch(dataset, context, int(batch_size), gen)), steps=int(steps),
-        out_dir=out_dir, generators={"data": gen}, grad_clip=1.0, log_every=log_every,
+        next_batch=lambda: targets(to_device(sample_batch(dataset, context, int(batch_size), gen), device)),
+        steps=int(steps), out_dir=out_dir, generators={"data": gen}, grad_clip=1.0, log_every=log_every,
         checkpoint_every=checkpoint_every, tensorboard=tensorboard, progress=progress, desc="train-mlp",
-        seed=int(seed),
+        seed=int(seed), device=device,
     ).train()
     agent = MLPAgent(policy, None, context=context, normalization=dataset.normalizer, instruction=instruction,
                      n_exec=int(n_exec), chunk_size=dataset.chunk_size, action_dim=action_dim)

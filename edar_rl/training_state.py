@@ -2,14 +2,18 @@
 
 A training run that is killed resumes from its last state and continues
 *identically* to an uninterrupted run: the state holds every source of
-randomness the loop uses (torch's global generator and the named generators
-passed in, e.g. the data sampler's). Tensors go to safetensors; the optimiser's
+randomness the loop uses (torch's global generator, the current CUDA device's
+generator when CUDA is in use, and the named generators passed in, e.g. the
+data sampler's). Tensors are saved from wherever they live and load onto the
+model's device: a state written on a GPU resumes on a CPU-only machine and the
+reverse (only bit-identity across devices is lost). Tensors go to safetensors; the optimiser's
 param groups, the scheduler state and the step go to JSON.
 """
 
 from __future__ import annotations
 
 import json
+import logging
 import os
 from pathlib import Path
 from typing import Any
@@ -20,6 +24,8 @@ from safetensors.torch import load_file, save_file
 from edar_rl.checkpoint import CheckpointError, atomic_write_json
 
 __all__ = ["save_training_state", "load_training_state", "TRAINING_STATE_DIR"]
+
+logger = logging.getLogger(__name__)
 
 TRAINING_STATE_DIR = "training_state"
 _TENSORS = "state.safetensors"
@@ -67,6 +73,9 @@ def save_training_state(
     optim_tensors, optim_info = _flatten_optimizer(optimizer)
     tensors.update(optim_tensors)
     tensors["rng/torch"] = torch.get_rng_state()
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        # the noise of a GPU step (flow times, Z_0) comes from the current device's generator
+        tensors["rng/cuda"] = torch.cuda.get_rng_state()
     for name, gen in (generators or {}).items():
         tensors[f"rng/{name}"] = gen.get_state()
     tmp = path / f".{_TENSORS}.tmp"
@@ -118,6 +127,12 @@ def load_training_state(
     if scheduler is not None and info.get("scheduler") is not None:
         scheduler.load_state_dict(info["scheduler"])
     torch.set_rng_state(tensors["rng/torch"])
+    if "rng/cuda" in tensors:
+        if torch.cuda.is_available():
+            torch.cuda.set_rng_state(tensors["rng/cuda"])
+        else:
+            logger.info("Training state in %s was saved on a GPU: resuming on the CPU (its CUDA generator is unused).",
+                        path)
     for name, gen in (generators or {}).items():
         if f"rng/{name}" not in tensors:
             raise CheckpointError(f"Training state in {path} has no state for generator {name!r}.")

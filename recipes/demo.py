@@ -38,8 +38,8 @@ logger = logging.getLogger(__name__)
 
 
 def _step_cfg(cfg: DictConfig, **sections: Any) -> DictConfig:
-    base = {k: to_container(cfg)[k] for k in ("seed", "logger", "context", "data", "model", "optim", "policy",
-                                               "policy_optim")}
+    base = {k: to_container(cfg)[k] for k in ("seed", "device", "logger", "context", "data", "model", "optim",
+                                               "policy", "policy_optim")}
     return OmegaConf.create({**base, **sections})
 
 
@@ -144,7 +144,7 @@ def main(cfg: DictConfig) -> dict[str, Any]:
     videos: dict[str, Path] = {}
     for name, agent_dir in agents.items():
         ev = {**c["eval"], "agent_dir": agent_dir, "tasks": tasks, "seed": c["eval"].get("seed", 1000),
-              "out_dir": str(Path(agent_dir).parent / "eval")}
+              "out_dir": str(Path(agent_dir).parent / "eval"), "device": c["device"]}
         if c.get("videos", True):
             ev["video_episodes"] = [[tasks[0], 0]]
         summary = evaluate.main(OmegaConf.create(ev))

@@ -6,6 +6,7 @@ Command::
     edar-rl evaluate agent_dir=... video_episodes=2                       # film episodes 0, 1 of each task
     edar-rl evaluate agent_dir=... "video_episodes=[[reach-v3,4]]"        # or chosen (task, episode) pairs
     edar-rl evaluate agent_dir=... backend=ray num_workers=16 ray_address=auto   # on a Ray cluster
+    edar-rl evaluate agent_dir=... device=cpu                             # policies on the CPU (auto: the GPU, shared by the workers)
     edar-rl evaluate benchmark=libero agent_dir=... "libero.suites=[libero_spatial]" "libero.task_ids=[0]"
     edar-rl evaluate benchmark=calvin agent_dir=... calvin.dataset_dir=task_D_D calvin.num_chains=10
 
@@ -28,6 +29,7 @@ from omegaconf import DictConfig
 
 from edar_rl.agent import AgentEnvFactory, AgentPolicyFactory, load_agent_cached
 from edar_rl.compilation import CompileMode, check_compile
+from edar_rl.devices import check_device_name
 from edar_rl.errors import ConfigError, UserFileNotFoundError
 from edar_rl.eval.metaworld import evaluate_metaworld
 
@@ -89,9 +91,12 @@ def main(cfg: DictConfig) -> dict[str, Any]:
                                     hint="pass the `agent` folder of train-policy (or of a finetune run)")
     benchmark = str(cfg.get("benchmark", "metaworld"))
     _require_simulator(benchmark)
-    # inference options of the run (not of the agent): bf16 autocast and compilation of sampling and decoding
-    options = {"precision": str(cfg.get("precision", "fp32")), "compile": compile_option(cfg.get("compile", False))}
-    agent = load_agent_cached(agent_dir, None, **options)  # fail here, not in a worker, if the folder is wrong
+    # inference options of the run (not of the agent): bf16 autocast and compilation of sampling and decoding,
+    # and where the workers' policies run (the simulators stay on the CPU)
+    options = {"precision": str(cfg.get("precision", "fp32")), "compile": compile_option(cfg.get("compile", False)),
+               "device": check_device_name(cfg.get("device", "auto"))}
+    # fail here, not in a worker, if the folder (or the device) is wrong
+    agent = load_agent_cached(agent_dir, None, **options)
     if benchmark in ("libero", "calvin"):
         return _evaluate_other(benchmark, cfg, agent, agent_dir, options)
     from edar_rl.envs.libs.metaworld_tasks import resolve_tasks

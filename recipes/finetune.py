@@ -70,7 +70,8 @@ def _rollouts(cfg: DictConfig, agent: Agent, out_dir: Path):
 def _evaluate(cfg: DictConfig, agent_dir: Path, out_dir: Path) -> dict[str, Any]:
     from . import evaluate
 
-    ev = {**to_container(cfg.eval), "agent_dir": str(agent_dir), "out_dir": str(out_dir)}
+    ev = {**to_container(cfg.eval), "agent_dir": str(agent_dir), "out_dir": str(out_dir),
+          "device": cfg.get("device", "auto")}
     ev.pop("enabled", None)
     summary = evaluate.main(OmegaConf.create(ev))
     return {k: v for k, v in summary.items() if k != "episodes"}
@@ -94,7 +95,7 @@ def main(cfg: DictConfig) -> dict[str, Any]:
     if float(cfg.demo_ratio) > 0 and not cfg.data.get("dir"):
         raise ConfigError("demo_ratio > 0 needs data.dir=", hint="pass the demonstrations the agent was trained on, "
                           "or demo_ratio=0", key="data.dir")
-    agent = Agent.from_pretrained(agent_dir)
+    agent = Agent.from_pretrained(agent_dir, device=cfg.get("device", "auto"))
     buffer, manifest = _rollouts(cfg, agent, out_dir)
     o = cfg.optim
     summary = finetune_from_rollouts(
@@ -103,6 +104,7 @@ def main(cfg: DictConfig) -> dict[str, Any]:
         steps=int(o.steps), batch_size=int(o.batch_size), lr=float(o.lr), final_lr=float(o.final_lr),
         critic_lr=float(o.critic_lr), betas=tuple(o.betas), weight_decay=float(o.weight_decay),
         awr=AWROptions(**to_container(cfg.awr)), source_dir=agent_dir, **logger_kwargs(cfg.logger),
+        device=agent.device,
     )
     if bool(cfg.eval.get("enabled", False)):
         summary["eval"] = {

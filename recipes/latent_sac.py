@@ -43,7 +43,8 @@ def main(cfg: DictConfig) -> dict[str, Any]:
     if not agent_dir.exists():
         raise UserFileNotFoundError(f"agent_dir={agent_dir} does not exist",
                                     hint="pass the `agent` folder of train-policy")
-    agent = Agent.from_pretrained(agent_dir)
+    device = cfg.get("device", "auto")
+    agent = Agent.from_pretrained(agent_dir, device=device)
     c = OmegaConf.to_container(cfg.latent_sac, resolve=True)
     ev = cfg.eval
     out_dir = Path(cfg.out_dir)
@@ -52,7 +53,7 @@ def main(cfg: DictConfig) -> dict[str, Any]:
         summary = train_metaworld_sac(
             task, out_dir=out_dir / task, agent=agent, eval_episodes=int(ev.episodes_per_task),
             eval_seed=int(ev.seed), max_episode_steps=int(ev.max_episode_steps), seed=int(cfg.seed),
-            tensorboard=bool(cfg.logger.get("tensorboard", False)), **c,
+            tensorboard=bool(cfg.logger.get("tensorboard", False)), device=device, **c,
         )
         per_task[task] = summary
         logger.info("%s: success %.2f -> %.2f in %d env steps", task, summary["start"]["success_rate"],

@@ -33,14 +33,14 @@ from edar_rl.errors import ConfigError
 from edar_rl.modules import EDAR
 from edar_rl.trainer import MetaWorldPeriodicEval, seed_everything, train_policy
 
-from .utils import logger_kwargs, make_context_spec, make_instruction_config, to_container
+from .utils import logger_kwargs, make_context_spec, make_instruction_config, to_container, training_options
 
 logger = logging.getLogger(__name__)
 
 
 def main(cfg: DictConfig) -> dict[str, Any]:
     """Train the stage-2 policy; ``distributed=ddp|fsdp`` under torchrun as in ``train_edar``."""
-    dctx = D.init_distributed(str(cfg.get("distributed", "none")))
+    dctx = D.init_distributed(str(cfg.get("distributed", "none")), device=cfg.get("device", "auto"))
     seed_everything(int(cfg.seed))
     interface = str(cfg.policy.interface)
     edar = None
@@ -49,7 +49,7 @@ def main(cfg: DictConfig) -> dict[str, Any]:
             raise ConfigError(f"policy.interface={interface} needs edar_dir=",
                               hint="pass the stage-1 output (e.g. edar_dir=runs/edar/edar), or policy.interface=raw_chunk",
                               key="edar_dir")
-        edar = EDAR.from_pretrained(cfg.edar_dir).eval().requires_grad_(False)
+        edar = EDAR.from_pretrained(cfg.edar_dir).eval().requires_grad_(False)  # train_policy moves it
         spec = ContextSpec.from_dict(edar.metadata["context"])
         # state_extra shapes only the policy's state input (EDAR never reads it): stage 2's config decides
         spec = dataclasses.replace(spec, state_extra=make_context_spec(cfg.context).state_extra)
@@ -58,7 +58,8 @@ def main(cfg: DictConfig) -> dict[str, Any]:
     else:
         spec = make_context_spec(cfg.context, cfg.data.dir)
     ds = make_chunk_dataset(cfg.data.dir, spec, chunk_size=int(cfg.data.chunk_size), seed=int(cfg.seed),
-                            cache_root=cfg.data.get("cache_dir"), progress=bool(cfg.logger.progress))
+                            cache_root=cfg.data.get("cache_dir"), progress=bool(cfg.logger.progress),
+                            device=dctx.device)
     p, o = cfg.policy, cfg.policy_optim
     ev = to_container(cfg.get("periodic_eval") or {})
     periodic = None
@@ -66,7 +67,7 @@ def main(cfg: DictConfig) -> dict[str, Any]:
         periodic = MetaWorldPeriodicEval(
             Path(cfg.out_dir) / "periodic_eval", tasks=list(ev.get("tasks") or ds.meta.tasks),
             episodes_per_task=int(ev.get("episodes_per_task", 2)), seed=int(ev.get("seed", 1000)),
-            max_episode_steps=int(ev.get("max_episode_steps", 500)),
+            max_episode_steps=int(ev.get("max_episode_steps", 500)), device=dctx.device,
         )
     # the attention layout and size overrides of the preset, e.g. {hidden_dim: 64}
     backbone = {"attention": str(p.get("attention", "prefix")), "conditioning": str(p.get("conditioning", "tokens")),
@@ -79,6 +80,6 @@ def main(cfg: DictConfig) -> dict[str, Any]:
         stats_samples=int(p.get("stats_samples", 4096)),
         target_statistics=str(p.get("target_statistics", "per_dimension")), seed=int(cfg.seed), distributed=dctx,
         periodic_eval=periodic, eval_every=int(ev.get("every", 0)), **logger_kwargs(cfg.logger),
-        precision=str(o.get("precision", "fp32")), compile=bool(o.get("compile", False)),
+        **training_options(o, key="policy_optim"), device=dctx.device,
         time_sampling=str(p.get("time_sampling", "uniform")),
     )

@@ -12,7 +12,9 @@ from typing import Any
 
 from omegaconf import DictConfig, OmegaConf
 
+from edar_rl.compilation import TrainingCompile
 from edar_rl.context import ContextSpec
+from edar_rl.errors import ConfigError
 from edar_rl.modules import EDAR, EDARConfig
 
 __all__ = [
@@ -21,6 +23,7 @@ __all__ = [
     "make_edar",
     "make_instruction_config",
     "logger_kwargs",
+    "training_options",
     "read_json",
     "write_json",
 ]
@@ -64,6 +67,22 @@ def logger_kwargs(logger_cfg: DictConfig) -> dict[str, Any]:
         "tensorboard": bool(logger_cfg.tensorboard),
         "progress": bool(logger_cfg.progress),
     }
+
+
+def training_options(optim_cfg: DictConfig, *, key: str = "optim") -> dict[str, Any]:
+    """An ``optim`` section's ``precision`` / ``compile`` as the training functions' keyword arguments.
+
+    ``precision``: ``fp32``, ``bf16`` or ``auto`` (bf16 on CUDA); ``compile``: ``false``, ``true`` or ``auto``
+    (compile on CUDA). Both ``auto`` in the ``+paper=...`` recipes, which are GPU recipes.
+
+    Raises:
+        ConfigError: a ``compile`` value that is none of the three (the precision is checked with the config).
+    """
+    compile: TrainingCompile = optim_cfg.get("compile", False)
+    if not (isinstance(compile, bool) or compile == "auto"):
+        raise ConfigError(f"{key}.compile={compile!r} is not a compile option", key=f"{key}.compile",
+                          hint="write false, true (torch.compile the step) or auto (compile on CUDA only)")
+    return {"precision": str(optim_cfg.get("precision", "fp32")), "compile": compile}
 
 
 def write_json(path: str | Path, obj: Any) -> None:

@@ -48,3 +48,45 @@ def test_simulator_extras_carry_what_their_features_import():
     for extra in ("metaworld", "libero", "calvin"):
         assert "imageio" in names(extra) or (extra == "metaworld" and "metaworld" in names(extra)), extra
     assert "h5py" in names("libero")  # LIBERO's original HDF5 demonstrations
+
+
+def test_torch_range_and_the_api_its_lower_end_must_have():
+    """``torch>=2.11,<2.14`` (GPU machines keep the CUDA build they carry); the torch API the code uses exists.
+
+    Every attribute below is one edar_rl calls outside torch's long-stable core; each was found in the sources
+    of the torch 2.11.0 wheel (its Python files, inspected 2026-12-22: the AOTInductor package loader with
+    ``load_constants(..., user_managed=)`` / ``get_call_spec`` / ``boxed_run``, FSDP2's public ``fully_shard``,
+    the inductor options of ``edar_rl.compilation``, the CPU-capability probes, the fused optimisers' CPU and
+    CUDA support). The range's upper end is the newest torch tested (the CPU pin of ``run.sh``).
+    """
+    import importlib
+
+    import torch
+
+    deps = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["dependencies"]
+    (spec,) = [d for d in deps if d.startswith("torch") and not d.startswith("torchrl")]
+    assert spec == "torch>=2.11,<2.14", spec
+    version = tuple(int(x) for x in torch.__version__.split("+")[0].split(".")[:2])
+    assert (2, 11) <= version < (2, 14), torch.__version__
+    assert 'pip install -q "torch==2.13.0"' in (ROOT / "run.sh").read_text()  # the CPU pin stays on the pip line
+    for module, names in {
+        "torch._inductor": ["aoti_compile_and_package", "aoti_load_package"],
+        "torch.export": ["export"],
+        "torch.utils._pytree": ["treespec_loads"],
+        "torch.distributed.fsdp": ["fully_shard"],
+        "torch.distributed.checkpoint.state_dict": ["StateDictOptions", "get_model_state_dict",
+                                                    "set_model_state_dict", "get_optimizer_state_dict"],
+        "torch.utils.flop_counter": ["FlopCounterMode"],
+        "torch": ["set_float32_matmul_precision", "get_default_device", "compile"],
+        "torch.cuda": ["is_bf16_supported", "get_rng_state", "set_rng_state"],
+    }.items():
+        mod = importlib.import_module(module)
+        assert all(hasattr(mod, n) for n in names), (module, [n for n in names if not hasattr(mod, n)])
+    from torch._inductor import config
+
+    for option in ("cpp_wrapper", "freezing", "max_autotune", "max_autotune_gemm_backends",
+                   "autotune_num_choices_displayed", "max_autotune_report_choices_stats"):
+        assert hasattr(config, option), option
+    from torch.utils._foreach_utils import _get_fused_kernels_supported_devices
+
+    assert {"cpu", "cuda"} <= set(_get_fused_kernels_supported_devices())

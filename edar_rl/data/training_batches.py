@@ -15,6 +15,7 @@ context tokens of training are those the agent's env produces:
 
 from __future__ import annotations
 
+import copy
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -25,6 +26,8 @@ from edar_rl import keys as K
 from edar_rl.context import ContextSpec, check_context, feature_cache_dir, prepare_context
 from edar_rl.data.chunks import ChunkDataset
 from edar_rl.data.format import EdarDataset
+from edar_rl.devices import DeviceLike, resolve_device
+from edar_rl.precision import module_device
 from edar_rl.vision import build_feature_cache
 
 if TYPE_CHECKING:
@@ -48,6 +51,7 @@ def make_chunk_dataset(
     cache_dir: str | Path | None = None,
     cache_root: str | Path | None = None,
     progress: bool = True,
+    device: DeviceLike = "auto",
 ) -> ChunkDataset:
     """A normalising chunk sampler over ``data_dir`` whose context matches ``spec``.
 
@@ -65,6 +69,10 @@ def make_chunk_dataset(
         cache_root: the root of the caches when ``cache_dir`` is not given (default
             :func:`~edar_rl.context.default_cache_root`: ``$EDAR_CACHE_DIR`` or ``~/.cache/edar_rl/features``).
         progress: show the cache build's progress bar.
+        device: where a feature cache is encoded when it has to be built (``"auto"``: the GPU when there is
+            one; :func:`~edar_rl.devices.resolve_device`). A copy of the spec's encoder goes there: the
+            spec's own stays where it is. The tokens are stored on disk either way, and the batches are
+            drawn on the CPU.
 
     Returns:
         a :class:`~edar_rl.data.ChunkDataset`.
@@ -77,8 +85,17 @@ def make_chunk_dataset(
     if spec.kind == "sim_state":
         return ChunkDataset(dataset, chunk_size=chunk_size, context="sim_state", seed=seed)
     cache_dir = Path(cache_dir) if cache_dir else feature_cache_dir(data_dir, spec, root=cache_root)
-    cache = build_feature_cache(dataset.frames, spec.image_encoder, cache_dir, progress=progress)
+    cache = build_feature_cache(dataset.frames, _encoder_on(spec.image_encoder, resolve_device(device)), cache_dir,
+                                progress=progress)
     return ChunkDataset(dataset, chunk_size=chunk_size, context="tokens", token_cache=cache.tokens, seed=seed)
+
+
+def _encoder_on(encoder: torch.nn.Module, device: torch.device) -> torch.nn.Module:
+    # the cache's identity (weights hash) is computed here, once, before the copy moves
+    if module_device(encoder) == device:
+        return encoder
+    encoder.identity  # noqa: B018 - fills the identity cache the copy inherits
+    return copy.deepcopy(encoder).to(device)
 
 
 def sample_batch(

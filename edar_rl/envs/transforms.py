@@ -83,6 +83,7 @@ from edar_rl.compilation import (
     check_compile,
     compiled_cache,
 )
+from edar_rl.devices import DeviceLike, resolve_device
 from edar_rl.precision import Precision, autocast, check_precision
 from edar_rl.keys import (
     ACTION_CHUNK_KEY,
@@ -680,6 +681,10 @@ class LatentActionTransform(_ChunkInterfaceTransform):
             ``torch.compile``, then eager, where that is unavailable), which also checks and
             un-normalises the chunk: ~25 s to compile per batch size on a 2-core CPU, the fastest
             calls (long collection runs, deployment).
+        device: moves ``edar`` there (:func:`~edar_rl.devices.resolve_device`: ``"auto"``, ``"cpu"``,
+            ``"cuda"``, ``"cuda:N"``); ``None`` (default) decodes wherever ``edar`` is. The latents are
+            copied to EDAR's device for the decode and the actions back to the env's device, so a GPU
+            decoder serves a CPU simulator.
 
     Examples:
         >>> from edar_rl.modules import EDAR, EDARConfig
@@ -711,10 +716,13 @@ class LatentActionTransform(_ChunkInterfaceTransform):
         render_inner_steps: bool = False,
         precision: Precision = "fp32",
         compile: CompileMode = False,
+        device: DeviceLike = None,
     ) -> None:
         init_kwargs = {k: v for k, v in locals().items() if k not in ("self", "__class__")}
         check_precision(precision)
         check_compile(compile)
+        if device is not None:
+            edar.to(resolve_device(device))
         cfg = edar.config
         if not 1 <= n_exec <= cfg.chunk_size:
             raise ValueError(f"n_exec must be in [1, chunk_size={cfg.chunk_size}], got {n_exec}.")

@@ -27,6 +27,11 @@ Ray), and guarantees:
   finished results stay on disk, so rerunning resumes) or the failure is
   recorded in the item's line with an ``"error"`` field (``on_error="record"``).
 
+Devices: the simulators run on the CPU; a policy factory puts its policy where it was asked to
+(:class:`~edar_rl.agent.AgentPolicyFactory`'s ``device``). The workers of one GPU share it, each with
+its own CUDA context (spawned processes: CUDA does not survive a fork); on several GPUs worker ``i``
+uses GPU ``i % count`` (:func:`~edar_rl.devices.assign_worker_gpu`).
+
 How policies reach workers: pass ``policy_factory``, a **picklable** callable
 ``policy_factory(task) -> policy`` (a module-level function, a
 :func:`functools.partial`, or an instance of a module-level class — e.g. one
@@ -196,7 +201,10 @@ class _WorkerState:
 
 
 def _worker_main(worker_id: int, job: _Job, inbox, outbox) -> None:
+    from edar_rl.devices import assign_worker_gpu
+
     torch.set_num_threads(1)  # one core per worker: N workers must not oversubscribe N cores
+    assign_worker_gpu(worker_id)  # several GPUs: "cuda" in this worker is GPU worker_id % count
     state = _WorkerState(job)
     while True:
         spec = inbox.get()

@@ -74,6 +74,7 @@ from torchrl.objectives import SACLoss, SoftUpdate, ValueEstimators
 
 from edar_rl import keys as K
 from edar_rl.checkpoint import CheckpointError, atomic_write_json, load_checkpoint, save_checkpoint
+from edar_rl.devices import DeviceLike, collector_devices, prepare_device, resolve_device, to_device
 from edar_rl.errors import missing_key_error
 from edar_rl.finetune.rollouts import make_rollout_buffer
 from edar_rl.training_state import load_training_state, save_training_state
@@ -463,7 +464,8 @@ class EpisodeEvaluator:
             env = self.env_factory(episode)
             try:
                 with set_exploration_type(ExplorationType.DETERMINISTIC):
-                    td = env.rollout(self.max_steps, actor, break_when_any_done=True)
+                    # the actor may sit on a GPU, the simulator on the CPU
+                    td = env.rollout(self.max_steps, actor, break_when_any_done=True, auto_cast_to_device=True)
             finally:
                 env.close()
             successes.append(float(td.get(_next(self.success_key)).any()))
@@ -560,6 +562,10 @@ class LatentSACTrainer:
             every ``eval_every`` env steps (at the next episode end) and at the end; logged under ``eval/``.
         tensorboard: also log to TensorBoard (``out_dir/tensorboard``); CSV is always written.
         log_every: updates between ``train/`` log rows.
+        device: where the actor, the critics and the updates run (``"auto"``: the GPU when there is one;
+            :func:`~edar_rl.devices.resolve_device`). The simulator and the replay buffer stay on the CPU:
+            the collector carries each observation to the actor's device and its action back, and every
+            replay sample is copied to the device for its update.
 
     Examples:
         >>> trainer = LatentSACTrainer(AgentSteeringEnvFactory(agent, "reach-v3"), out_dir="runs/lsac",  # doctest: +SKIP
@@ -594,6 +600,7 @@ class LatentSACTrainer:
         evaluator: Callable[[Any], dict[str, float]] | None = None,
         tensorboard: bool = False,
         log_every: int = 100,
+        device: DeviceLike = "auto",
     ) -> None:
         if utd_ratio < 1 or batch_size < 1 or learning_starts < 1:
             raise ValueError(f"utd_ratio, batch_size and learning_starts must be >= 1, got {utd_ratio}, {batch_size}, "
@@ -643,10 +650,14 @@ class LatentSACTrainer:
         self.pool = pool
         self.action_low = action_spec.space.low.tolist()
         self.action_high = action_spec.space.high.tolist()
+        #: where the networks and the updates are (the collector's policy device)
+        self.device = prepare_device(resolve_device(device))
+        # on the device before SACLoss is built: it creates its temperature and target networks there, and
+        # the actor it trains stays the very module the collector runs (a LossModule.to() would copy it)
         self.actor = make_sac_actor(shapes, self.obs_keys, action_spec, action_key=self.action_key, pool=pool,
-                                    hidden=hidden, depth=depth)
+                                    hidden=hidden, depth=depth).to(self.device)
         critic = make_sac_critic(shapes, self.obs_keys, int(action_spec.shape[-1]), action_key=self.action_key,
-                                 pool=pool, hidden=hidden, depth=depth)
+                                 pool=pool, hidden=hidden, depth=depth).to(self.device)
         self.loss_module = SACLoss(
             self.actor, critic, num_qvalue_nets=num_qvalue_nets, loss_function="l2", alpha_init=alpha_init,
             fixed_alpha=fixed_alpha, target_entropy=target_entropy, action_spec=action_spec,
@@ -775,7 +786,7 @@ class LatentSACTrainer:
 
     def update(self) -> dict[str, torch.Tensor]:
         """One SAC gradient step on a replay sample; returns the detached loss entries."""
-        batch = self.buffer.sample(self.batch_size)
+        batch = to_device(self.buffer.sample(self.batch_size), self.device)
         batch.set(_next(K.RL_REWARD_KEY), self.shaped_reward(batch))
         out = self.loss_module(batch)
         total = out["loss_actor"] + out["loss_qvalue"] + out["loss_alpha"]
@@ -830,7 +841,8 @@ class LatentSACTrainer:
         try:
             rng = torch.get_rng_state()
             collector = Collector(env, self.actor, frames_per_batch=1, total_frames=-1,
-                                  exploration_type=ExplorationType.RANDOM, auto_register_policy_transforms=False)
+                                  exploration_type=ExplorationType.RANDOM, auto_register_policy_transforms=False,
+                                  **collector_devices(self.device))
             # whatever the collector drew while probing the policy, the run's stream continues from here
             torch.set_rng_state(rng)
             self._open_loggers()
@@ -1050,6 +1062,7 @@ def train_metaworld_sac(
     learning_starts: int = 256,
     seed: int = 0,
     tensorboard: bool = False,
+    device: DeviceLike = "auto",
 ) -> dict[str, Any]:
     """SAC on one Meta-World task, in the agent's noise / latent space or on raw actions; resumable.
 
@@ -1076,6 +1089,8 @@ def train_metaworld_sac(
         max_step_reward: the task's largest reward per env step (Meta-World v3: 10).
         hidden, depth, num_qvalue_nets, lr, batch_size, utd_ratio, tau, alpha_init, target_entropy,
         buffer_size, learning_starts, seed, tensorboard: see :class:`LatentSACTrainer`.
+        device: where SAC trains and the steered agent's policy and EDAR run (``"auto"``: the GPU when
+            there is one); the agent is moved there.
 
     Returns:
         The trainer's summary plus ``task``, ``action_space`` and ``wall_s``.
@@ -1095,6 +1110,7 @@ def train_metaworld_sac(
     else:
         if agent is None:
             raise ValueError(f"action_space={action_space!r} steers an agent's flow policy: pass agent=.")
+        agent.to(device)
         steps_per_action = int(agent.n_exec)
         steer = dict(mode=action_space, noise_bound=noise_bound, residual_scale=residual_scale,
                      max_episode_steps=max_episode_steps)
@@ -1111,7 +1127,7 @@ def train_metaworld_sac(
         num_qvalue_nets=num_qvalue_nets, lr=lr, batch_size=batch_size, utd_ratio=utd_ratio,
         gamma=gamma_env**steps_per_action, tau=tau, alpha_init=alpha_init, target_entropy=target_entropy,
         reward_scale=reward_scale, success_bonus=success_bonus, buffer_size=buffer_size,
-        learning_starts=learning_starts, seed=seed, evaluator=evaluator, tensorboard=tensorboard,
+        learning_starts=learning_starts, seed=seed, evaluator=evaluator, tensorboard=tensorboard, device=device,
     )
     summary = trainer.train(env_steps, eval_every=eval_every, checkpoint_every=checkpoint_every)
     return {"task": task, "action_space": action_space, **summary, "wall_s": time.perf_counter() - t0}

@@ -29,6 +29,7 @@ from tensordict import TensorDict, TensorDictBase
 from torch import nn
 
 from edar_rl import keys as K
+from edar_rl.devices import DeviceLike, fused_optimizer, prepare_device, resolve_device, to_device
 from edar_rl.errors import UserValueError
 from edar_rl.finetune.awr import AdvantageWeightedFlowLoss, make_value_operator
 from edar_rl.finetune.mixing import (
@@ -101,6 +102,7 @@ def finetune_from_rollouts(
     checkpoint_every: int = 500,
     tensorboard: bool = False,
     progress: bool = True,
+    device: DeviceLike = "auto",
 ) -> dict[str, Any]:
     """Fine-tune ``agent``'s flow policy (in place) on ``rollouts`` mixed with its demonstrations.
 
@@ -123,6 +125,9 @@ def finetune_from_rollouts(
         awr: the AWR options (defaults: :class:`AWROptions`).
         source_dir: the folder ``agent`` was loaded from, recorded in the new agent's metadata.
         log_every, checkpoint_every, tensorboard, progress: the :class:`~edar_rl.trainer.Trainer`'s logging.
+        device: where the fine-tuning runs (``"auto"``: the GPU when there is one); the agent is moved
+            there (:meth:`~edar_rl.agent.Agent.to`), with the critic and the instruction table; the rollouts
+            stay in host memory and each batch is copied over.
 
     Returns:
         The run's summary: ``agent_dir`` (the new agent folder), the rollouts per task, the batch
@@ -132,7 +137,8 @@ def finetune_from_rollouts(
         raise UserValueError(f"method must be one of {OFFLINE_METHODS}, got {method!r}", hint="pass one of them")
     awr = awr or AWROptions()
     out_dir = Path(out_dir)
-    policy = agent.policy
+    device = prepare_device(resolve_device(device))
+    policy = agent.to(device).policy
     target_key = default_out_key(policy.interface)
     per_task = rollout_summary(rollouts, manifest["tasks"])
     logger.info("rollouts: %s", {t: f"{v['successes']}/{v['episodes']}" for t, v in per_task.items()})
@@ -154,7 +160,7 @@ def finetune_from_rollouts(
         ds = make_chunk_dataset(data_dir, agent.context, chunk_size=agent.chunk_size, seed=int(seed),
                                 progress=progress)
         table = agent.instruction_encoder().encode(list(ds.instructions)).float()
-        targets = TargetBuilder(policy.interface, agent.edar, table)
+        targets = TargetBuilder(policy.interface, agent.edar, table.to(device))
         demo_loss = FlowMatchingLoss(policy)
         demo_loss.set_keys(target=target_key, state=K.STATE_NORM_KEY)
 
@@ -163,7 +169,7 @@ def finetune_from_rollouts(
         rollout_loss.set_keys(target=target_key, state=K.STATE_NORM_KEY)
         value = None
     else:
-        value = make_value_operator(policy, hidden=int(awr.value_hidden))
+        value = make_value_operator(policy, hidden=int(awr.value_hidden)).to(device)  # before its target copy
         rollout_loss = AdvantageWeightedFlowLoss(policy, value, beta=float(awr.beta), max_weight=float(awr.max_weight),
                                                  gamma=float(awr.gamma), reward_scale=float(awr.reward_scale),
                                                  target_tau=float(awr.target_tau))
@@ -174,9 +180,9 @@ def finetune_from_rollouts(
     def next_batch(demos: bool = True) -> TensorDict:
         parts = {}
         if n_roll:
-            parts[ROLLOUT_BATCH_KEY] = rollout_rb.sample(n_roll)
+            parts[ROLLOUT_BATCH_KEY] = to_device(rollout_rb.sample(n_roll), device)
         if n_demo and demos:
-            parts[DEMO_BATCH_KEY] = targets(sample_batch(ds, agent.context, n_demo, gen))
+            parts[DEMO_BATCH_KEY] = targets(to_device(sample_batch(ds, agent.context, n_demo, gen), device))
         return TensorDict(parts, batch_size=[])
 
     logging_kwargs = dict(log_every=int(log_every), checkpoint_every=int(checkpoint_every),
@@ -194,17 +200,18 @@ def finetune_from_rollouts(
             model=value, loss_fn=lambda batch: rollout_loss.value_loss(batch[ROLLOUT_BATCH_KEY]),
             optimizer=critic_optim, scheduler=torch.optim.lr_scheduler.ConstantLR(critic_optim, 1.0, warmup),
             next_batch=lambda: next_batch(demos=False), steps=warmup, out_dir=out_dir / "critic_warmup",
-            generators=generators, desc="finetune[critic warm-up]", grad_clip=1.0, **logging_kwargs,
+            generators=generators, desc="finetune[critic warm-up]", grad_clip=1.0, device=device, **logging_kwargs,
         ).train()
     groups = [{"params": list(policy.parameters()), "lr": float(lr)}]
     if value is not None:
         groups.append({"params": list(value.parameters()), "lr": float(critic_lr)})
-    optim = torch.optim.AdamW(groups, betas=tuple(betas), weight_decay=float(weight_decay))
+    optim = torch.optim.AdamW(groups, betas=tuple(betas), weight_decay=float(weight_decay),
+                              fused=fused_optimizer(device))
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(optim, T_max=max(int(steps), 1), eta_min=float(final_lr))
     last = Trainer(
         model=model, loss_fn=loss_fn, optimizer=optim, scheduler=sched, next_batch=next_batch,
         steps=int(steps), out_dir=out_dir, generators=generators, desc=f"finetune[{method}]", grad_clip=1.0,
-        **logging_kwargs,
+        device=device, **logging_kwargs,
     ).train()
     policy.eval()
 

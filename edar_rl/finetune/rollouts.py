@@ -50,6 +50,7 @@ from torchrl.envs.utils import ExplorationType
 
 from edar_rl import keys as K
 from edar_rl.checkpoint import atomic_write_json
+from edar_rl.devices import collector_devices
 from edar_rl.errors import missing_key_error
 
 __all__ = [
@@ -277,7 +278,7 @@ def collect_rollouts(
         buffer = make_rollout_buffer(out_dir / _STORAGE, max_size=max_size)
         manifest = {**settings, "tasks": [], "episodes": {}, "next_episode": 0}
     mode = ExplorationType.RANDOM if exploration == "random" else ExplorationType.DETERMINISTIC
-    actor = agent.actor()
+    actor = agent.actor()  # on the agent's device; the collector carries observations there and actions back
     for i, task in enumerate(tasks):
         if task in manifest["episodes"]:
             continue
@@ -291,6 +292,7 @@ def collect_rollouts(
             total_frames=-1,
             exploration_type=mode,
             auto_register_policy_transforms=False,  # the flow actor reads no is_init flag
+            **collector_devices(agent.device),
         )
         batches: list[TensorDictBase] = []
         done = 0

@@ -26,6 +26,7 @@ from tensordict.utils import NestedKey, unravel_key
 from torchrl.data.tensor_specs import Composite, TensorSpec, Unbounded
 from torchrl.envs.transforms import Transform
 
+from edar_rl.devices import DeviceLike, resolve_device
 from edar_rl.errors import missing_key_error
 from edar_rl.keys import IMAGE_KEY, SIM_STATE_KEY, SIM_STATE_NORM_KEY, STATE_NORM_KEY, VISUAL_TOKENS_KEY
 from edar_rl.vision.encoders import ImageEncoder, check_images
@@ -171,6 +172,8 @@ class VisualTokens(_ContextTokens):
             deletes them, which saves replay-buffer memory.
         encode_batch_size: encode at most this many observations at a time (bounds memory
             on large replay-buffer samples); ``None`` encodes all at once.
+        device: moves the encoder there (:func:`~edar_rl.devices.resolve_device`); ``None`` (default)
+            encodes wherever it is. Images go to the encoder's device, tokens come back to the images'.
 
     Examples:
         >>> from tensordict import TensorDict
@@ -189,6 +192,7 @@ class VisualTokens(_ContextTokens):
         tokens_key: NestedKey = VISUAL_TOKENS_KEY,
         keep_images: bool = True,
         encode_batch_size: int | None = None,
+        device: DeviceLike = None,
     ) -> None:
         if not isinstance(encoder, ImageEncoder):
             raise TypeError(
@@ -198,7 +202,7 @@ class VisualTokens(_ContextTokens):
         if encode_batch_size is not None and encode_batch_size < 1:
             raise ValueError(f"VisualTokens: encode_batch_size must be >= 1 or None, got {encode_batch_size}")
         super().__init__(image_key, tokens_key, keep_images)
-        self.encoder = encoder
+        self.encoder = encoder if device is None else encoder.to(resolve_device(device))
         self.encode_batch_size = encode_batch_size
 
     _source_name = "image"

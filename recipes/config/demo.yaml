@@ -9,6 +9,7 @@ defaults:
   - context: sim_state
   - _self_
 seed: 0
+device: auto      # auto | cpu | cuda | cuda:N: training and the evaluation's policies (the simulators: CPU)
 out_dir: runs/demo
 videos: true      # film episode 0 of the first task for each policy (out_dir/video_<policy>.mp4)
 collect:

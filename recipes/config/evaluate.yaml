@@ -7,7 +7,9 @@ episodes_per_task: 10
 seed: 1000
 max_episode_steps: 500
 num_workers: 2
-precision: fp32     # fp32 | bf16: autocast of the policy's sampling and the decoder (edar_rl.precision)
+device: auto        # auto | cpu | cuda | cuda:N: where each worker's policy and decoder run (the simulators: CPU);
+                    # the workers of one GPU share it (edar_rl/devices.py)
+precision: fp32     # fp32 | bf16 | auto (bf16 on CUDA): autocast of the policy's sampling and the decoder (edar_rl.precision)
 compile: false      # true: torch.compile them (edar_rl.compilation; pays after ~a thousand calls); aot: AOTInductor
 out_dir: runs/eval
 overwrite: false

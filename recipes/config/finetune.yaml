@@ -3,6 +3,7 @@ defaults:
   - logger: default
   - _self_
 seed: 0
+device: auto                     # auto | cpu | cuda | cuda:N: the fine-tuning, the rollouts' policy and the evaluation
 agent_dir: runs/policy/agent     # the `agent` folder of train-policy (or of an earlier finetune)
 out_dir: runs/finetune
 data:

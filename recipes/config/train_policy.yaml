@@ -9,6 +9,9 @@ defaults:
 seed: 0
 # none | ddp | fsdp: data parallel under torchrun (edar_rl/distributed.py); ignored without torchrun
 distributed: none
+# auto | cpu | cuda | cuda:N: where the model, the batches and the step run (auto: the GPU when there is one;
+# edar_rl/devices.py); under torchrun each rank takes the GPU of its LOCAL_RANK
+device: auto
 out_dir: runs/policy
 edar_dir: runs/edar/edar
 data:

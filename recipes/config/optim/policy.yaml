@@ -5,5 +5,5 @@ lr: 1.0e-3
 final_lr: 1.0e-5
 betas: [0.9, 0.99]
 weight_decay: 0.0
-precision: fp32      # fp32 | bf16: autocast of the training step, fp32 weights/optimiser/loss (edar_rl.precision)
-compile: false       # torch.compile the step (edar_rl.compilation): minutes of compilation first, see RESULTS 3.1
+precision: fp32      # fp32 | bf16 | auto (bf16 on CUDA): autocast of the step, fp32 weights/optimiser/loss (edar_rl.precision)
+compile: false       # false | true | auto (on CUDA): torch.compile the step (edar_rl.compilation), see RESULTS 3.1
