@@ -3,7 +3,7 @@
 Command::
 
     pip install -e ".[metaworld]"                      # the evaluation needs Meta-World; the rest only `pip install -e .`
-    python benchmarks/gpu_check.py                     # device auto: ~2-4 min on one H100
+    python benchmarks/gpu_check.py                     # device auto: sized for <= 5 min on one H100
     python benchmarks/gpu_check.py --compile           # + the compiled stage-1 step (its compilation: a minute or two)
     python benchmarks/gpu_check.py --device cpu --toy  # the same checks at toy sizes (CI; < 1 min on 2 cores)
 
