@@ -220,7 +220,7 @@ class FlowSteeringTransform(Transform):
                     hint="Append this transform last (after the observation transforms), or pass "
                     "context_key=/state_key=/instruction_key=.",
                 )
-            cond[name] = value
+            cond[name] = value.to(self.policy.target_loc.device)  # the env's observations, the policy's device
         a = action.reshape(*action.shape[:-1], *self.latent_shape).to(self.policy.target_loc)  # (*B, K, d)
         if self.mode == "noise":
             return self.policy.sample(**cond, z0=self.noise_bound * a, steps=self.steps)
