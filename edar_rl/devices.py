@@ -150,7 +150,8 @@ def to_device(data: Any, device: torch.device) -> Any:
 def _on_cpu(data: torch.Tensor | TensorDictBase) -> bool:
     if isinstance(data, torch.Tensor) or data.device is not None:
         return data.device.type == "cpu"
-    return all(leaf.device.type == "cpu" for leaf in data.values(True, True))
+    # leaves without a device (non-tensor data) travel with the tensordict
+    return all(getattr(leaf, "device", None) is None or leaf.device.type == "cpu" for leaf in data.values(True, True))
 
 
 def fused_optimizer(device: torch.device) -> bool | None:
