@@ -34,6 +34,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 
 from edar_rl import keys as K
+from edar_rl.envs.cameras import check_views, dataset_benchmark
 from edar_rl.errors import UserValueError
 from edar_rl.vision import (
     METAWORLD_STATE_SEGMENTS,
@@ -195,7 +196,9 @@ def check_context(spec: ContextSpec, meta: DatasetMeta, *, where: str = "the dat
 
     The feature cache encodes every stored view, in order, so ``spec.camera_names`` must be the
     dataset's views exactly (they are what the env renders for the trained model), and
-    ``spec.image_size`` the stored size (what the env renders at).
+    ``spec.image_size`` the stored size (what the env renders at). The views must be cameras of the
+    simulator the dataset comes from (:func:`~edar_rl.envs.cameras.check_views`): a view no camera
+    renders is refused here, before training, not at the first evaluation episode.
 
     Args:
         spec: the context the model is trained with.
@@ -228,6 +231,7 @@ def check_context(spec: ContextSpec, meta: DatasetMeta, *, where: str = "the dat
                 f"{drawn} m (the env would draw other goals than the model was trained on)",
                 hint=f"pass context.goal_marker_size={drawn}, or collect the dataset with goal_marker_size="
                 f"{spec.goal_marker_size}")
+        check_views(dataset_benchmark(meta), meta.views, where=where, mapping=getattr(meta, "view_mapping", None))
         stored = list(meta.image_size or [])
         if len(stored) == 2 and stored[0] == stored[1] and spec.image_size != stored[0]:
             raise UserValueError(

@@ -28,7 +28,9 @@ Examples:
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Mapping
+import contextlib
+from collections.abc import Iterable, Iterator, Mapping
+from pathlib import Path
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
@@ -42,6 +44,7 @@ __all__ = [
     "UserFileNotFoundError",
     "UserFileExistsError",
     "ConfigError",
+    "damaged_file",
     "format_user_error",
     "keys_present",
     "missing_key_error",
@@ -98,6 +101,41 @@ class ConfigError(UserValueError):
         self.key = key
 
 
+@contextlib.contextmanager
+def damaged_file(path: str | Path, *, what: str = "file", hint: str) -> Iterator[None]:
+    """Report any failure to read ``path`` inside the block as a damaged file, in one line.
+
+    Wraps the library call that parses one file of an external dataset (a JSON, parquet, video,
+    image, HDF5 or ``.npz`` file): whatever that library raises on a truncated or garbled file
+    (``JSONDecodeError``, ``ArrowInvalid``, ``InvalidDataError``, ``OSError``, ``BadZipFile``...)
+    becomes a :class:`UserValueError` naming the file and the library's first line. Keep the block
+    to the read itself, so that a bug of ours is never reported as a damaged file. A
+    :class:`UserError` raised inside passes unchanged.
+
+    Args:
+        path: the file being read.
+        what: what the file is (``"LeRobot metadata file"``), for the message.
+        hint: what to do (re-download, re-convert...).
+
+    Examples:
+        >>> import json
+        >>> try:
+        ...     with damaged_file("meta/info.json", what="LeRobot metadata file", hint="re-download it"):
+        ...         json.loads("{not json")
+        ... except UserValueError as err:
+        ...     print(err)
+        LeRobot metadata file meta/info.json is damaged (JSONDecodeError: Expecting property name enclosed in double quotes: line 1 column 2 (char 1)) — re-download it
+    """
+    try:
+        yield
+    except (UserError, ImportError, MemoryError):
+        raise
+    except Exception as err:  # noqa: BLE001 - every parser's own error type, from a block that only reads
+        first = (str(err).strip().splitlines() or [""])[0]
+        reason = f"{type(err).__name__}: {first}" if first else type(err).__name__
+        raise UserValueError(f"{what} {path} is damaged ({reason})", hint=hint) from err
+
+
 def format_user_error(command: str, err: UserError) -> str:
     """The CLI's one line for ``err``: ``edar-rl <command>: error: <what> — <what to do>``."""
     text = " ".join(str(err).split())  # one line: messages may wrap lists over several
@@ -138,6 +176,7 @@ def missing_key_error(
     *,
     hint: str | None = None,
     noun: str = "Keys",
+    user: bool = False,
 ) -> KeyError:
     """The ``KeyError`` for an absent entry: ``"<message>. <noun> present: [...]. <hint>"``.
 
@@ -149,6 +188,8 @@ def missing_key_error(
         present: what is there instead (see :func:`keys_present`).
         hint: what to do about it, appended as a last sentence.
         noun: what the listed names are (``"Keys"``, ``"Observations"``, ``"Arrays"``...).
+        user: the input is wrong, not the code (a file of a dataset misses an array): a
+            :class:`UserKeyError`, which the CLI prints as one line ending in ``— <hint>``.
 
     Returns:
         The error.
@@ -161,6 +202,8 @@ def missing_key_error(
         KeyError("EDARModule needs 'action'. Keys present: ['x']. Pass action_key=.")
     """
     text = f"{message.rstrip('.')}. {noun} present: {keys_present(present)}."
+    if user:
+        return UserKeyError(text, hint=hint)
     if hint:
         text += f" {hint}"
     return KeyError(text)

@@ -150,6 +150,8 @@ def _require_simulator(benchmark: str) -> None:
 
 def _evaluate_other(benchmark: str, cfg: DictConfig, agent, agent_dir: str, options: dict[str, Any]) -> dict[str, Any]:
     """LIBERO's suites or CALVIN's chains under their protocols (config sections ``libero`` / ``calvin``)."""
+    from edar_rl.envs.cameras import check_views
+
     c = to_container(cfg)
     run = {"num_workers": int(cfg.num_workers), "out_dir": cfg.out_dir, "overwrite": bool(cfg.get("overwrite", False)),
            "progress": bool(cfg.get("progress", True)), "backend": str(cfg.get("backend", "process")),
@@ -161,6 +163,8 @@ def _evaluate_other(benchmark: str, cfg: DictConfig, agent, agent_dir: str, opti
         if agent.context.kind != "images":
             raise ConfigError(f"benchmark=libero with a {agent.context.kind} agent", key="benchmark",
                               hint="LIBERO agents see images: train with context=images (+paper=libero) on LIBERO data")
+        # before the first episode: a view no LIBERO camera renders would fail every episode in its worker
+        check_views("libero", agent.context.camera_names, where=f"the agent {agent_dir}")
         lib = c.get("libero") or {}
         return evaluate_libero(
             AgentEnvFactory(agent_dir, benchmark="libero", max_episode_steps=lib.get("max_episode_steps"), **options),
@@ -173,6 +177,8 @@ def _evaluate_other(benchmark: str, cfg: DictConfig, agent, agent_dir: str, opti
     from edar_rl.eval.calvin import evaluate_calvin
 
     cal = c.get("calvin") or {}
+    if agent.context.kind == "images":
+        check_views("calvin", agent.context.camera_names, where=f"the agent {agent_dir}")
     env_kwargs: tuple = ()
     if cal.get("dataset_dir"):
         path = calvin_env_config(cal["dataset_dir"])

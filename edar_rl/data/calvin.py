@@ -25,6 +25,11 @@ Views are resized to one ``image_size`` (they differ natively: 200 and 84 px) wi
 :func:`edar_rl.envs.libs.calvin.resize_view`, the resize :class:`~edar_rl.envs.libs.calvin.CalvinEnv`
 applies to its renders.
 ``STATE_KEY`` is ``robot_obs`` and ``SIM_STATE_KEY`` is ``robot_obs ++ scene_obs`` (39-d).
+Views are named after CALVIN's cameras (``rgb_static`` -> ``static``), or by a ``views={array:
+camera}`` mapping (stored in ``meta.json`` as ``view_mapping``), checked against
+:data:`~edar_rl.envs.cameras.CALVIN_CAMERAS` before anything is read. A damaged file (an ``.npz``
+or ``.npy`` that does not load, a frame missing an array or of another shape, annotations that do
+not align) is a one-line :class:`~edar_rl.errors.UserError` naming it.
 
 .. note:: **The one pickle we read.** ``auto_lang_ann.npy`` is an object array (a pickled dict),
     and it is the official distribution format, so it cannot be read with
@@ -37,7 +42,7 @@ from __future__ import annotations
 
 import logging
 import pickle
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any, Literal
 
@@ -46,7 +51,8 @@ import torch
 from tensordict import TensorDict
 
 from edar_rl.data.format import DatasetWriter
-from edar_rl.errors import missing_key_error
+from edar_rl.envs.cameras import check_views, split_views
+from edar_rl.errors import UserFileNotFoundError, UserValueError, damaged_file, missing_key_error
 from edar_rl.keys import ACTION_KEY, IMAGE_KEY, SIM_STATE_KEY, STATE_KEY
 
 __all__ = ["CalvinReader", "convert_calvin", "load_calvin_language_annotations"]
@@ -54,6 +60,7 @@ __all__ = ["CalvinReader", "convert_calvin", "load_calvin_language_annotations"]
 logger = logging.getLogger(__name__)
 
 CALVIN_FPS = 30.0
+_RECOPY = "the CALVIN split is damaged: download (or unpack) it again"
 _ALLOWED_GLOBALS = {
     ("numpy.core.multiarray", "_reconstruct"),
     ("numpy._core.multiarray", "_reconstruct"),
@@ -97,10 +104,13 @@ def load_calvin_language_annotations(path: str | Path) -> dict[str, Any]:
     """
     path = Path(path)
     if not path.exists():
-        raise FileNotFoundError(f"{path} not found: CALVIN's language annotations are in lang_annotations/auto_lang_ann.npy.")
-    ann = _load_object_npy(path)
-    if not isinstance(ann, dict) or "info" not in ann or "language" not in ann:
-        raise ValueError(f"{path} is not a CALVIN annotation dict with 'info' and 'language' entries.")
+        raise UserFileNotFoundError(f"{path} not found (CALVIN's language annotations are in "
+                                    "lang_annotations/auto_lang_ann.npy)", hint="convert with segments=episodes to use "
+                                    "the unlabelled play episodes, or download the split again")
+    with damaged_file(path, what="annotation file", hint=_RECOPY):
+        ann = _load_object_npy(path)
+    if not isinstance(ann, dict) or not isinstance(ann.get("info"), dict) or not isinstance(ann.get("language"), dict):
+        raise UserValueError(f"{path} is not a CALVIN annotation dict with 'info' and 'language' entries", hint=_RECOPY)
     return ann
 
 
@@ -110,7 +120,8 @@ class CalvinReader:
     Args:
         root: the split directory (holding ``episode_*.npz`` and ``ep_start_end_ids.npy``).
         segments: ``"language"`` or ``"episodes"`` (see the module docstring).
-        views: the camera arrays to read, in order. Defaults to ``("rgb_static", "rgb_gripper")``.
+        views: the camera arrays to read, in order (named without ``rgb_``), or ``{array: camera}``.
+            Defaults to ``("rgb_static", "rgb_gripper")``.
         image_size: the common square size views are resized to. Defaults to 64.
         action: ``"rel_actions"`` (default) or ``"actions"`` (absolute).
 
@@ -124,31 +135,38 @@ class CalvinReader:
         root: str | Path,
         *,
         segments: Literal["language", "episodes"] = "language",
-        views: Sequence[str] = ("rgb_static", "rgb_gripper"),
+        views: Sequence[str] | Mapping[str, str] = ("rgb_static", "rgb_gripper"),
         image_size: int = 64,
         action: Literal["rel_actions", "actions"] = "rel_actions",
     ) -> None:
         self.root = Path(root)
         ids_path = self.root / "ep_start_end_ids.npy"
         if not ids_path.exists():
-            raise FileNotFoundError(
+            raise UserFileNotFoundError(
                 f"{ids_path} not found: {self.root} is not a CALVIN split directory "
-                "(expected episode_XXXXXXX.npz files and ep_start_end_ids.npy)."
-            )
+                "(episode_XXXXXXX.npz files and ep_start_end_ids.npy)",
+                hint="pass the split folder (task_D_D/training) or the dataset root")
         if segments not in ("language", "episodes"):
-            raise ValueError(f"segments must be 'language' or 'episodes', got {segments!r}.")
+            raise UserValueError(f"segments={segments!r} is not a way to cut CALVIN", hint="pass language or episodes")
         if action not in ("rel_actions", "actions"):
-            raise ValueError(f"action must be 'rel_actions' or 'actions', got {action!r}.")
-        self.segments, self.views, self.image_size, self.action = segments, list(views), int(image_size), action
-        self.episode_ids = np.load(ids_path, allow_pickle=False).reshape(-1, 2).astype(np.int64)
+            raise UserValueError(f"action={action!r} is not a CALVIN action", hint="pass rel_actions or actions")
+        self.views, self.view_names = split_views(views, lambda v: v.removeprefix("rgb_"))
+        check_views("calvin", self.view_names, where=str(self.root), mapping=dict(zip(self.views, self.view_names)))
+        self.segments, self.image_size, self.action = segments, int(image_size), action
+        with damaged_file(ids_path, what="episode index file", hint=_RECOPY):
+            ids = np.load(ids_path, allow_pickle=False)
+            self.episode_ids = ids.reshape(-1, 2).astype(np.int64)
         self.windows: list[tuple[int, int, str, str]] = []  # (start, end inclusive, task, instruction)
         if segments == "language":
             ann = load_calvin_language_annotations(self.root / "lang_annotations" / "auto_lang_ann.npy")
             indx, lang = ann["info"]["indx"], ann["language"]
+            if "indx" not in ann["info"] or "ann" not in lang or "task" not in lang:
+                raise UserValueError(f"{self.root / 'lang_annotations' / 'auto_lang_ann.npy'} lacks info.indx, "
+                                     "language.ann or language.task", hint=_RECOPY)
             if not len(indx) == len(lang["ann"]) == len(lang["task"]):
-                raise ValueError(
+                raise UserValueError(
                     f"auto_lang_ann.npy: {len(indx)} windows, {len(lang['ann'])} sentences, "
-                    f"{len(lang['task'])} tasks: they must align."
+                    f"{len(lang['task'])} tasks: they must align", hint=_RECOPY
                 )
             for (s, e), sentence, task in zip(indx, lang["ann"], lang["task"]):
                 self.windows.append((int(s), int(e), str(task), str(sentence)))
@@ -163,13 +181,16 @@ class CalvinReader:
     def _read_frame(self, frame_id: int) -> dict[str, np.ndarray]:
         path = self.frame_path(frame_id)
         if not path.exists():
-            raise FileNotFoundError(f"Frame file {path} is missing: the CALVIN split is incomplete.")
-        with np.load(path, allow_pickle=False) as z:
-            needed = [*self.views, "robot_obs", "scene_obs", self.action]
-            missing = [k for k in needed if k not in z.files]
-            if missing:
-                raise missing_key_error(f"{path} misses {missing}", z.files, noun="Arrays")
-            return {k: z[k] for k in needed}
+            raise UserFileNotFoundError(f"frame file {path} is missing: the CALVIN split is incomplete", hint=_RECOPY)
+        needed = [*self.views, "robot_obs", "scene_obs", self.action]
+        with damaged_file(path, what="frame file", hint=_RECOPY):
+            with np.load(path, allow_pickle=False) as z:
+                files = list(z.files)
+                arrays = {k: z[k] for k in needed if k in files}
+        missing = [k for k in needed if k not in files]
+        if missing:
+            raise missing_key_error(f"{path} misses {missing}", files, noun="Arrays", user=True, hint=_RECOPY)
+        return arrays
 
     def _resize(self, img: np.ndarray) -> torch.Tensor:
         # the env's resize (CalvinEnv(render_size="native") renders at these sizes): same pixels
@@ -183,8 +204,13 @@ class CalvinReader:
             if max_episodes is not None and n >= max_episodes:
                 return
             if end < start:
-                raise ValueError(f"CALVIN window ({start}, {end}) ends before it starts.")
+                raise UserValueError(f"CALVIN window ({start}, {end}) ends before it starts", hint=_RECOPY)
             frames = [self._read_frame(i) for i in range(start, end + 1)]
+            for key in (*self.views, "robot_obs", "scene_obs", self.action):
+                shapes = {f[key].shape for f in frames}
+                if len(shapes) > 1 or (key in self.views and next(iter(shapes))[-1:] != (3,)):
+                    raise UserValueError(f"the frames {start}..{end} of {self.root} hold {key!r} of shapes "
+                                         f"{sorted(shapes)}", hint=_RECOPY)
             robot = torch.from_numpy(np.stack([f["robot_obs"] for f in frames]).astype(np.float32))
             scene = torch.from_numpy(np.stack([f["scene_obs"] for f in frames]).astype(np.float32))
             td = TensorDict(
@@ -204,7 +230,7 @@ def convert_calvin(
     out_dir: str | Path,
     *,
     segments: Literal["language", "episodes"] = "language",
-    views: Sequence[str] = ("rgb_static", "rgb_gripper"),
+    views: Sequence[str] | Mapping[str, str] = ("rgb_static", "rgb_gripper"),
     image_size: int = 64,
     action: Literal["rel_actions", "actions"] = "rel_actions",
     max_episodes: int | None = None,
@@ -234,13 +260,15 @@ def convert_calvin(
         return writer.close(
             tasks=reader.tasks,
             instructions=[instructions.get(t, t.replace("_", " ")) for t in reader.tasks],
-            views=[v.removeprefix("rgb_") for v in reader.views],
+            views=reader.view_names,
             fps=CALVIN_FPS,
             source="calvin",
+            view_mapping=dict(zip(reader.views, reader.view_names)),
+            benchmark="calvin",
             collection={
                 "root": str(reader.root),
                 "segments": segments,
-                "views": list(views),
+                "views": list(reader.views),
                 "image_size": image_size,
                 "action": action,
             },

@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 from edar_rl.data.detect import FORMATS, DatasetFormat, convert_hint, detect_format, resolve_source
-from edar_rl.errors import UserValueError
+from edar_rl.errors import UserFileNotFoundError, UserValueError
 
 # the detection lives in edar_rl.data.detect (the dataset format names the command without importing the
 # readers); re-exported here, the one entry point
@@ -54,16 +54,22 @@ def convert_dataset(
         out_dir: the edar_rl dataset to write.
         format: ``"auto"`` (detected) or one of ``"lerobot"``, ``"calvin"``, ``"libero"``.
         **options: the converter's keyword arguments (``image_size``, ``max_episodes``,
-            ``overwrite``, ``camera_keys``, ``segments``...); ``None`` values are dropped so a
-            config can leave them unset.
+            ``overwrite``, ``camera_keys``, ``views``, ``segments``...); ``None`` values are dropped so a
+            config can leave them unset. ``views`` names the converted views after the simulator's
+            cameras (``{"image": "agentview", "image2": "robot0_eye_in_hand"}``; LeRobot's LIBERO
+            names are mapped so by default): :mod:`edar_rl.envs.cameras`.
 
     Returns:
         ``out_dir``.
 
     Raises:
+        UserFileNotFoundError: ``src`` does not exist.
         UserValueError: the format is unknown or cannot be detected, or an option does not belong
             to the detected converter (a ``ValueError``).
     """
+    if not Path(src).exists():
+        raise UserFileNotFoundError(f"src={src} does not exist",
+                                    hint="pass a LeRobot folder, a CALVIN split or LIBERO *_demo.hdf5 files")
     source = resolve_source(src)
     fmt = detect_format(source) if format == "auto" else format
     if fmt is None:

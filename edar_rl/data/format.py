@@ -51,7 +51,7 @@ from torchrl.data import LazyMemmapStorage
 
 from edar_rl.checkpoint import atomic_write_json
 from edar_rl.data.detect import convert_hint
-from edar_rl.errors import UserFileNotFoundError, UserValueError, missing_key_error
+from edar_rl.errors import UserFileExistsError, UserFileNotFoundError, UserValueError, missing_key_error
 from edar_rl.normalization import NormalizationMode, NormalizationStats
 from edar_rl.keys import (
     ACTION_KEY,
@@ -111,6 +111,11 @@ class DatasetMeta:
         normalization: :meth:`NormalizationStats.to_dict` of the frames.
         source: where the data came from (``"metaworld"``, ``"lerobot"``, ``"calvin"``, ...).
         collection: the configuration that produced the data.
+        view_mapping: ``{source view: view}`` a conversion named the views with (``{"image":
+            "agentview", "image2": "robot0_eye_in_hand"}`` for the HuggingFace LIBERO dataset;
+            :mod:`edar_rl.envs.cameras`); empty when the views keep their source's names.
+        benchmark: the simulator whose cameras ``views`` are (``"libero"``, ``"calvin"``...), when
+            known; ``None`` leaves it to ``source`` (:func:`~edar_rl.envs.cameras.dataset_benchmark`).
         dropped_episodes: episodes discarded while collecting/converting (e.g. failed demos).
         dropped_per_task: the same count per task name.
     """
@@ -130,6 +135,8 @@ class DatasetMeta:
     collection: dict[str, Any] = field(default_factory=dict)
     dropped_episodes: int = 0
     dropped_per_task: dict[str, int] = field(default_factory=dict)
+    view_mapping: dict[str, str] = field(default_factory=dict)
+    benchmark: str | None = None
     format: str = FORMAT_NAME
     version: int = FORMAT_VERSION
 
@@ -165,7 +172,7 @@ def _replace_dir(tmp: Path, final: Path, overwrite: bool) -> None:
     if final.exists():
         if not overwrite:
             shutil.rmtree(tmp, ignore_errors=True)
-            raise FileExistsError(f"{final} already exists: pass overwrite=True or choose another directory.")
+            raise UserFileExistsError(f"{final} already exists", hint="pass overwrite=true or choose another out_dir")
         trash = final.with_name(f".{final.name}.old-{uuid.uuid4().hex[:8]}")
         os.replace(final, trash)
         os.replace(tmp, final)
@@ -195,7 +202,8 @@ class DatasetWriter:
     def __init__(self, out_dir: str | Path, *, overwrite: bool = False) -> None:
         self.out_dir = Path(out_dir)
         if self.out_dir.exists() and not overwrite:
-            raise FileExistsError(f"{self.out_dir} already exists: pass overwrite=True or choose another directory.")
+            raise UserFileExistsError(f"{self.out_dir} already exists",
+                                      hint="pass overwrite=true or choose another out_dir")
         self.overwrite = overwrite
         self.out_dir.parent.mkdir(parents=True, exist_ok=True)
         self._tmp = self.out_dir.with_name(f".{self.out_dir.name}.tmp-{uuid.uuid4().hex[:8]}")
@@ -276,8 +284,10 @@ class DatasetWriter:
         dropped_episodes: int = 0,
         dropped_per_task: Mapping[str, int] | None = None,
         normalization_mode: NormalizationMode = "mean_std",
+        view_mapping: Mapping[str, str] | None = None,
+        benchmark: str | None = None,
     ) -> Path:
-        """Finish the dataset and move it to ``out_dir``; returns ``out_dir``."""
+        """Finish the dataset and move it to ``out_dir``; returns ``out_dir`` (the fields: :class:`DatasetMeta`)."""
         if self._closed:
             raise RuntimeError("DatasetWriter is closed.")
         if not self._episodes:
@@ -324,6 +334,8 @@ class DatasetWriter:
             collection=dict(collection or {}),
             dropped_episodes=int(dropped_episodes),
             dropped_per_task=dict(dropped_per_task or {}),
+            view_mapping=dict(view_mapping or {}),
+            benchmark=benchmark,
         )
         del frames
         atomic_write_json(self._tmp / "meta.json", meta.to_dict())

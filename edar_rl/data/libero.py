@@ -35,6 +35,13 @@ position, axis-angle, the two gripper joint positions: ``ee_states ++ gripper_st
 ``SIM_STATE_KEY`` the flattened MuJoCo state (what the env's ``SIM_STATE_KEY`` holds). Each file
 is one task: its name without ``_demo.hdf5``, its instruction from ``problem_info``.
 
+``views`` reads other arrays, or names them otherwise: a sequence of ``obs/`` arrays (named by
+:data:`LIBERO_HDF5_VIEWS`, others as they are) or a ``{array: camera}`` mapping, stored in
+``meta.json`` as ``view_mapping``; the names are checked against LIBERO's cameras
+(:func:`~edar_rl.envs.cameras.check_views`) before anything is read. A damaged file (not HDF5,
+unreadable ``problem_info``, missing arrays, arrays of different lengths) is a one-line
+:class:`~edar_rl.errors.UserError` naming it.
+
 Install: ``h5py`` comes with the ``libero`` extra (``pip install "torch==2.13.0" -e ".[libero]"``).
 """
 
@@ -43,7 +50,7 @@ from __future__ import annotations
 import importlib.util
 import json
 import logging
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -51,7 +58,8 @@ import torch
 from tensordict import TensorDict
 
 from edar_rl.data.format import DatasetWriter
-from edar_rl.errors import missing_key_error
+from edar_rl.envs.cameras import check_views, split_views
+from edar_rl.errors import UserFileNotFoundError, UserValueError, damaged_file, missing_key_error
 from edar_rl.keys import ACTION_KEY, IMAGE_KEY, SIM_STATE_KEY, STATE_KEY, SUCCESS_KEY
 
 __all__ = ["LIBERO_HDF5_VIEWS", "LiberoHDF5Reader", "convert_libero_hdf5", "libero_hdf5_files"]
@@ -63,6 +71,7 @@ _has_h5py = importlib.util.find_spec("h5py") is not None
 LIBERO_HDF5_VIEWS: dict[str, str] = {"agentview_rgb": "agentview", "eye_in_hand_rgb": "robot0_eye_in_hand"}
 #: LIBERO's control frequency (create_dataset.py: control_freq=20).
 LIBERO_FPS = 20.0
+_REWRITE = "the file is damaged: copy (or record) it again"
 
 
 def libero_hdf5_files(path: str | Path | Sequence[str | Path]) -> list[Path]:
@@ -79,9 +88,10 @@ def libero_hdf5_files(path: str | Path | Sequence[str | Path]) -> list[Path]:
         elif item.is_file():
             files.append(item)
         else:
-            raise FileNotFoundError(f"{item} does not exist: pass a LIBERO *_demo.hdf5 file or a folder of them.")
+            raise UserFileNotFoundError(f"{item} does not exist", hint="pass a LIBERO *_demo.hdf5 file or a folder of them")
     if not files:
-        raise FileNotFoundError(f"No *.hdf5 file in {items}: LIBERO's demonstrations are <task>_demo.hdf5 files.")
+        raise UserFileNotFoundError(f"no *.hdf5 file in {[str(i) for i in items]}",
+                                    hint="LIBERO's demonstrations are <task>_demo.hdf5 files")
     return files
 
 
@@ -103,7 +113,7 @@ class LiberoHDF5Reader:
 
     Keyword Args:
         views: HDF5 image arrays to read, in order (keys of :data:`LIBERO_HDF5_VIEWS`, or other
-            ``obs/`` arrays, named as they are). Defaults to both views.
+            ``obs/`` arrays, named as they are), or ``{array: LIBERO camera}``. Defaults to both views.
         realign (bool): pair each action with the observation before it (see the module
             docstring). ``False`` keeps the file's pairing (observation after the action).
             Defaults to ``True``.
@@ -121,7 +131,7 @@ class LiberoHDF5Reader:
         self,
         path: str | Path | Sequence[str | Path],
         *,
-        views: Sequence[str] = tuple(LIBERO_HDF5_VIEWS),
+        views: Sequence[str] | Mapping[str, str] = tuple(LIBERO_HDF5_VIEWS),
         realign: bool = True,
         flip: bool = True,
     ) -> None:
@@ -131,28 +141,39 @@ class LiberoHDF5Reader:
                 'pip install "torch==2.13.0" -e ".[libero]").'
             )
         self.files = libero_hdf5_files(path)
-        self.views = list(views)
+        self.views, self._view_names = split_views(views, lambda v: LIBERO_HDF5_VIEWS.get(v, v))
+        check_views("libero", self._view_names, where=str(path), mapping=self.view_mapping)
         self.realign, self.flip = bool(realign), bool(flip)
         self.tasks = [_task_name(f) for f in self.files]
         if len(set(self.tasks)) != len(self.tasks):
-            raise ValueError(f"Two files name the same task: {sorted(self.tasks)}; convert them separately.")
+            raise UserValueError(f"two files name the same task: {sorted(self.tasks)}", hint="convert them separately")
         self.instructions = [self._instruction(f) for f in self.files]
 
     @property
     def view_names(self) -> list[str]:
         """The converted views' names: the env cameras (``agentview``, ``robot0_eye_in_hand``)."""
-        return [LIBERO_HDF5_VIEWS.get(v, v) for v in self.views]
+        return list(self._view_names)
+
+    @property
+    def view_mapping(self) -> dict[str, str]:
+        """``{HDF5 array: view name}``, what ``meta.json`` stores."""
+        return dict(zip(self.views, self._view_names))
 
     @staticmethod
     def _instruction(path: Path) -> str:
         import h5py
 
-        with h5py.File(path, "r") as f:
-            if "data" not in f:
-                raise ValueError(f"{path} has no 'data' group: it is not a LIBERO / robomimic demonstration file.")
-            info = f["data"].attrs.get("problem_info")
+        with damaged_file(path, what="HDF5 file", hint=_REWRITE):
+            with h5py.File(path, "r") as f:
+                has_data = "data" in f
+                info = f["data"].attrs.get("problem_info") if has_data else None
+        if not has_data:
+            raise UserValueError(f"{path} has no 'data' group: it is not a LIBERO / robomimic demonstration file",
+                                 hint="pass LIBERO's <task>_demo.hdf5 files (scripts/create_dataset.py writes them)")
         if info is not None:
-            text = json.loads(info if isinstance(info, str) else bytes(info).decode()).get("language_instruction")
+            with damaged_file(path, what="the problem_info attribute of", hint=_REWRITE):
+                parsed = json.loads(info if isinstance(info, str) else bytes(info).decode())
+            text = parsed.get("language_instruction") if isinstance(parsed, dict) else None
             if text:
                 return str(text).strip()
         # older files: the task name is the instruction with underscores (LIBERO's own fallback)
@@ -168,12 +189,20 @@ class LiberoHDF5Reader:
         if obs is not None and "gripper_states" not in obs:
             missing.append("obs/gripper_states")
         if missing:
-            raise missing_key_error(f"{where} misses {missing}", present, noun="Arrays",
-                                    hint="LIBERO demonstrations come from scripts/create_dataset.py --use-camera-obs.")
-        ee = obs["ee_states"][()] if "ee_states" in obs else np.concatenate([obs["ee_pos"][()], obs["ee_ori"][()]], -1)
-        state = np.concatenate([ee, obs["gripper_states"][()]], -1)
-        images = [obs[v][()] for v in self.views]  # (T, H, W, 3) each
-        actions, sim = demo["actions"][()], demo["states"][()]
+            raise missing_key_error(f"{where} misses {missing}", present, noun="Arrays", user=True,
+                                    hint="LIBERO demonstrations come from scripts/create_dataset.py --use-camera-obs")
+        with damaged_file(where, what="demonstration", hint=_REWRITE):
+            ee = obs["ee_states"][()] if "ee_states" in obs else np.concatenate([obs["ee_pos"][()], obs["ee_ori"][()]], -1)
+            state = np.concatenate([ee, obs["gripper_states"][()]], -1)
+            images = [obs[v][()] for v in self.views]  # (T, H, W, 3) each
+            actions, sim = demo["actions"][()], demo["states"][()]
+        lengths = {"actions": len(actions), "states": len(sim), "obs/ee_states": len(state),
+                   **{f"obs/{v}": len(img) for v, img in zip(self.views, images)}}
+        if len(set(lengths.values())) > 1:
+            raise UserValueError(f"{where} holds arrays of different lengths {lengths}", hint=_REWRITE)
+        bad = [f"obs/{v} {tuple(img.shape)}" for v, img in zip(self.views, images) if img.ndim != 4 or img.shape[-1] != 3]
+        if bad:
+            raise UserValueError(f"{where}: {bad} are not [T, H, W, 3] RGB images", hint=_REWRITE)
         if self.realign:
             # obs[t] is recorded after action t: the observation before action t is obs[t - 1]
             state, images = state[:-1], [img[:-1] for img in images]
@@ -182,7 +211,8 @@ class LiberoHDF5Reader:
             images = [img[:, ::-1, ::-1] for img in images]  # LiberoEnv's upright rotation
         length = actions.shape[0]
         if length == 0:
-            raise ValueError(f"{where} has too few steps to pair observations with actions.")
+            raise UserValueError(f"{where} has too few steps to pair observations with actions",
+                                 hint="drop the demonstration, or convert with realign=false")
         views = torch.stack([torch.from_numpy(np.ascontiguousarray(img)).permute(0, 3, 1, 2) for img in images], 1)
         frames = TensorDict(
             {
@@ -208,7 +238,10 @@ class LiberoHDF5Reader:
                 for name in sorted(f["data"].keys(), key=_demo_order):
                     if max_episodes is not None and n >= max_episodes:
                         return
-                    yield self._read_demo(f["data"][name], f"{path}:data/{name}"), task_id, self.instructions[task_id]
+                    demo = f["data"][name]
+                    if not isinstance(demo, h5py.Group):
+                        raise UserValueError(f"{path}:data/{name} is not a demonstration group", hint=_REWRITE)
+                    yield self._read_demo(demo, f"{path}:data/{name}"), task_id, self.instructions[task_id]
                     n += 1
 
 
@@ -216,7 +249,7 @@ def convert_libero_hdf5(
     path: str | Path | Sequence[str | Path],
     out_dir: str | Path,
     *,
-    views: Sequence[str] = tuple(LIBERO_HDF5_VIEWS),
+    views: Sequence[str] | Mapping[str, str] = tuple(LIBERO_HDF5_VIEWS),
     realign: bool = True,
     max_episodes: int | None = None,
     overwrite: bool = False,
@@ -247,9 +280,11 @@ def convert_libero_hdf5(
             views=reader.view_names,
             fps=LIBERO_FPS,
             source="libero",
+            view_mapping=reader.view_mapping,
+            benchmark="libero",
             collection={
                 "files": [str(f) for f in reader.files],
-                "views": list(views),
+                "views": list(reader.views),
                 "realign": realign,
                 "flip": True,
             },

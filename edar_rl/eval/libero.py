@@ -20,6 +20,7 @@ Examples:
 
 from __future__ import annotations
 
+import difflib
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -30,6 +31,7 @@ from edar_rl.envs.libs.libero import (
     LIBERO_NUM_TASKS,
     LIBERO_SUITES,
 )
+from edar_rl.errors import UserValueError
 from edar_rl.eval.episode import EpisodeSpec
 from edar_rl.eval.runner import count_note, run_protocol
 
@@ -61,14 +63,20 @@ def parse_libero_task(task: str) -> tuple[str, int]:
     """Inverse of :func:`libero_task_name`.
 
     Raises:
-        ValueError: ``task`` is not ``"<suite>/<int>"`` with a known suite.
+        UserValueError: ``task`` is not ``"<suite>/<int>"`` with a known suite.
     """
     suite, sep, tid = task.partition("/")
     if not sep or not tid.isdigit() or suite not in LIBERO_MAX_STEPS:
-        raise ValueError(
-            f"LIBERO work item task {task!r} must be '<suite>/<task_id>' with suite in {sorted(LIBERO_MAX_STEPS)}."
-        )
+        raise UserValueError(f"LIBERO work item task {task!r} is not '<suite>/<task_id>' with a known suite",
+                             hint=f"write e.g. libero_spatial/3; the suites: {sorted(LIBERO_MAX_STEPS)}")
     return suite, int(tid)
+
+
+def _unknown_suite(suite: Any, known: Sequence[str]) -> UserValueError:
+    close = difflib.get_close_matches(str(suite), list(known), n=1)
+    guess = f"did you mean {close[0]!r}? " if close else ""
+    return UserValueError(f"unknown LIBERO suite {suite!r} in libero.suites",
+                          hint=f"{guess}the suites: {sorted(known)}")
 
 
 def libero_specs(
@@ -91,18 +99,27 @@ def libero_specs(
 
     Returns:
         A list of :class:`~edar_rl.eval.runner.EpisodeSpec`.
+
+    Raises:
+        UserValueError: an unknown suite (the closest one suggested), a task id or a number of
+            initial states out of range, or no suite at all: a one-line error of ``edar-rl evaluate``,
+            before any episode.
     """
     limits = dict(LIBERO_MAX_STEPS if max_steps is None else max_steps)
     if not 1 <= num_init_states <= LIBERO_NUM_INIT_STATES:
-        raise ValueError(f"num_init_states must be in [1, {LIBERO_NUM_INIT_STATES}], got {num_init_states}.")
+        raise UserValueError(f"libero.num_init_states={num_init_states} is out of range",
+                             hint=f"pass a number in [1, {LIBERO_NUM_INIT_STATES}] (the protocol's {LIBERO_NUM_INIT_STATES})")
+    if not list(suites):
+        raise UserValueError("libero.suites is empty", hint=f"name one or more of {sorted(limits)}")
     specs = []
     for suite in suites:
         if suite not in limits:
-            raise ValueError(f"Unknown LIBERO suite {suite!r}; known suites: {sorted(limits)}.")
+            raise _unknown_suite(suite, list(limits))
         n_tasks = _NUM_TASKS.get(suite, LIBERO_NUM_TASKS)
         for tid in range(n_tasks) if task_ids is None else task_ids:
             if not 0 <= tid < n_tasks:
-                raise ValueError(f"task_id {tid} out of range for {suite} ({n_tasks} tasks).")
+                raise UserValueError(f"libero.task_ids: task {tid} is out of range for {suite}",
+                                     hint=f"pass task ids in [0, {n_tasks - 1}], or leave libero.task_ids unset")
             specs.extend(
                 EpisodeSpec(libero_task_name(suite, tid), i, seed + i, limits[suite]) for i in range(num_init_states)
             )

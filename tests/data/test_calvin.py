@@ -87,8 +87,9 @@ class TestCalvinReader:
         arr[()] = {"info": Evil()}
         bad = tmp_path / "bad.npy"
         np.save(bad, arr, allow_pickle=True)
-        with pytest.raises(pickle.UnpicklingError, match="Refusing to load global"):
+        with pytest.raises(ValueError, match="Refusing to load global") as refused:  # a damaged file, in one line
             load_calvin_language_annotations(bad)
+        assert isinstance(refused.value.__cause__, pickle.UnpicklingError)
 
     def test_errors(self, tmp_path):
         with pytest.raises(FileNotFoundError, match="not a CALVIN split"):

@@ -35,7 +35,7 @@ class TestDatasetFormat:
         w.abort()
         assert list(tmp_path.iterdir()) == []
         write_synthetic_dataset(tmp_path / "ds", episode_lengths=[2])
-        with pytest.raises(FileExistsError, match="overwrite=True"):
+        with pytest.raises(FileExistsError, match="overwrite=true"):
             write_synthetic_dataset(tmp_path / "ds", episode_lengths=[2])
         write_synthetic_dataset(tmp_path / "ds", episode_lengths=[4, 4], overwrite=True)
         assert len(EdarDataset(tmp_path / "ds")) == 8

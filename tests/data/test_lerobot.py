@@ -202,7 +202,7 @@ class TestLeRobotLocalReader:
         (write_v21 if version == "v2.1" else write_v30)(root)
         with pytest.raises(KeyError, match="not a feature"):
             LeRobotLocalReader(root, state_key="observation.joints")
-        with pytest.raises(KeyError, match="Camera features"):
+        with pytest.raises(KeyError, match="camera features"):
             LeRobotLocalReader(root, camera_keys=["observation.images.side"])
         with pytest.raises(ValueError, match="different sizes"):
             convert_lerobot(root, tmp_path / "ds")  # 64 px and 48 px views without image_size

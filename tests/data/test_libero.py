@@ -98,7 +98,7 @@ class TestLiberoHDF5:
     def test_errors(self, suite, tmp_path):
         empty = tmp_path / "empty"
         empty.mkdir()
-        with pytest.raises(FileNotFoundError, match="No \\*.hdf5 file"):
+        with pytest.raises(FileNotFoundError, match="no \\*.hdf5 file"):
             LiberoHDF5Reader(empty)
         with pytest.raises(FileNotFoundError, match="does not exist"):
             LiberoHDF5Reader(tmp_path / "nowhere.hdf5")

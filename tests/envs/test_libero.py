@@ -111,8 +111,16 @@ class TestRealLibero:
     def test_layout_protocol_and_specs(self):
         from torchrl.envs.utils import check_env_specs
 
+        from edar_rl.envs.cameras import LIBERO_CAMERAS
+
+        # a view name that is no camera is refused before the simulator is built (robosuite would fail in reset)
+        with pytest.raises(ValueError, match=r"\['image2'\] are not LIBERO cameras"):
+            LiberoEnv("libero_spatial", 0, camera_names=("agentview", "image2"))
         env = LiberoEnv("libero_spatial", 0, image_size=64, episode_index=3)
         try:
+            model = env._env.env.sim.model
+            cameras = {model.camera_id2name(i) for i in range(model.ncam)}
+            assert cameras <= set(LIBERO_CAMERAS) and {"agentview", "robot0_eye_in_hand"} <= cameras
             check_env_specs(env)
             assert env.max_episode_steps == 220 and env.settle_steps == 10
             env.set_episode_index(3)

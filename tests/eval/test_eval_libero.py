@@ -31,7 +31,7 @@ class TestLiberoProtocol:
         assert len({s.key for s in specs}) == len(specs)
         assert all(s.seed == s.episode_index for s in specs)
         assert len(libero_specs(["libero_90"], num_init_states=1)) == 90
-        with pytest.raises(ValueError, match="Unknown LIBERO suite"):
+        with pytest.raises(ValueError, match="unknown LIBERO suite"):
             libero_specs(["libero_long"])
         with pytest.raises(ValueError, match="num_init_states"):
             libero_specs(num_init_states=51)

@@ -60,7 +60,9 @@ from torchrl.data.tensor_specs import Bounded
 from torchrl.envs import ParallelEnv
 from torchrl.envs.libs.libero import LiberoEnv as _TorchRLLiberoEnv
 
+from edar_rl.envs.cameras import LEROBOT_LIBERO_VIEWS, LIBERO_CAMERAS
 from edar_rl.envs.libs._layout import SimulatorLayout, current_views, layout_observation
+from edar_rl.errors import UserValueError
 
 _has_libero = importlib.util.find_spec("libero") is not None
 
@@ -100,9 +102,9 @@ LIBERO_NUM_TASKS = 10
 LIBERO_NUM_INIT_STATES = 50
 #: No-op steps after setting the initial state ("num_steps_wait" in OpenVLA's evaluation).
 LIBERO_SETTLE_STEPS = 10
-#: View names of LeRobot's LIBERO datasets (``observation.images.image`` / ``.wrist_image``, upright
-#: like this env's views) -> the LIBERO cameras that render them.
-LIBERO_VIEW_ALIASES: dict[str, str] = {"image": "agentview", "wrist_image": "robot0_eye_in_hand"}
+#: View names of LeRobot's LIBERO datasets (``observation.images.image`` / ``.image2`` / ``.wrist_image``,
+#: upright like this env's views) -> the LIBERO cameras that render them (:mod:`edar_rl.envs.cameras`).
+LIBERO_VIEW_ALIASES: dict[str, str] = LEROBOT_LIBERO_VIEWS
 
 
 def _require_libero() -> None:
@@ -230,6 +232,13 @@ class LiberoEnv(SimulatorLayout, _TorchRLLiberoEnv):
         cams = tuple(camera_names)
         if not 1 <= len(cams) <= 2:
             raise ValueError(f"camera_names takes one or two LIBERO cameras, got {cams}.")
+        unknown = [c for c in cams if c not in LIBERO_CAMERAS]
+        if unknown:
+            # robosuite would fail later, inside the reset: "No valid observable with name <cam>_image found"
+            raise UserValueError(f"camera_names={list(cams)}: {unknown} are not LIBERO cameras",
+                                 hint=f"name cameras of {list(LIBERO_CAMERAS)} (a dataset's LeRobot view names map "
+                                 "onto them when converting: edar-rl convert views={image: agentview, "
+                                 "image2: robot0_eye_in_hand})")
         if max_episode_steps is None:
             if task_suite not in LIBERO_MAX_STEPS:
                 raise ValueError(
