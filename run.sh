@@ -51,6 +51,19 @@ setup_libero() {
   fi
 }
 
+# The docs (docs/, Sphinx): the main environment plus the docs extra, stamped like setup()'s.
+setup_docs() {
+  setup
+  local stamp_want stamp_have=""
+  stamp_want="$(sha256sum pyproject.toml | cut -d' ' -f1) $EXTRAS,docs"
+  [ -f .venv/.edar-docs-stamp ] && stamp_have=$(cat .venv/.edar-docs-stamp)
+  if [ "$stamp_want" != "$stamp_have" ]; then
+    echo "[run.sh] installing the docs extra into .venv" >&2
+    .venv/bin/python -m pip install -q "torch==2.13.0" -e ".[${EXTRAS},docs]"
+    echo "$stamp_want" > .venv/.edar-docs-stamp
+  fi
+}
+
 cmd=${1:-}
 [ $# -gt 0 ] && shift
 case "$cmd" in
@@ -61,6 +74,10 @@ case "$cmd" in
   # The tests marked `libero` (real simulator) in .venv-libero; other args go to pytest.
   test-libero) setup_libero; export OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
                exec .venv-libero/bin/python -m pytest -q -m libero "$@" ;;
+  # The docs site into docs/_build/html, warnings as errors, the tutorials executed (toy sizes, ~2 min).
+  docs)  setup_docs; export OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
+         rm -rf docs/_build docs/generated
+         exec .venv/bin/python -m sphinx -W --keep-going -b html docs docs/_build/html "$@" ;;
   setup) setup ;;
-  *) echo "usage: ./run.sh demo|test|test-libero|setup [args...]" >&2; exit 2 ;;
+  *) echo "usage: ./run.sh demo|test|test-libero|docs|setup [args...]" >&2; exit 2 ;;
 esac

@@ -1,4 +1,4 @@
-"""Losses (TorchRL ``LossModule``s) and optimiser recipes."""
+"""Losses (TorchRL ``LossModule`` subclasses) and optimiser recipes."""
 
 from __future__ import annotations
 
