@@ -159,10 +159,10 @@ class CalvinReader:
         self.windows: list[tuple[int, int, str, str]] = []  # (start, end inclusive, task, instruction)
         if segments == "language":
             ann = load_calvin_language_annotations(self.root / "lang_annotations" / "auto_lang_ann.npy")
-            indx, lang = ann["info"]["indx"], ann["language"]
-            if "indx" not in ann["info"] or "ann" not in lang or "task" not in lang:
+            if "indx" not in ann["info"] or "ann" not in ann["language"] or "task" not in ann["language"]:
                 raise UserValueError(f"{self.root / 'lang_annotations' / 'auto_lang_ann.npy'} lacks info.indx, "
                                      "language.ann or language.task", hint=_RECOPY)
+            indx, lang = ann["info"]["indx"], ann["language"]
             if not len(indx) == len(lang["ann"]) == len(lang["task"]):
                 raise UserValueError(
                     f"auto_lang_ann.npy: {len(indx)} windows, {len(lang['ann'])} sentences, "

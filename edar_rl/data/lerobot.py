@@ -204,7 +204,7 @@ class LeRobotLocalReader:
         visual = [k for k, v in features.items() if v.get("dtype") in ("video", "image")]
         self.camera_keys, names = self._choose_views(visual, camera_keys, views)
         short = [k.split(".")[-1] for k in self.camera_keys]
-        self.benchmark = benchmark or lerobot_benchmark(short, names if views is not None else ())
+        self.benchmark = benchmark or lerobot_benchmark(visual, names if views is not None else ())
         if views is None and self.benchmark == "libero":
             names = [LEROBOT_LIBERO_VIEWS.get(n, n) for n in names]  # LeRobot's LIBERO names: the env's cameras
         self._view_names = names

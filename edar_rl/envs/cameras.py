@@ -127,19 +127,22 @@ def check_views(
     return cameras
 
 
-def lerobot_benchmark(view_names: Sequence[str], mapped: Sequence[str] = ()) -> str | None:
+def lerobot_benchmark(views: Sequence[str], mapped: Sequence[str] = ()) -> str | None:
     """The benchmark a LeRobot dataset's views belong to, when they tell: ``"libero"`` or ``None``.
 
-    LIBERO when every view has one of LeRobot's LIBERO names (:data:`LEROBOT_LIBERO_VIEWS`,
-    ``image`` among them), or a view is mapped onto a LIBERO robot camera (``agentview``,
-    ``robot0_eye_in_hand``).
+    LIBERO when the views are LeRobot's LIBERO views (:data:`LEROBOT_LIBERO_VIEWS`): ``image`` and a
+    wrist view (``image2`` or ``wrist_image``), nothing else; or when a view is mapped onto a LIBERO
+    robot camera (``agentview``, ``robot0_eye_in_hand``). A lone ``observation.image`` (many LeRobot
+    datasets have one) does not tell.
 
     Args:
-        view_names: the short names of the ``observation.images.*`` features read.
+        views: the dataset's visual features (``observation.images.image``) or their short names.
         mapped: the names they are converted to.
     """
-    names = set(view_names)
-    if names and "image" in names and names <= set(LEROBOT_LIBERO_VIEWS):
+    prefix = "observation.images."
+    names = {v.removeprefix(prefix) for v in views}
+    plain = all(v.startswith(prefix) or "." not in v for v in views)
+    if plain and "image" in names and names & {"image2", "wrist_image"} and names <= set(LEROBOT_LIBERO_VIEWS):
         return "libero"
     if {"agentview", "robot0_eye_in_hand"} & set(mapped):
         return "libero"

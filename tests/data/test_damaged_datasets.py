@@ -266,7 +266,7 @@ class TestConvertMistakes:
         assert "(views.image2=wrist) is not a LIBERO camera" in line
         assert "views.image3 is not a view of" in convert_error(capsys, tmp_path, tmp_path / "hf",
                                                                  "views={image3: agentview}")
-        assert "views=image is neither a list nor a mapping" in convert_error(capsys, tmp_path, tmp_path / "hf",
+        assert "views='image' is neither a list nor a mapping" in convert_error(capsys, tmp_path, tmp_path / "hf",
                                                                                 "views=image")
 
     def test_existing_out_dir(self, capsys, tmp_path):
