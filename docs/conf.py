@@ -43,6 +43,8 @@ autodoc_typehints = "description"
 autodoc_typehints_format = "short"
 autodoc_mock_imports = ["libero", "calvin_env", "robosuite", "pybullet", "calvin_agent"]
 autoclass_content = "both"
+# Methods without a docstring of their own are not listed with their base class's (gymnasium's, TorchRL's).
+autodoc_inherit_docstrings = False
 napoleon_google_docstring = True
 napoleon_numpy_docstring = False
 napoleon_use_rtype = False

@@ -24,7 +24,13 @@ from edar_rl.data.synthetic import write_synthetic_dataset
 from edar_rl.data.training_batches import context_shape, make_chunk_dataset
 from edar_rl.trainer import read_scalars, seed_everything
 
+# sphinx_gallery_start_ignore
+import logging
+
+for name in ("torchrl", "edar_rl"):  # keep the pages' outputs to what the code prints
+    logging.getLogger(name).setLevel(logging.WARNING)
 torch.set_num_threads(1)
+# sphinx_gallery_end_ignore
 work = Path(tempfile.mkdtemp(prefix="edar_tutorial1_"))
 data_dir = write_synthetic_dataset(work / "data", episode_lengths=(20, 7, 33, 3, 16, 25))
 seed_everything(0)
@@ -49,7 +55,8 @@ from edar_rl.trainer import train_edar
 cfg = EDARConfig.from_preset("cpu_tiny", action_dim=ds.action_dim, chunk_size=8,
                              context_dim=token_dim, num_context_tokens=n_tokens)
 edar = EDAR(cfg)
-train_edar(edar, ds, context=spec, out_dir=work / "edar", steps=40, batch_size=16, progress=False)
+train_edar(edar, ds, context=spec, out_dir=work / "edar", steps=40, batch_size=16,
+           progress=False)
 print(sorted(p.name for p in (work / "edar" / "edar").iterdir()))
 
 # %%
@@ -59,8 +66,9 @@ print(sorted(p.name for p in (work / "edar" / "edar").iterdir()))
 # is an agent folder: policy + EDAR + normalisation statistics + context spec.
 from edar_rl.trainer import train_policy
 
-summary = train_policy(ds, context=spec, edar=edar, out_dir=work / "policy", preset="cpu_tiny",
-                       steps=40, batch_size=16, n_exec=4, stats_samples=64, progress=False)
+summary = train_policy(ds, context=spec, edar=edar, out_dir=work / "policy",
+                       preset="cpu_tiny", steps=40, batch_size=16, n_exec=4,
+                       stats_samples=64, progress=False)
 print(summary["agent_dir"])
 
 # %%
@@ -89,5 +97,6 @@ from edar_rl.keys import EXECUTED_CHUNK_KEY, LATENT_KEY
 agent = Agent.from_pretrained(summary["agent_dir"], device="cpu")
 env = agent.make_metaworld_env("reach-v3", episode_index=0)
 rollout = env.rollout(3, agent.actor())
-print("latent:", tuple(rollout.get(LATENT_KEY).shape), "executed chunk:", tuple(rollout.get(EXECUTED_CHUNK_KEY).shape))
+print("latent:", tuple(rollout.get(LATENT_KEY).shape))
+print("executed chunk:", tuple(rollout.get(EXECUTED_CHUNK_KEY).shape))
 env.close()

@@ -18,9 +18,16 @@ import torch
 
 from edar_rl.data.collect import collect_metaworld_demos
 
+# sphinx_gallery_start_ignore
+import logging
+
+for name in ("torchrl", "edar_rl"):  # keep the pages' outputs to what the code prints
+    logging.getLogger(name).setLevel(logging.WARNING)
 torch.set_num_threads(1)
+# sphinx_gallery_end_ignore
 work = Path(tempfile.mkdtemp(prefix="edar_tutorial2_"))
-data_dir = collect_metaworld_demos("reach-v3", 2, work / "data", render=False, num_workers=0, progress=False)
+data_dir = collect_metaworld_demos("reach-v3", 2, work / "data", render=False,
+                                  num_workers=0, progress=False)
 print(Path(data_dir, "meta.json").exists())
 
 # %%
@@ -35,10 +42,14 @@ seed_everything(0)
 spec = ContextSpec(kind="sim_state")
 ds = make_chunk_dataset(data_dir, spec, chunk_size=8)
 n, d = context_shape(ds, spec)
-edar = EDAR(EDARConfig.from_preset("cpu_tiny", action_dim=ds.action_dim, chunk_size=8, context_dim=d, num_context_tokens=n))
-train_edar(edar, ds, context=spec, out_dir=work / "edar", steps=30, batch_size=16, progress=False)
-summary = train_policy(ds, context=spec, edar=edar, out_dir=work / "policy", preset="cpu_tiny",
-                       steps=30, batch_size=16, n_exec=4, stats_samples=64, progress=False)
+cfg = EDARConfig.from_preset("cpu_tiny", action_dim=ds.action_dim, chunk_size=8,
+                             context_dim=d, num_context_tokens=n)
+edar = EDAR(cfg)
+train_edar(edar, ds, context=spec, out_dir=work / "edar", steps=30, batch_size=16,
+           progress=False)
+summary = train_policy(ds, context=spec, edar=edar, out_dir=work / "policy",
+                       preset="cpu_tiny", steps=30, batch_size=16, n_exec=4,
+                       stats_samples=64, progress=False)
 
 # %%
 # Evaluation under the protocol

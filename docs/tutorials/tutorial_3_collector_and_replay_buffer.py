@@ -21,17 +21,27 @@ from edar_rl.keys import EXECUTED_CHUNK_KEY, LATENT_KEY
 from edar_rl.modules import EDAR, EDARConfig
 from edar_rl.vision import StateTokens
 
+# sphinx_gallery_start_ignore
+import logging
+
+for name in ("torchrl", "edar_rl"):  # keep the pages' outputs to what the code prints
+    logging.getLogger(name).setLevel(logging.WARNING)
 torch.set_num_threads(1)
+# sphinx_gallery_end_ignore
 torch.manual_seed(0)
-state_tokens = StateTokens()  # Meta-World's 39-d state -> 5 tokens of width 18, at VISUAL_TOKENS_KEY
-edar = EDAR(EDARConfig.from_preset("cpu_tiny", action_dim=4, chunk_size=8,
-                                   context_dim=state_tokens.token_dim, num_context_tokens=state_tokens.num_tokens))
+state_tokens = StateTokens()  # Meta-World's 39-d state -> 5 tokens of width 18
+cfg = EDARConfig.from_preset(
+    "cpu_tiny", action_dim=4, chunk_size=8,
+    context_dim=state_tokens.token_dim, num_context_tokens=state_tokens.num_tokens,
+)
+edar = EDAR(cfg)
 
 env = MetaWorldEnv("reach-v3", render=False)
-env = env.append_transform(LatentActionTransform(edar, n_exec=4, normalization="identity"))  # Z -> 8 actions -> run 4
+# the policy emits Z; 8 actions are decoded, 4 run ("identity": untrained, no statistics)
+env = env.append_transform(LatentActionTransform(edar, n_exec=4, normalization="identity"))
 env = env.append_transform(state_tokens)
 check_env_specs(env)
-print(env.full_action_spec[LATENT_KEY])
+print("action spec:", env.full_action_spec[LATENT_KEY].shape)
 
 # %%
 # A Collector
@@ -56,5 +66,6 @@ collector.shutdown()
 
 sample = buffer.sample()
 print(len(buffer), "chunks stored")
-print("latent", tuple(sample.get(LATENT_KEY).shape), "executed", tuple(sample.get(EXECUTED_CHUNK_KEY).shape))
+print("latent", tuple(sample.get(LATENT_KEY).shape))
+print("executed", tuple(sample.get(EXECUTED_CHUNK_KEY).shape))
 env.close()

@@ -153,9 +153,10 @@ class MetaWorldWrapper(SimulatorLayout, _EnvWrapper):
             to ``False`` (the episode runs to the horizon; ``success`` stays latched).
         goal_seed (int): seed of the 50-goal set (see :func:`metaworld_goals`). Defaults to ``0``.
         instruction (str): overrides the task's English instruction.
-        episode_index, episode_stride (int): the first episode and the increment between resets;
-        image_key, state_key, sim_state_key, instruction_key, success_key, episode_index_key
-            (NestedKey): output keys, defaults from :mod:`edar_rl.keys` (all six and the two
+        episode_index (int): the first episode.
+        episode_stride (int): the increment of the episode index between resets.
+        image_key / state_key / sim_state_key / instruction_key / success_key / episode_index_key:
+            (NestedKey) output keys, defaults from :mod:`edar_rl.keys` (all six and the two
             episode arguments: see :class:`~edar_rl.envs.libs._layout.SimulatorLayout`).
         device: device of the output tensordicts.
 
