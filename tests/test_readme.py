@@ -2,8 +2,8 @@
 
 Every ```python block of README.md is listed in ``BLOCKS`` (a new block fails
 ``test_every_block_is_run`` until it gets a test). Blocks that need a trained agent or EDAR get
-the toy ones the "Training from Python" block itself trains; the SB3 block's ``learn`` budget is
-the only thing cut.
+the toy ones the Python training block itself trains. The docs pages' blocks (SB3, latent SAC...) run in
+``tests/test_docs_snippets.py``.
 """
 
 from __future__ import annotations
@@ -16,15 +16,12 @@ import pytest
 
 README = Path(__file__).resolve().parents[1] / "README.md"
 _has_mw = importlib.util.find_spec("metaworld") is not None
-_has_sb3 = importlib.util.find_spec("stable_baselines3") is not None
 
 #: The first line of each block, in README order, and what runs it.
 BLOCKS = {
+    "from edar_rl.data.synthetic import write_synthetic_dataset": "test_training_from_python_block_runs",
     "from edar_rl.envs import MetaWorldEnv, LatentActionTransform": "test_intro_block_appends_both_transforms",
     "from edar_rl.agent import Agent": "test_agent_block_runs_on_the_trained_agent",
-    "from edar_rl.data.synthetic import write_synthetic_dataset": "test_training_from_python_block_runs",
-    "from stable_baselines3 import SAC": "test_sb3_block_runs",
-    "from edar_rl.finetune.latent_sac import train_metaworld_sac": "test_latent_sac_block_runs",
 }
 
 
@@ -110,41 +107,3 @@ def test_agent_block_runs_on_the_trained_agent(trained, monkeypatch):
     assert 1 <= rollout.shape[0] <= 64
     assert out["agent"].metadata() == namespace["agent"].metadata()
     out["env"].close()
-
-
-@pytest.mark.metaworld
-@pytest.mark.skipif(not (_has_mw and _has_sb3), reason="needs metaworld and stable-baselines3")
-def test_sb3_block_runs(trained, monkeypatch):
-    import stable_baselines3
-
-    calls = []
-
-    class ShortSAC(stable_baselines3.SAC):
-        def learn(self, total_timesteps, **kwargs):  # the README's budget takes minutes: 16 gym steps
-            calls.append(total_timesteps)
-            return super().learn(16, **kwargs)
-
-    monkeypatch.setattr(stable_baselines3, "SAC", ShortSAC)
-    _, namespace = trained
-    out = _run(_block("from stable_baselines3 import SAC"), {"agent": namespace["agent"]})
-    assert calls == [10_000] and out["gym_env"].observation_space is not None
-
-
-@pytest.mark.metaworld
-@pytest.mark.skipif(not _has_mw, reason="needs metaworld (pip install -e '.[metaworld]')")
-def test_latent_sac_block_runs(trained, monkeypatch, tmp_path):
-    import edar_rl.finetune.latent_sac as latent_sac
-
-    real, calls = latent_sac.train_metaworld_sac, []
-
-    def short(task, **kwargs):  # the README's 50k env steps take hours: 24, one 24-step evaluation episode
-        calls.append(kwargs["env_steps"])
-        kwargs.update(env_steps=24, max_episode_steps=24, eval_episodes=1, eval_every=24, checkpoint_every=24,
-                      hidden=32, depth=1, batch_size=8, learning_starts=4, utd_ratio=1)
-        return real(task, **kwargs)
-
-    monkeypatch.setattr(latent_sac, "train_metaworld_sac", short)
-    monkeypatch.chdir(tmp_path)
-    _, namespace = trained
-    out = _run(_block("from edar_rl.finetune.latent_sac import train_metaworld_sac"), {"agent": namespace["agent"]})
-    assert calls == [50_000] and 0.0 <= out["summary"]["final"]["success_rate"] <= 1.0
