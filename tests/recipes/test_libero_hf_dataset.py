@@ -30,10 +30,15 @@ SUITE = "libero_spatial"
 
 
 def _rename_views(folder: Path, views: list[str]) -> None:
-    # an agent whose views are not the camera names (what a dataset without the mapping gave)
+    # an agent whose views are not the camera names (what a dataset without the mapping gave); the
+    # checkpoints hash their weights, not config.json
+    def rename(node):
+        if isinstance(node, dict):
+            return {k: views if k == "camera_names" else rename(v) for k, v in node.items()}
+        return [rename(v) for v in node] if isinstance(node, list) else node
+
     for path in folder.rglob("config.json"):
-        text = path.read_text()
-        path.write_text(text.replace(json.dumps(CAMERAS)[1:-1], json.dumps(views)[1:-1]))
+        path.write_text(json.dumps(rename(json.loads(path.read_text()))))
 
 
 def test_converts_trains_and_evaluates_with_no_renaming(tmp_path, capsys):
