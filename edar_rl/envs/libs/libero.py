@@ -312,6 +312,12 @@ class LiberoEnv(SimulatorLayout, _TorchRLLiberoEnv):
         ctx._set_mujoco_context_and_buffers()
         self._tuned_context = id(ctx)
 
+    @property
+    def robosuite_env(self):
+        """The robosuite env of the task (``sim``, ``obj_body_id``, ``parsed_problem``: the privileged
+        state :class:`~edar_rl.envs.libs.libero_experts.LiberoPickPlaceExpert` reads)."""
+        return self._env.env
+
     def render_views(self) -> torch.Tensor:
         """Render the chosen cameras now: uint8 ``[M, 3, S, S]``, upright."""
         import robosuite.macros as macros
