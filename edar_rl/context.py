@@ -30,7 +30,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
 
-import torch
 from tensordict import TensorDict, TensorDictBase
 
 from edar_rl import keys as K
@@ -38,6 +37,7 @@ from edar_rl.envs.cameras import check_views, dataset_benchmark
 from edar_rl.errors import UserValueError
 from edar_rl.vision import (
     METAWORLD_STATE_SEGMENTS,
+    AppendStateSegments,
     StateTokens,
     cache_key,
     make_image_encoder,
@@ -184,10 +184,8 @@ def prepare_context(batch: TensorDictBase, spec: ContextSpec) -> TensorDictBase:
         for key in (K.VISUAL_TOKENS_KEY, K.FUTURE_VISUAL_TOKENS_KEY):
             flat = batch.get(key).squeeze(-2)  # (B, S)
             batch.set(key, tok(TensorDict({"s": flat}, batch_size=flat.shape[:-1])).get(K.VISUAL_TOKENS_KEY))
-    if spec.state_extra:  # what AppendStateSegments does on the env
-        sim = batch.get(K.SIM_STATE_NORM_KEY)
-        parts = [batch.get(K.STATE_NORM_KEY), *(sim[..., a:b] for a, b in spec.state_extra)]
-        batch.set(K.STATE_NORM_KEY, torch.cat(parts, dim=-1))
+    if spec.state_extra:  # the transform the agent's env runs, so both sides cut the state alike
+        batch = AppendStateSegments(spec.state_extra)(batch)
     return batch
 
 
