@@ -628,12 +628,9 @@ def run_comparison(
         if not records:
             raise FileNotFoundError(f"--report-only: no finished cell in {out / 'cells'} for {ordered} x {list(seeds)}.")
         ordered = []
-        raw = [r for r in records if r["variant"] == "raw_chunk"]
-        if raw:
-            easy = _stats([r["per_group"].get("easy") for r in raw])["mean"]
-            floor_result = {"easy_success": easy, "threshold": floor,
-                            "passed": None if floor is None or easy is None else easy >= floor}
-    if "raw_chunk" in ordered:
+    # The floor checks the raw row before any other cell is paid for; without a floor every cell
+    # shares the pool (a lone raw cell would leave the other jobs idle).
+    if "raw_chunk" in ordered and floor is not None:
         records += _run_cells(plan, [("raw_chunk", s) for s in seeds], jobs)
         easy = _stats([r["per_group"].get("easy") for r in records])["mean"]
         floor_result = {"easy_success": easy, "threshold": floor, "passed": None if floor is None or easy is None
@@ -646,6 +643,11 @@ def run_comparison(
                 f"believing any comparison; rerun with --no-floor to continue anyway. Cells: {out / 'cells'}")
         ordered.remove("raw_chunk")
     records += _run_cells(plan, [(v, s) for v in ordered for s in seeds], jobs)
+    raw = [r for r in records if r["variant"] == "raw_chunk"]
+    if floor_result is None and raw:  # --no-floor or --report-only: reported, not enforced
+        easy = _stats([r["per_group"].get("easy") for r in raw])["mean"]
+        floor_result = {"easy_success": easy, "threshold": floor,
+                        "passed": None if floor is None or easy is None else easy >= floor}
     timings["total_s"] = time.perf_counter() - t_start
     agg = aggregate_cells(records)
     machine = f"{os.uname().machine}, {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f} at the end"

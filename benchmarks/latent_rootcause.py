@@ -59,7 +59,7 @@ if __package__ in (None, ""):
 
 from edar_rl import keys as K  # noqa: E402
 
-__all__ = ["latent_stats", "decoder_gain", "context_sensitivity", "sampling", "closed_loop", "main"]
+__all__ = ["latent_stats", "decoder_gain", "context_sensitivity", "sampling", "per_task", "closed_loop", "main"]
 
 _ROWS = ("raw_chunk", "action_only", "edar", "no_context", "no_future", "single_decoder", "two_decoders")
 
@@ -267,6 +267,76 @@ def sampling(agent, batch, instructions, *, steps: Sequence[int] = (1, 2, 5, 10,
 
 
 # ----------------------------------------------------------------------------------------------
+# 4b. per task: reconstruction floor, stage-2 difficulty, decoder gain, beside closed-loop success
+# ----------------------------------------------------------------------------------------------
+#: Flow times at which the per-task stage-2 loss is read (a fixed grid, so rows share one estimate).
+FLOW_TIMES: tuple[float, ...] = tuple((i + 0.5) / 10 for i in range(10))
+
+
+@torch.no_grad()
+def _flow_loss_per_sample(agent, zn_true: torch.Tensor, context, state, instr, *, seed: int) -> torch.Tensor:
+    """The stage-2 objective per sample, ``(B,)``: velocity MSE in normalised target units, averaged over
+    :data:`FLOW_TIMES` with one fixed noise draw per time (the training loss without its random time)."""
+    policy = agent.policy
+    gen = torch.Generator().manual_seed(seed)
+    total = torch.zeros(len(zn_true))
+    for t in FLOW_TIMES:
+        z0 = torch.randn(zn_true.shape, generator=gen)
+        tau = torch.full((len(zn_true),), t)
+        z_tau = (1.0 - t) * z0 + t * zn_true
+        v = policy.velocity(z_tau, tau, context=context, state=state, instruction=instr)
+        total += (v - (zn_true - z0)).pow(2).mean((-1, -2))
+    return total / len(FLOW_TIMES)
+
+
+def per_task(agent, batch, instructions, task_names: Sequence[str], *, success: dict[str, float] | None = None,
+             gain_per_task: int = 24, seed: int = 0) -> dict[str, Any]:
+    """Per task, on the same demonstration chunks: what each interface costs and where.
+
+    - ``reconstruction``: the autoencoder's action MSE (normalised units, executed steps) on the
+      demonstration's own chunk -- the floor under any stage-2 policy of that row (0 for raw chunks);
+    - ``flow_loss``: the stage-2 objective in the policy's normalised target units (how hard the
+      target is to predict from the observation, every row normalised the same way);
+    - ``open_loop``: the deterministic sample (``Z_0 = 0``, the policy's steps), decoded, against the
+      demonstration's chunk; ``open_loop - reconstruction`` is what the prediction adds to the floor;
+    - ``decoder_gain``: action MSE per unit of isotropic normalised-target error, on ``gain_per_task``
+      chunks of the task;
+    - ``success``: the cell's closed-loop success on that task (its ``cell.json``), when given.
+    """
+    actions, context = batch.get(K.ACTION_CHUNK_KEY), batch.get(K.VISUAL_TOKENS_KEY)
+    state = batch.get(K.STATE_NORM_KEY)
+    task = batch.get(K.TASK_KEY).long().reshape(-1)
+    instr = instructions[task]
+    policy, n_exec = agent.policy, agent.n_exec
+    with torch.no_grad():
+        target = _target(agent, actions, context).float()
+        zn_true = policy.normalize_target(target)
+        recon = (_exec_mse(_decode(agent, target, context), actions, n_exec) if agent.edar is not None
+                 else torch.zeros(len(actions)))
+        flow = _flow_loss_per_sample(agent, zn_true, context, state, instr, seed=seed)
+        pred = policy.sample(context, state, instr, z0=torch.zeros_like(zn_true))
+        open_loop = _exec_mse(_decode(agent, pred, context), actions, n_exec)
+        target_err = (policy.normalize_target(pred) - zn_true).pow(2).mean((-1, -2))
+    out: dict[str, Any] = {}
+    for i, name in enumerate(task_names):
+        keep = task == i
+        if not bool(keep.any()):
+            continue
+        sub = batch[keep]
+        out[name] = {
+            "n": int(keep.sum()),
+            "reconstruction": float(recon[keep].mean()),
+            "flow_loss": float(flow[keep].mean()),
+            "flow_loss_std": float(flow[keep].std()) if int(keep.sum()) > 1 else 0.0,
+            "target_mse": float(target_err[keep].mean()),
+            "open_loop": float(open_loop[keep].mean()),
+            "decoder_gain": decoder_gain(agent, sub, num=gain_per_task)["gain"],
+            "success": None if success is None else success.get(name),
+        }
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
 # 5. closed loop
 # ----------------------------------------------------------------------------------------------
 def _snapshot(env) -> dict[str, Any]:
@@ -464,7 +534,40 @@ def _markdown(res: dict[str, Any]) -> str:
                               for n in names if rows[n].get("is_latent")]
                     lines.append(f"| {v} ({label}: {part['n']}) | {task} | {100 * cl['success_rate']:.0f}% | "
                                  f"{cl['episodes']} | {part['final_hand_goal_dist']:.3f} | " + " | ".join(cells) + " |")
+    lines += _per_task_markdown(rows)
     return "\n".join(lines) + "\n"
+
+
+def _read_json(path: Path) -> dict[str, Any]:
+    return json.loads(Path(path).read_text())
+
+
+def _per_task_markdown(rows: dict[str, Any]) -> list[str]:
+    """One table per measure, tasks down, rows across (the layout that lets a row's cost be read per task)."""
+    measured = {v: r["per_task"] for v, r in rows.items() if r.get("per_task")}
+    if not measured:
+        return []
+    names = list(measured)
+    tasks = list(next(iter(measured.values())))
+    lines = ["", "## Per task: closed-loop success beside the reconstruction floor, stage-2 difficulty and decoder gain",
+             "", "Same demonstration chunks for every row. Reconstruction and open-loop: action MSE in normalised "
+             "units over the executed steps (open loop: `Z_0 = 0`, decoded). Flow loss: the stage-2 objective in "
+             "the policy's normalised target units, averaged over 10 fixed flow times. Gain: action MSE per unit "
+             "of isotropic normalised-target error."]
+    measures = (("success", "closed-loop success, %", lambda x: "–" if x is None else f"{100 * x:.0f}"),
+                ("reconstruction", "stage-1 reconstruction MSE", lambda x: f"{x:.4f}"),
+                ("flow_loss", "stage-2 flow loss (normalised target)", lambda x: f"{x:.3f}"),
+                ("open_loop", "open-loop decoded MSE", lambda x: f"{x:.4f}"),
+                ("decoder_gain", "decoder gain", lambda x: f"{x:.3f}"))
+    for key, title, fmt in measures:
+        lines += ["", f"**{title}**", "", "| task | " + " | ".join(names) + " |", "|---|" + "---:|" * len(names)]
+        for t in tasks:
+            lines.append(f"| {t} | " + " | ".join(fmt(measured[v][t][key]) if t in measured[v] else "–"
+                                                 for v in names) + " |")
+        if key != "success":
+            means = [sum(m[key] for m in measured[v].values()) / len(measured[v]) for v in names]
+            lines.append("| mean | " + " | ".join(fmt(m) for m in means) + " |")
+    return lines
 
 
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
@@ -517,6 +620,9 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
                 row["context"] = context_sensitivity(agent, batch, frames, spec, offsets=res["offsets"],
                                                      noise=res["noise"])
             row["sampling"] = sampling(agent, batch, instructions, task_names=names)
+            cell_json = cells[v] / "cell.json"
+            success = dict(_read_json(cell_json)["per_task"]) if cell_json.exists() else None
+            row["per_task"] = per_task(agent, batch, instructions, names, success=success, seed=args.seed)
         if args.closed_loop_tasks:
             row["closed_loop"] = {t: closed_loop(agent, t, episodes=args.episodes, panel=agents,
                                                  max_steps=args.max_episode_steps)

@@ -106,6 +106,13 @@ def test_toy_comparison_end_to_end_and_resume(tmp_path):
     assert edar_row["decoder_gain"]["gain"] > 0 and set(edar_row["sampling"]) == {"1", "2", "5", "10", "20", "50"}
     assert set(edar_row["closed_loop"]["reach-v3"]["per_episode"][0]["rows"][0]["rows"]) == {"raw_chunk", "edar"}
     assert "## Closed loop" in (tmp_path / "rc" / "rootcause.md").read_text()
+    # per task: the raw row has no reconstruction floor; every row carries its cell's closed-loop success
+    per_task = {v: rc["rows"][v]["per_task"]["reach-v3"] for v in ("raw_chunk", "edar")}
+    assert per_task["raw_chunk"]["reconstruction"] == 0.0 < per_task["edar"]["reconstruction"]
+    cell = json.loads((out / "cells" / "edar" / "seed0" / "cell.json").read_text())
+    assert per_task["edar"]["success"] == dict(cell["per_task"])["reach-v3"]
+    assert all(m["flow_loss"] > 0 and m["open_loop"] >= 0 and m["decoder_gain"] > 0 for m in per_task.values())
+    assert "**stage-1 reconstruction MSE**" in (tmp_path / "rc" / "rootcause.md").read_text()
 
 
 @pytest.mark.metaworld
@@ -116,7 +123,7 @@ def test_toy_images_comparison_with_parallel_cells(tmp_path):
     out = tmp_path / "cmp"
     res = cm.run_comparison(out=out, setting="images", tasks=["reach-v3"], seeds=[0], scale="toy",
                             variants=["raw_chunk", "edar", "no_future"], eval_workers=0, jobs=2, floor=None)
-    assert [c["variant"] for c in res["cells"]] == ["raw_chunk", "edar", "no_future"]  # the last two in a pool
+    assert [c["variant"] for c in res["cells"]] == ["raw_chunk", "edar", "no_future"]  # all three in one pool (no floor to check first)
     assert res["timings"]["feature_cache_s"] > 0
     from omegaconf import OmegaConf
 
