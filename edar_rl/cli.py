@@ -4,6 +4,7 @@ Usage::
 
     edar-rl demo                                   # the whole pipeline on an embedded default
     edar-rl collect tasks=MT10 episodes_per_task=20 out_dir=data/mt10
+    edar-rl collect benchmark=libero "suites=[libero_object]" episodes_per_task=20 out_dir=data/libero_object
     edar-rl convert src=<LeRobot folder | CALVIN split | LIBERO *.hdf5 folder> out_dir=data/name
     edar-rl train-edar data.dir=data/mt10 out_dir=runs/edar
     edar-rl train-policy data.dir=data/mt10 edar_dir=runs/edar/edar out_dir=runs/policy

@@ -293,6 +293,13 @@ RANGES: tuple[tuple[str, _Range], ...] = (
 )
 
 
+#: ``command -> (pattern, range)`` rules that come before :data:`RANGES` for that command only.
+COMMAND_RANGES: dict[str, tuple[tuple[str, _Range], ...]] = {
+    # edar-rl collect: null is the benchmark's horizon (Meta-World's 500, the LIBERO suite's limit)
+    "collect": (("max_episode_steps", _Range(True, 0, low_open=True, nullable=True)),),
+}
+
+
 def _choices() -> dict[str, list[str]]:
     # imported here: the model registries pull in torch, which the recipe loads next anyway
     from typing import get_args
@@ -319,6 +326,7 @@ def _choices() -> dict[str, list[str]]:
         "backend": ["process", "ray"],
         "eval.backend": ["process", "ray"],
         "rollouts.exploration": ["random", "deterministic"],
+        "render_quality": ["fast", "default"],
         **{k: list(PRECISION_OPTIONS) for k in ("precision", "optim.precision", "policy_optim.precision")},
         **{k: [False, True, "auto"] for k in ("optim.compile", "policy_optim.compile")},
     }
@@ -346,15 +354,16 @@ def check_config(cfg: DictConfig, *, command: str | None = None) -> DictConfig:
         ``cfg``.
 
     Raises:
-        ConfigError: a number outside its range (:data:`RANGES`), a name that is not one of
-            the accepted ones, a ``device`` that is not ``auto``, ``cpu``, ``cuda`` or ``cuda:N``, or
-            ``policy.n_exec`` larger than ``data.chunk_size``.
+        ConfigError: a number outside its range (:data:`RANGES`, after :data:`COMMAND_RANGES` of
+            ``command``), a name that is not one of the accepted ones, a ``device`` that is not
+            ``auto``, ``cpu``, ``cuda`` or ``cuda:N``, or ``policy.n_exec`` larger than ``data.chunk_size``.
     """
     choices = _choices()
+    rules = (*COMMAND_RANGES.get(command or "", ()), *RANGES)
     for key, value in _leaves(cfg):
         if key == "device":
             _check_device(value)
-        rule = next((r for pattern, r in RANGES if fnmatch.fnmatchcase(key, pattern)), None)
+        rule = next((r for pattern, r in rules if fnmatch.fnmatchcase(key, pattern)), None)
         if rule is not None and not rule.ok(value):
             raise ConfigError(f"{key}={value!r} is out of range", hint=f"{key} must be {rule.describe()}", key=key)
         if key in choices and value not in choices[key]:

@@ -8,11 +8,11 @@
   not re-exported here, so that ``edar_rl.data`` stays free of the image encoders);
 - :class:`NormalizationStats` (defined in :mod:`edar_rl.normalization`, re-exported here): the
   one place actions and states are normalised;
-- sources: :func:`collect_metaworld_demos` (scripted experts), :func:`convert_lerobot` (LeRobot
-  v2.1 / v3.0 directories), :func:`convert_calvin` (CALVIN splits), :func:`convert_libero_hdf5`
-  (LIBERO's original ``*_demo.hdf5`` files),
-  :func:`write_synthetic_dataset` (tests, toy configs); :mod:`~edar_rl.data.convert` detects and
-  converts an external folder in one call (:mod:`~edar_rl.data.detect` says which format it holds);
+- sources: :func:`collect_metaworld_demos` and :func:`collect_libero_demos` (scripted experts),
+  :func:`convert_lerobot` (LeRobot v2.1 / v3.0 directories), :func:`convert_calvin` (CALVIN splits),
+  :func:`convert_libero_hdf5` (LIBERO's original ``*_demo.hdf5`` files), :func:`write_synthetic_dataset`
+  (tests, toy configs); :mod:`~edar_rl.data.convert` detects and converts an external folder in one call
+  (:mod:`~edar_rl.data.detect` says which format it holds);
 - :class:`TeleopNoise` (:mod:`~edar_rl.data.demo_noise`): teleoperation-style perturbations of a
   scripted expert (correlated drift, pauses, corrective detours), for "noisy demonstrations";
 - ``python -m edar_rl.data.summary DIR``: a readable summary.
@@ -51,6 +51,7 @@ __all__ = [
     "NormalizationMode",
     "NormalizationStats",
     "TeleopNoise",
+    "collect_libero_demos",
     "collect_metaworld_demos",
     "convert_calvin",
     "convert_lerobot",
@@ -70,6 +71,10 @@ def __getattr__(name: str):
         from edar_rl.data import collect
 
         return getattr(collect, name)
+    if name == "collect_libero_demos":
+        from edar_rl.data.collect_libero import collect_libero_demos
+
+        return collect_libero_demos
     if name == "summarize":
         from edar_rl.data import summary
 

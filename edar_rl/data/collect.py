@@ -1,4 +1,5 @@
-"""Collect Meta-World scripted-expert demonstrations into an edar_rl dataset.
+"""Collect scripted-expert demonstrations into an edar_rl dataset: Meta-World here, the shared machinery for LIBERO's
+(:mod:`edar_rl.data.collect_libero`) too.
 
 Command (the recipe ``recipes/collect.py`` behind it; ``python -m edar_rl.data.collect --tasks MT10
 --episodes-per-task 50 --out DIR`` is the same without Hydra)::
@@ -21,7 +22,13 @@ What it does, per task (in parallel over processes, one task per job):
   ``<out>.shards/<task>``. A rerun skips the shards already written with the same
   configuration: an interrupted collection resumes at the first unfinished task (one
   collection per output directory at a time);
-- merges the shards, in task order, into ``<out>`` and removes them (``keep_shards=False``).
+- merges the shards, in task order, into ``<out>`` and removes them (``keep_shards=False``);
+- reports the expert's success per task (attempts, successes, rate): logged, stored in ``meta.json``
+  (``collection["expert_success"]``) and written as a Markdown table, ``<out>/collection.md``.
+
+The machinery (shards, workers, resume, merge, report: :func:`collect_sharded`, the per-task loop:
+:func:`collect_shard`) is shared by the benchmarks; each brings its config dataclass, its env and
+its episode runner (Meta-World's: :func:`_run_episode`).
 """
 
 from __future__ import annotations
@@ -30,10 +37,11 @@ import argparse
 import json
 import logging
 import multiprocessing as mp
+import os
 import queue as queue_lib
 import shutil
 import zlib
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -43,35 +51,44 @@ from tensordict import TensorDict
 from torchrl.envs.utils import step_mdp
 
 from edar_rl.data.demo_noise import TeleopNoise
-from edar_rl.data.format import EdarDataset, merge_datasets
+from edar_rl.data.format import DatasetWriter, EdarDataset, merge_datasets
 from edar_rl.errors import UserFileExistsError, UserValueError
 from edar_rl.keys import ACTION_KEY, IMAGE_KEY, SIM_STATE_KEY, STATE_KEY, SUCCESS_KEY, TRUNCATED_KEY
 
-__all__ = ["CollectConfig", "collect_metaworld_demos", "main"]
+__all__ = [
+    "CollectConfig",
+    "ExpertCollection",
+    "check_collection_args",
+    "collect_metaworld_demos",
+    "collect_shard",
+    "collect_sharded",
+    "expert_success",
+    "expert_success_table",
+    "main",
+]
 
 logger = logging.getLogger(__name__)
 
 #: Meta-World's control frequency: frame_skip 5 x 2.5 ms.
 METAWORLD_FPS = 80.0
+#: The per-task report written beside the merged dataset's ``meta.json``.
+REPORT_NAME = "collection.md"
 
 
-@dataclass
-class CollectConfig:
-    """Everything that determines a collection's data (stored in ``meta.json``)."""
+class ExpertCollection:
+    """What every benchmark's collection config shares (the dataclasses derive from it).
+
+    A config has ``tasks`` (the work items, one shard each), ``episodes_per_task``,
+    ``max_attempts_per_task``, ``keep_failed``, ``render`` and ``teleop_noise_scale``; every field goes
+    into ``meta.json``.
+    """
 
     tasks: list[str]
     episodes_per_task: int
-    image_size: int = 64
-    camera_names: list[str] = field(default_factory=lambda: ["corner", "corner2"])
-    render: bool = True
-    seed: int = 0
-    keep_failed: bool = False
-    max_attempts_per_task: int | None = None
-    steps_after_success: int = 8
-    max_episode_steps: int = 500
-    noise_std: float = 0.0
-    teleop_noise_scale: float = 0.0
-    goal_marker_size: float = 0.0
+    max_attempts_per_task: int | None
+    keep_failed: bool
+    render: bool
+    teleop_noise_scale: float
 
     def __post_init__(self):
         self.teleop_noise  # noqa: B018 - built to check the scale before any worker starts
@@ -94,7 +111,27 @@ class CollectConfig:
         return d
 
 
+@dataclass
+class CollectConfig(ExpertCollection):
+    """Everything that determines a Meta-World collection's data (stored in ``meta.json``)."""
+
+    tasks: list[str]
+    episodes_per_task: int
+    image_size: int = 64
+    camera_names: list[str] = field(default_factory=lambda: ["corner", "corner2"])
+    render: bool = True
+    seed: int = 0
+    keep_failed: bool = False
+    max_attempts_per_task: int | None = None
+    steps_after_success: int = 8
+    max_episode_steps: int = 500
+    noise_std: float = 0.0
+    teleop_noise_scale: float = 0.0
+    goal_marker_size: float = 0.0
+
+
 def _episode_seed(seed: int, task: str, attempt: int) -> int:
+    # a LIBERO task is "<suite>/<task_id>": the seed of (seed, suite, task, attempt)
     return zlib.crc32(f"{seed}/{task}/{attempt}".encode())
 
 
@@ -126,24 +163,45 @@ def _run_episode(env, task: str, attempt: int, cfg: CollectConfig) -> tuple[Tens
     return frames, success
 
 
-def _collect_task(task: str, cfg: CollectConfig, shard_dir: Path, progress) -> dict[str, Any]:
-    from edar_rl.data.format import DatasetWriter
-    from edar_rl.envs.libs.metaworld import MetaWorldEnv
-    from edar_rl.envs.libs.metaworld_tasks import task_instruction
+def collect_shard(
+    task: str,
+    cfg: ExpertCollection,
+    shard_dir: Path,
+    progress,
+    env,
+    run_episode: Callable[[int], tuple[TensorDict, bool]],
+    *,
+    name: str,
+    instruction: str,
+    views: Sequence[str],
+    fps: float,
+    source: str,
+    benchmark: str | None = None,
+) -> dict[str, Any]:
+    """Run the expert in ``env`` until ``cfg.episodes_per_task`` episodes are kept; write them as the shard of ``task``.
 
-    env = MetaWorldEnv(
-        task,
-        camera_names=cfg.camera_names if cfg.render else None,
-        image_size=cfg.image_size,
-        render=cfg.render,
-        max_episode_steps=cfg.max_episode_steps,
-        goal_marker_size=cfg.goal_marker_size,
-    )
+    Args:
+        task: the work item (its shard, its seeds, its progress-bar label).
+        cfg: the collection config.
+        shard_dir: where the shard goes (written atomically).
+        progress: a queue (or anything with ``put``) that receives ``(task, kept, frames)`` per
+            attempt, or ``None``.
+        env: the task's env, closed here at the end.
+        run_episode: ``attempt -> (frames [L], success)``.
+        name, instruction: the task's name and instruction in the dataset.
+        views, fps, source, benchmark: the dataset's fields (:class:`~edar_rl.data.format.DatasetMeta`).
+
+    Returns:
+        ``{"task", "kept", "dropped", "attempts", "steps"}``.
+
+    Raises:
+        RuntimeError: every attempt failed and ``cfg.keep_failed`` is off (nothing to write).
+    """
     writer = DatasetWriter(shard_dir, overwrite=True)
     kept = dropped = steps = attempt = 0
     try:
         while kept < cfg.episodes_per_task and attempt < cfg.attempts:
-            frames, success = _run_episode(env, task, attempt, cfg)
+            frames, success = run_episode(attempt)
             attempt += 1
             steps += frames.shape[0]
             if success or cfg.keep_failed:
@@ -168,16 +226,16 @@ def _collect_task(task: str, cfg: CollectConfig, shard_dir: Path, progress) -> d
                 attempt,
                 dropped,
             )
-        collection = cfg.shard_config(task) | {"attempts": attempt}
         writer.close(
-            tasks=[task],
-            instructions=[task_instruction(task)],
-            views=list(cfg.camera_names) if cfg.render else [],
-            fps=METAWORLD_FPS,
-            source="metaworld",
-            collection=collection,
+            tasks=[name],
+            instructions=[instruction],
+            views=list(views) if cfg.render else [],
+            fps=fps,
+            source=source,
+            collection=cfg.shard_config(task) | {"attempts": attempt},
             dropped_episodes=dropped,
-            dropped_per_task={task: dropped},
+            dropped_per_task={name: dropped},
+            benchmark=benchmark,
         )
     except BaseException:
         writer.abort()
@@ -187,7 +245,25 @@ def _collect_task(task: str, cfg: CollectConfig, shard_dir: Path, progress) -> d
     return {"task": task, "kept": kept, "dropped": dropped, "attempts": attempt, "steps": steps}
 
 
-def _shard_done(shard_dir: Path, cfg: CollectConfig, task: str) -> bool:
+def _collect_task(task: str, cfg: CollectConfig, shard_dir: Path, progress) -> dict[str, Any]:
+    from edar_rl.envs.libs.metaworld import MetaWorldEnv
+    from edar_rl.envs.libs.metaworld_tasks import task_instruction
+
+    env = MetaWorldEnv(
+        task,
+        camera_names=cfg.camera_names if cfg.render else None,
+        image_size=cfg.image_size,
+        render=cfg.render,
+        max_episode_steps=cfg.max_episode_steps,
+        goal_marker_size=cfg.goal_marker_size,
+    )
+    return collect_shard(
+        task, cfg, shard_dir, progress, env, lambda attempt: _run_episode(env, task, attempt, cfg),
+        name=task, instruction=task_instruction(task), views=cfg.camera_names, fps=METAWORLD_FPS, source="metaworld",
+    )
+
+
+def _shard_done(shard_dir: Path, cfg: ExpertCollection, task: str) -> bool:
     if not (shard_dir / "meta.json").exists():
         return False
     with open(shard_dir / "meta.json") as f:
@@ -200,6 +276,149 @@ def _shard_done(shard_dir: Path, cfg: CollectConfig, task: str) -> bool:
             hint="delete it, or use the same settings to resume, or another output directory",
         )
     return True
+
+
+def expert_success(shards: dict[str, Path]) -> dict[str, dict[str, Any]]:
+    """Per task: the expert's ``attempts``, ``successes`` and success ``rate``, the episodes ``kept``, and the task's
+    ``name`` and ``instruction``, read from the task shards (those of this run and of a resumed one alike)."""
+    report = {}
+    for task, path in shards.items():
+        meta = EdarDataset(path).meta
+        attempts = int(meta.collection["attempts"])
+        successes = sum(e.success for e in meta.episodes)
+        report[task] = {"name": meta.tasks[0], "instruction": meta.instructions[0], "attempts": attempts,
+                        "successes": successes, "rate": successes / max(1, attempts), "kept": len(meta.episodes)}
+    return report
+
+
+def expert_success_table(report: dict[str, dict[str, Any]]) -> str:
+    """The Markdown table of :func:`expert_success`'s report, with a total row.
+
+    Examples:
+        >>> print(expert_success_table({"reach-v3": {"instruction": "reach the goal position", "attempts": 4,
+        ...                                          "successes": 3, "rate": 0.75, "kept": 2}}), end="")
+        | task | instruction | attempts | successes | expert success | kept |
+        |---|---|---|---|---|---|
+        | reach-v3 | reach the goal position | 4 | 3 | 75.0% | 2 |
+        | all | | 4 | 3 | 75.0% | 2 |
+    """
+    lines = ["| task | instruction | attempts | successes | expert success | kept |", "|---|---|---|---|---|---|"]
+    for task, r in report.items():
+        lines.append(f"| {task} | {r['instruction']} | {r['attempts']} | {r['successes']} | {100 * r['rate']:.1f}% "
+                     f"| {r['kept']} |")
+    attempts, successes = (sum(r[k] for r in report.values()) for k in ("attempts", "successes"))
+    kept = sum(r["kept"] for r in report.values())
+    lines.append(f"| all | | {attempts} | {successes} | {100 * successes / max(1, attempts):.1f}% | {kept} |")
+    return "\n".join(lines) + "\n"
+
+
+def _shard_path(root: Path, task: str) -> Path:
+    # LIBERO's "<suite>/<id>" is one folder, not two
+    return root / task.replace("/", "-")
+
+
+def collect_sharded(
+    cfg: ExpertCollection,
+    collect_task: Callable[[str, Any, Path, Any], dict[str, Any]],
+    out_dir: str | Path,
+    *,
+    fps: float,
+    source: str,
+    num_workers: int = 2,
+    keep_shards: bool = False,
+    overwrite: bool = False,
+    progress: bool = True,
+) -> Path:
+    """Collect every task of ``cfg`` as a shard (in parallel, resumably), merge them into ``out_dir``, report.
+
+    Args:
+        cfg: the collection config; ``cfg.tasks`` are the work items, in dataset order.
+        collect_task: ``(task, cfg, shard_dir, progress) -> summary`` (:func:`collect_shard` behind a
+            module-level function: worker processes are spawned, so it must pickle).
+        out_dir: the dataset directory to write.
+        fps, source: the merged dataset's fields.
+        num_workers: processes, one task per job; ``0`` or ``1`` collects in this process.
+        keep_shards: keep ``<out_dir>.shards`` after the merge.
+        overwrite: replace an existing ``out_dir``.
+        progress: show a tqdm progress bar over kept episodes.
+
+    Returns:
+        ``out_dir``.
+    """
+    out_dir = Path(out_dir)
+    names = list(cfg.tasks)
+    shards_root = out_dir.with_name(out_dir.name + ".shards")
+    shards_root.mkdir(parents=True, exist_ok=True)
+    for stale in shards_root.glob(".*.tmp-*"):
+        # half-written shards of a killed run (writers clean up after exceptions themselves)
+        shutil.rmtree(stale, ignore_errors=True)
+    shard = {t: _shard_path(shards_root, t) for t in names}
+    todo = [t for t in names if not _shard_done(shard[t], cfg, t)]
+    if len(todo) < len(names):
+        logger.info("Resuming: %d of %d task shards already collected in %s.", len(names) - len(todo), len(names), shards_root)
+
+    from tqdm.auto import tqdm
+
+    bar = tqdm(
+        total=len(todo) * cfg.episodes_per_task, desc="demos", unit="ep", disable=not progress, dynamic_ncols=True
+    )
+    results: list[dict[str, Any]] = []
+    try:
+        if num_workers <= 1 or len(todo) <= 1:
+
+            class _Bar:
+                def put(self, item):
+                    bar.update(item[1])
+                    bar.set_postfix_str(item[0])
+
+            for t in todo:
+                results.append(collect_task(t, cfg, shard[t], _Bar()))
+        else:
+            ctx = mp.get_context("spawn")  # MuJoCo's GL contexts do not survive fork
+            with ctx.Manager() as manager:
+                q = manager.Queue()
+                with ctx.Pool(min(num_workers, len(todo))) as pool:
+                    pending = [pool.apply_async(collect_task, (t, cfg, shard[t], q)) for t in todo]
+                    while pending:
+                        try:
+                            task, kept, _ = q.get(timeout=0.5)
+                            bar.update(kept)
+                            bar.set_postfix_str(task)
+                        except queue_lib.Empty:
+                            pass
+                        for r in [r for r in pending if r.ready()]:
+                            results.append(r.get())  # re-raises a worker's exception
+                            pending.remove(r)
+    finally:
+        bar.close()
+    for r in results:
+        logger.info("%s: kept %d, dropped %d of %d attempts (%d steps).", r["task"], r["kept"], r["dropped"], r["attempts"], r["steps"])
+    report = expert_success(shard)
+    merged = merge_datasets(
+        [shard[t] for t in names],
+        out_dir,
+        overwrite=overwrite,
+        source=source,
+        collection=asdict(cfg) | {"fps": fps, "expert_success": report},
+    )
+    table = expert_success_table(report)
+    tmp = merged / f".{REPORT_NAME}.tmp-{os.getpid()}"
+    tmp.write_text(f"# Expert success per task ({source})\n\n{table}")
+    os.replace(tmp, merged / REPORT_NAME)
+    meta = EdarDataset(merged).meta
+    logger.info("Expert success per task (also in %s):\n%s", merged / REPORT_NAME, table)
+    logger.info(
+        "Collected %d episodes (%d frames) over %d tasks into %s; dropped %d failed episodes%s.",
+        len(meta.episodes),
+        meta.num_frames,
+        len(names),
+        merged,
+        meta.dropped_episodes,
+        f" ({meta.dropped_per_task})" if meta.dropped_episodes else "",
+    )
+    if not keep_shards:
+        shutil.rmtree(shards_root, ignore_errors=True)
+    return merged
 
 
 def collect_metaworld_demos(
@@ -259,12 +478,7 @@ def collect_metaworld_demos(
     from edar_rl.envs.libs.metaworld_tasks import resolve_tasks
 
     names = list(resolve_tasks(tasks))
-    if episodes_per_task < 1:
-        raise UserValueError(f"episodes_per_task must be >= 1, got {episodes_per_task}", hint="pass a positive count")
-    out_dir = Path(out_dir)
-    if out_dir.exists() and not overwrite:
-        raise UserFileExistsError(f"{out_dir} already exists",
-                                  hint="choose another out_dir, or delete it (or pass overwrite=True) to collect again")
+    check_collection_args(episodes_per_task, out_dir, overwrite)
     cfg = CollectConfig(
         tasks=names,
         episodes_per_task=int(episodes_per_task),
@@ -280,72 +494,18 @@ def collect_metaworld_demos(
         teleop_noise_scale=float(teleop_noise_scale),
         goal_marker_size=float(goal_marker_size),
     )
-    shards_root = out_dir.with_name(out_dir.name + ".shards")
-    shards_root.mkdir(parents=True, exist_ok=True)
-    for stale in shards_root.glob(".*.tmp-*"):
-        # half-written shards of a killed run (writers clean up after exceptions themselves)
-        shutil.rmtree(stale, ignore_errors=True)
-    shard = {t: shards_root / t for t in names}
-    todo = [t for t in names if not _shard_done(shard[t], cfg, t)]
-    if len(todo) < len(names):
-        logger.info("Resuming: %d of %d task shards already collected in %s.", len(names) - len(todo), len(names), shards_root)
+    return collect_sharded(cfg, _collect_task, out_dir, fps=METAWORLD_FPS, source="metaworld", num_workers=num_workers,
+                           keep_shards=keep_shards, overwrite=overwrite, progress=progress)
 
-    from tqdm.auto import tqdm
 
-    bar = tqdm(
-        total=len(todo) * cfg.episodes_per_task, desc="demos", unit="ep", disable=not progress, dynamic_ncols=True
-    )
-    results: list[dict[str, Any]] = []
-    try:
-        if num_workers <= 1 or len(todo) <= 1:
-
-            class _Bar:
-                def put(self, item):
-                    bar.update(item[1])
-                    bar.set_postfix_str(item[0])
-
-            for t in todo:
-                results.append(_collect_task(t, cfg, shard[t], _Bar()))
-        else:
-            ctx = mp.get_context("spawn")  # MuJoCo's GL contexts do not survive fork
-            with ctx.Manager() as manager:
-                q = manager.Queue()
-                with ctx.Pool(min(num_workers, len(todo))) as pool:
-                    pending = [pool.apply_async(_collect_task, (t, cfg, shard[t], q)) for t in todo]
-                    while pending:
-                        try:
-                            task, kept, _ = q.get(timeout=0.5)
-                            bar.update(kept)
-                            bar.set_postfix_str(task)
-                        except queue_lib.Empty:
-                            pass
-                        for r in [r for r in pending if r.ready()]:
-                            results.append(r.get())  # re-raises a worker's exception
-                            pending.remove(r)
-    finally:
-        bar.close()
-    for r in results:
-        logger.info("%s: kept %d, dropped %d of %d attempts (%d steps).", r["task"], r["kept"], r["dropped"], r["attempts"], r["steps"])
-    merged = merge_datasets(
-        [shard[t] for t in names],
-        out_dir,
-        overwrite=overwrite,
-        source="metaworld",
-        collection=asdict(cfg) | {"fps": METAWORLD_FPS},
-    )
-    meta = EdarDataset(merged).meta
-    logger.info(
-        "Collected %d episodes (%d frames) over %d tasks into %s; dropped %d failed episodes%s.",
-        len(meta.episodes),
-        meta.num_frames,
-        len(names),
-        merged,
-        meta.dropped_episodes,
-        f" ({meta.dropped_per_task})" if meta.dropped_episodes else "",
-    )
-    if not keep_shards:
-        shutil.rmtree(shards_root, ignore_errors=True)
-    return merged
+def check_collection_args(episodes_per_task: int, out_dir: str | Path, overwrite: bool) -> None:
+    """Refuse a non-positive ``episodes_per_task`` and an existing ``out_dir`` (unless ``overwrite``), before any
+    work."""
+    if episodes_per_task < 1:
+        raise UserValueError(f"episodes_per_task must be >= 1, got {episodes_per_task}", hint="pass a positive count")
+    if Path(out_dir).exists() and not overwrite:
+        raise UserFileExistsError(f"{out_dir} already exists",
+                                  hint="choose another out_dir, or delete it (or pass overwrite=True) to collect again")
 
 
 def main(argv: Sequence[str] | None = None) -> Path:

@@ -474,7 +474,8 @@ def merge_datasets(
 ) -> Path:
     """Concatenate datasets (e.g. per-task shards) into one; tasks are united by name.
 
-    Views, image size and feature sizes must agree. Dropped-episode counts add up.
+    Views, image size and feature sizes must agree. Dropped-episode counts add up; the first part's
+    ``view_mapping`` and ``benchmark`` are the merged dataset's.
     """
     if not parts:
         raise ValueError("merge_datasets needs at least one dataset.")
@@ -518,6 +519,8 @@ def merge_datasets(
             dropped_episodes=dropped,
             dropped_per_task=dropped_per_task,
             normalization_mode=normalization_mode,
+            view_mapping=first.view_mapping,
+            benchmark=first.benchmark,
         )
     except BaseException:
         writer.abort()
