@@ -156,13 +156,14 @@ DEFAULT_VARIANTS: tuple[str, ...] = ("raw_chunk", "action_only", "edar", "no_fut
 DEFAULT_STAGE1_STEPS = 6000
 
 #: Sizes: demos per task, stage-1 / stage-2 overrides (Hydra syntax), evaluation horizon.
-#: ``default`` are 2-core sizes: the demo's model presets and stage 2 (recipes/config/demo.yaml) with the longer
-#: stage 1 above.
+#: ``default`` are 2-core sizes: the ``cpu_small`` presets (the policy: 128 wide x 4 blocks with adaLN conditioning,
+#: the backbone chosen by closed-loop measurement, RESULTS.md section 7; until 2026-12-22 it was 64 x 3 with token
+#: conditioning), the demo's 2500-step stage 2 and the longer stage 1 above.
 SCALES: dict[str, dict[str, Any]] = {
     "default": dict(
         demos_per_task=20, max_episode_steps=500, episodes_per_task=10,
         edar=["model=cpu_small", f"optim.steps={DEFAULT_STAGE1_STEPS}", "optim.batch_size=64", "data.chunk_size=16"],
-        policy=["policy=cpu_small", "+policy.backbone={hidden_dim:64,depth:3}", "policy_optim.steps=2500",
+        policy=["policy=cpu_small", "policy_optim.steps=2500",
                 "policy_optim.batch_size=64", "policy.n_exec=8", "data.chunk_size=16"],
         mlp_hidden=256, mlp_depth=3,
     ),

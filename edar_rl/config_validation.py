@@ -376,6 +376,11 @@ def check_config(cfg: DictConfig, *, command: str | None = None) -> DictConfig:
         raise ConfigError(f"policy.n_exec={n_exec} is larger than data.chunk_size={chunk}",
                           hint="execute at most the predicted chunk: lower policy.n_exec or raise data.chunk_size",
                           key="policy.n_exec")
+    attention, conditioning = OmegaConf.select(cfg, "policy.attention"), OmegaConf.select(cfg, "policy.conditioning")
+    if conditioning == "adaln" and attention == "full":
+        raise ConfigError("policy.conditioning=adaln needs policy.attention=prefix (it modulates the action tokens "
+                          "after the condition prefix)", hint="drop policy.attention=full, or also pass "
+                          "policy.conditioning=tokens", key="policy.conditioning")
     _cap_workers(cfg)
     return cfg
 

@@ -68,6 +68,8 @@ class TestConfigErrors:
         (["train-edar", "optim.steps=-5"], ["optim.steps=-5 is out of range", "must be an integer > 0"]),
         (["finetune", "demo_ratio=1.5"], ["demo_ratio=1.5", "in [0, 1]"]),
         (["train-policy", "policy.n_exec=20"], ["policy.n_exec=20 is larger than data.chunk_size=16"]),
+        (["train-policy", "policy.attention=full"], ["policy.conditioning=adaln needs policy.attention=prefix",
+                                                     "policy.conditioning=tokens"]),
         (["train-edar", "model.preset=cpu_smal"], ["model.preset='cpu_smal' is not one of", "did you mean 'cpu_small'"]),
         (["train-edar", "context=imagez"], ["unknown option context=imagez", "did you mean 'images'"]),
         (["train-edar", "--config", "train_edar_tiny"], ["no config named 'train_edar_tiny'", "train_edar_toy"]),

@@ -38,5 +38,9 @@ eval:
 logger:
   tensorboard: false
 policy:
-  # 2-core budget: a 3-block, 64-wide backbone (~165k parameters) trains 2500 steps in about a minute
+  # The quick start's budget: a 3-block, 64-wide backbone (~165k parameters) with token conditioning trains
+  # 2500 steps in about a minute; the demo's four easy tasks reach 100% with it for both policies. The
+  # comparison and `train-policy` use the measured default, the preset's 128 x 4 with adaLN (benchmarks/
+  # RESULTS.md section 7: level with the MLP peer with privileged state), which trains ~5x longer.
   backbone: {hidden_dim: 64, depth: 3}
+  conditioning: tokens   # adaLN at 64 x 3 cost success (RESULTS.md section 7)

@@ -187,3 +187,9 @@ def test_scale_overrides_compose(scale, setting):
     assert edar.data.chunk_size == policy.data.chunk_size
     if scale == "paper":
         assert edar.model.preset == policy.policy.preset == "paper"
+    if scale == "default":  # the measured choice (RESULTS section 7): the preset's 128 x 4 with adaLN, for every row
+        from edar_rl.policies.backbone import FlowBackboneConfig
+
+        size = FlowBackboneConfig.from_preset(policy.policy.preset, num_tokens=4, token_dim=4,
+                                              **dict(policy.policy.backbone))
+        assert (size.hidden_dim, size.depth, policy.policy.conditioning) == (128, 4, "adaln")

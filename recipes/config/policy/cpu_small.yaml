@@ -3,7 +3,7 @@ preset: cpu_small
 interface: latent          # latent | raw_chunk | action_only_latent
 num_inference_steps: 10    # Euler steps (paper default)
 attention: prefix          # prefix: conditions encoded once per sample (pi0/SmolVLA layout) | full
-conditioning: tokens       # tokens: action tokens read the observation by attention | adaln: plus adaLN on time + pooled observation
+conditioning: adaln        # adaln: plus adaLN of the action tokens on time + MLP(observation) (measured: benchmarks/RESULTS.md §7) | tokens: attention only
 n_exec: 8                  # actions executed per chunk (paper: 8 of 16)
 stats_samples: 4096        # training chunks the target's normalisation statistics are fitted on
 backbone: {}               # size overrides of the preset, e.g. {hidden_dim: 64, depth: 3}
