@@ -517,6 +517,12 @@ def _plot(agg: dict[str, dict[str, Any]], path: Path, title: str) -> None:
 # ----------------------------------------------------------------------------------------------
 # Driver
 # ----------------------------------------------------------------------------------------------
+def _floor_result(records: Sequence[dict[str, Any]], floor: float | None) -> dict[str, Any]:
+    """The raw-chunk row's easy-group success against the sanity floor (``passed`` None without one)."""
+    easy = _stats([r["per_group"].get("easy") for r in records if r["variant"] == "raw_chunk"])["mean"]
+    return {"easy_success": easy, "threshold": floor, "passed": None if floor is None or easy is None else easy >= floor}
+
+
 def run_comparison(
     *,
     out: str | Path,
@@ -633,9 +639,8 @@ def run_comparison(
     # shares the pool (a lone raw cell would leave the other jobs idle).
     if "raw_chunk" in ordered and floor is not None:
         records += _run_cells(plan, [("raw_chunk", s) for s in seeds], jobs)
-        easy = _stats([r["per_group"].get("easy") for r in records])["mean"]
-        floor_result = {"easy_success": easy, "threshold": floor, "passed": None if floor is None or easy is None
-                        else easy >= floor}
+        floor_result = _floor_result(records, floor)
+        easy = floor_result["easy_success"]
         if floor_result["passed"] is False:
             _write(out / "floor_failed.json", floor_result)
             raise RuntimeError(
@@ -644,11 +649,8 @@ def run_comparison(
                 f"believing any comparison; rerun with --no-floor to continue anyway. Cells: {out / 'cells'}")
         ordered.remove("raw_chunk")
     records += _run_cells(plan, [(v, s) for v in ordered for s in seeds], jobs)
-    raw = [r for r in records if r["variant"] == "raw_chunk"]
-    if floor_result is None and raw:  # --no-floor or --report-only: reported, not enforced
-        easy = _stats([r["per_group"].get("easy") for r in raw])["mean"]
-        floor_result = {"easy_success": easy, "threshold": floor,
-                        "passed": None if floor is None or easy is None else easy >= floor}
+    if floor_result is None and any(r["variant"] == "raw_chunk" for r in records):
+        floor_result = _floor_result(records, floor)  # --no-floor or --report-only: reported, not enforced
     timings["total_s"] = time.perf_counter() - t_start
     agg = aggregate_cells(records)
     machine = f"{os.uname().machine}, {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f} at the end"
