@@ -277,15 +277,16 @@ FLOW_TIMES: tuple[float, ...] = tuple((i + 0.5) / 10 for i in range(10))
 def _flow_loss_per_sample(agent, zn_true: torch.Tensor, context, state, instr, *, seed: int) -> torch.Tensor:
     """The stage-2 objective per sample, ``(B,)``: velocity MSE in normalised target units, averaged over
     :data:`FLOW_TIMES` with one fixed noise draw per time (the training loss without its random time)."""
+    from edar_rl.policies.flow_matching import interpolate, target_velocity
+
     policy = agent.policy
     gen = torch.Generator().manual_seed(seed)
     total = torch.zeros(len(zn_true))
     for t in FLOW_TIMES:
         z0 = torch.randn(zn_true.shape, generator=gen)
         tau = torch.full((len(zn_true),), t)
-        z_tau = (1.0 - t) * z0 + t * zn_true
-        v = policy.velocity(z_tau, tau, context=context, state=state, instruction=instr)
-        total += (v - (zn_true - z0)).pow(2).mean((-1, -2))
+        v = policy.velocity(interpolate(z0, zn_true, tau), tau, context=context, state=state, instruction=instr)
+        total += (v - target_velocity(z0, zn_true)).pow(2).mean((-1, -2))
     return total / len(FLOW_TIMES)
 
 
