@@ -233,19 +233,33 @@ class _Plan:
     def cell_dir(self, variant: str, seed: int) -> Path:
         return Path(self.out) / "cells" / variant / f"seed{seed}"
 
+    @property
+    def sizes(self) -> dict[str, Any]:
+        """The scale's sizes (:data:`SCALES`; a benchmark's plan subclass reads its own table)."""
+        return SCALES[self.scale]
+
+    def context_config(self) -> str:
+        """The recipes' ``context=`` config group option of the setting."""
+        return self.setting
+
+    def evaluate(self, variant: str, seed: int) -> dict[str, Any]:
+        """Evaluate one trained cell under the benchmark's protocol; writes and returns ``cell.json``'s record
+        (``per_task``, ``per_group``, ``groups_mean``, ``timings``...)."""
+        return _eval_cell(self, variant, seed)
+
     def common(self, seed: int) -> list[str]:
-        return [f"context={self.setting}", *self.context_overrides, f"data.dir={self.data_dir}", f"seed={seed}",
-                "logger.tensorboard=false", "logger.progress=false"]
+        return [f"context={self.context_config()}", *self.context_overrides, f"data.dir={self.data_dir}",
+                f"seed={seed}", "logger.tensorboard=false", "logger.progress=false"]
 
     def stage1_overrides(self, edar_variant: str, seed: int, run: Path) -> list[str]:
         """The ``train_edar`` overrides of one cell: the scale's, then the cell's, then the user's (which win)."""
-        return [*SCALES[self.scale]["edar"], *self.common(seed), f"model.variant={edar_variant}", f"out_dir={run}",
+        return [*self.sizes["edar"], *self.common(seed), f"model.variant={edar_variant}", f"out_dir={run}",
                 *self.edar_overrides]
 
     def stage2_overrides(self, variant: str, seed: int, run: Path, edar_dir: str | None) -> list[str]:
         """The ``train_policy`` overrides of one cell (the MLP peer reads the same config)."""
         interface = VARIANTS[variant].interface
-        return [*SCALES[self.scale]["policy"], *self.common(seed),
+        return [*self.sizes["policy"], *self.common(seed),
                 f"policy.interface={'raw_chunk' if interface == 'mlp' else interface}", f"out_dir={run}",
                 *self.policy_overrides, *([f"edar_dir={edar_dir}"] if edar_dir is not None else [])]
 
@@ -282,7 +296,7 @@ def _train_cell(plan: _Plan, variant: str, seed: int) -> dict[str, Any]:
         t0 = time.perf_counter()
         cfg = compose_config("train_policy", plan.stage2_overrides(variant, seed, run, edar_dir))
         if v.interface == "mlp":
-            train_mlp(cfg, hidden_dim=SCALES[plan.scale]["mlp_hidden"], depth=SCALES[plan.scale]["mlp_depth"])
+            train_mlp(cfg, hidden_dim=plan.sizes["mlp_hidden"], depth=plan.sizes["mlp_depth"])
         else:
             recipe_main("train-policy")(cfg)
         timings["train_policy_s"] = time.perf_counter() - t0
@@ -301,7 +315,7 @@ def _eval_cell(plan: _Plan, variant: str, seed: int) -> dict[str, Any]:
 
     cell = plan.cell_dir(variant, seed)
     agent_dir = str((cell / "policy" / "agent").resolve())
-    horizon = int(SCALES[plan.scale]["max_episode_steps"])
+    horizon = int(plan.sizes["max_episode_steps"])
     agent_cls = MLPAgent if VARIANTS[variant].interface == "mlp" else None
     n_exec = load_agent_cached(agent_dir, agent_cls).n_exec
     # eval_compile: the agent's inference options (sampling and decoding through torch.compile)
@@ -336,7 +350,7 @@ def _build_feature_cache(plan: _Plan) -> float:
     from edar_rl.data.training_batches import make_chunk_dataset
 
     t0 = time.perf_counter()
-    cfg = compose_config("train_edar", [*SCALES[plan.scale]["edar"], *plan.common(0)])
+    cfg = compose_config("train_edar", [*plan.sizes["edar"], *plan.common(0)])
     spec = ContextSpec.from_config(OmegaConf.to_container(cfg.context, resolve=True))
     make_chunk_dataset(plan.data_dir, spec, chunk_size=int(cfg.data.chunk_size), seed=0)
     return time.perf_counter() - t0
@@ -389,7 +403,7 @@ def _run_cells(plan: _Plan, cells: list[tuple[str, int]], jobs: int) -> list[dic
         for v, s in todo:
             bar.set_postfix_str(f"{v} seed {s}")
             _train_cell(plan, v, s)  # no-op for cells the pool trained
-            record = _eval_cell(plan, v, s)
+            record = plan.evaluate(v, s)
             logger.info("cell %s seed %d: mean of groups %.1f%%, timings %s", v, s, 100 * record["groups_mean"],
                         {k: round(t) for k, t in record["timings"].items()})
             bar.update()
@@ -481,7 +495,9 @@ def comparison_markdown(agg: dict[str, dict[str, Any]], *, title: str, notes: st
     return "\n".join(lines) + "\n"
 
 
-def _plot(agg: dict[str, dict[str, Any]], path: Path, title: str) -> None:
+def _plot(agg: dict[str, dict[str, Any]], path: Path, title: str,
+          group_names: dict[str, str] = GROUP_NAMES) -> None:
+    """Bars per group and the mean of groups, one per variant (``group_names``: the groups' order and titles)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -491,9 +507,9 @@ def _plot(agg: dict[str, dict[str, Any]], path: Path, title: str) -> None:
     # table order (a JSON round trip may have sorted the keys): variants as in VARIANTS, groups easy -> very hard
     agg = dict(sorted(agg.items(), key=lambda kv: list(VARIANTS).index(kv[0]) if kv[0] in VARIANTS else len(VARIANTS)))
     groups = sorted(next(iter(agg.values()))["per_group"],
-                    key=lambda g: list(GROUP_NAMES).index(g) if g in GROUP_NAMES else len(GROUP_NAMES))
+                    key=lambda g: list(group_names).index(g) if g in group_names else len(group_names))
     cols = [*groups, "avg"]
-    names = [GROUP_NAMES.get(g, g) for g in groups] + ["Avg."]
+    names = [group_names.get(g, g) for g in groups] + ["Avg."]
     fig, ax = plt.subplots(figsize=(min(11.0, max(6.0, 0.25 * len(cols) * len(agg))), 4.6))
     width = 0.8 / max(1, len(agg))
     x = np.arange(len(cols))

@@ -51,6 +51,7 @@ def paired_comparisons(
     tasks: Sequence[str],
     episodes_per_task: int,
     references: Sequence[str] = REFERENCES,
+    groups: Mapping[str, Sequence[str]] | None = None,
     num_resamples: int = 10_000,
     confidence: float = 0.95,
     seed: int = 0,
@@ -62,6 +63,8 @@ def paired_comparisons(
         tasks: the run's tasks.
         episodes_per_task: the run's evaluation episodes per task.
         references: reference rows (those absent from ``cells`` are skipped).
+        groups: ``{group: [task, ...]}`` of the group columns (default: Meta-World's difficulty groups;
+            ``benchmarks/compare_libero.py`` passes the LIBERO suites).
         num_resamples / confidence / seed: passed to :func:`~edar_rl.eval.stats.paired_bootstrap`.
 
     Returns:
@@ -82,7 +85,7 @@ def paired_comparisons(
         for variant, outcomes in rows.items():
             if variant == ref or not outcomes or not set(outcomes) & set(rows[ref]):
                 continue
-            out[ref][variant] = paired_bootstrap(outcomes, rows[ref], num_resamples=num_resamples,
+            out[ref][variant] = paired_bootstrap(outcomes, rows[ref], groups=groups, num_resamples=num_resamples,
                                                  confidence=confidence, seed=seed)
     return out
 

@@ -278,7 +278,8 @@ class Agent:
         The views are the context's cameras at its size: a converted LIBERO dataset names them
         ``agentview`` / ``robot0_eye_in_hand``; LeRobot's LIBERO names (``image``, ``image2``,
         ``wrist_image``) of a dataset converted before the view mapping existed are read as those
-        cameras too (:mod:`edar_rl.envs.cameras`).
+        cameras too (:mod:`edar_rl.envs.cameras`). A ``"sim_state"`` agent reads LIBERO's fixed-size
+        privileged observation (:mod:`edar_rl.envs.libs.libero_state`; the env renders nothing for it).
 
         Args:
             task: ``"libero_spatial/3"`` and the like (:func:`~edar_rl.eval.libero.libero_task_name`).
@@ -290,27 +291,45 @@ class Agent:
                 the env's faster ``"fast"``.
 
         Raises:
-            ValueError: a ``"sim_state"`` agent (LIBERO's MuJoCo state differs in size per task).
-            UserValueError: a view that no LIBERO camera renders (before the simulator is built).
+            UserValueError: a ``"sim_state"`` agent trained on another state than LIBERO's privileged
+                observation (:meth:`check_libero_context`), or a view that no LIBERO camera renders (both
+                before the simulator is built).
         """
-        from edar_rl.envs.cameras import check_views
         from edar_rl.envs.libs.libero import LiberoEnv
         from edar_rl.eval.libero import parse_libero_task
 
-        if self.context.kind != "images":
-            raise ValueError(
-                "LIBERO agents see images: LIBERO's simulator state is each task's flattened MuJoCo state, whose "
-                "size and layout differ per task. Train with context=images (+paper=libero) on LIBERO data."
-            )
         suite, task_id = parse_libero_task(task)
-        cameras = check_views("libero", self.context.camera_names, where="the agent")
+        cameras = self.check_libero_context(where="the agent")
+        images = self.context.kind == "images"
         # LIBERO's datasets were rendered with robosuite's own settings (MSAA, shadows, reflections): the agent is
         # evaluated on the pixels it was trained on unless the caller asks for the 2x faster "fast" renders
         env_kwargs.setdefault("render_quality", "default")
-        base = LiberoEnv(suite, task_id, camera_names=cameras, image_size=self.context.image_size,
-                         episode_index=episode_index, max_episode_steps=max_episode_steps, **env_kwargs)
+        base = LiberoEnv(suite, task_id, camera_names=cameras, image_size=self.context.image_size if images else 64,
+                         episode_index=episode_index, max_episode_steps=max_episode_steps,
+                         sim_state="mujoco" if images else "privileged", **env_kwargs)
+        base.set_render_images(images)  # a privileged-state agent sees no pixels: none are rendered
         base.set_seed(seed)
         return self.wrap_env(base)
+
+    def check_libero_context(self, *, where: str = "the agent") -> tuple[str, ...]:
+        """Refuse, before any simulator is built, a context LIBERO cannot give; returns the cameras to render.
+
+        ``"images"``: the views must be LIBERO cameras (:func:`~edar_rl.envs.cameras.check_views`).
+        ``"sim_state"``: the agent must have been trained on LIBERO's privileged observation
+        (:data:`~edar_rl.envs.libs.libero_state.LIBERO_PRIVILEGED_DIM` values; the flattened MuJoCo state
+        changes with the scene).
+
+        Raises:
+            UserValueError: one line naming what is wrong and what to do.
+        """
+        from edar_rl.envs.cameras import check_views
+        from edar_rl.envs.libs.libero_state import check_privileged_state
+
+        if self.context.kind == "images":
+            return check_views("libero", self.context.camera_names, where=where)
+        dim = self.normalization.features["sim_state"].dim if self.normalization.has("sim_state") else 0
+        check_privileged_state(dim, where=where)
+        return ("agentview",)  # built, never rendered
 
     def make_calvin_env(
         self, *, episode_index: int = 0, seed: int = 0, env_config: str | Path | None = None, film: bool = False,

@@ -8,8 +8,9 @@ disagree:
   image encoder (:class:`~edar_rl.vision.VisualTokens`); at training time the
   same encoder's tokens come from the dataset's feature cache.
 * ``"sim_state"``: the privileged simulator state (Meta-World's 39-d
-  observation), normalised with the dataset statistics and cut into one token
-  per entity (:class:`~edar_rl.vision.StateTokens`).
+  observation, CALVIN's 39-d scene state, LIBERO's 50-d privileged observation of
+  :mod:`edar_rl.envs.libs.libero_state`), normalised with the dataset statistics and cut
+  into one token per entity (:class:`~edar_rl.vision.StateTokens`).
 
 Beside it: :func:`prepare_context` (a dataset batch's context cut as the env cuts it),
 :func:`check_context` (a spec refused when the dataset cannot give it) and where the feature
@@ -119,8 +120,9 @@ class ContextSpec:
     def from_config(cls, values: Mapping[str, Any], data_dir: str | Path | None = None) -> ContextSpec:
         """A spec from a plain ``context`` mapping (e.g. a recipe config section), unset fields at their defaults.
 
-        With ``data_dir``, the state segments of the benchmark that dataset comes from
-        (:meth:`for_dataset`); otherwise Meta-World's.
+        ``segments`` given in the mapping (``context=libero_state``) are used as they are; otherwise, with
+        ``data_dir``, the state segments of the benchmark that dataset comes from (:meth:`for_dataset`),
+        and Meta-World's without it.
         """
         fields = dict(
             kind=values.get("kind", "sim_state"),
@@ -131,6 +133,8 @@ class ContextSpec:
             state_extra=tuple(tuple(r) for r in (values.get("state_extra") or ())),
             goal_marker_size=float(values.get("goal_marker_size", 0.0)),
         )
+        if values.get("segments") is not None:
+            fields["segments"] = tuple(tuple(r) for r in values["segments"])
         return cls.for_dataset(data_dir, **fields) if data_dir is not None else cls(**fields)
 
     @classmethod
@@ -138,7 +142,10 @@ class ContextSpec:
         """A spec whose state segments fit the benchmark ``data_dir`` comes from (its ``meta.json`` source).
 
         Meta-World and CALVIN both store a 39-d simulator state, cut into different entities
-        (:func:`~edar_rl.vision.state_segments_for`); other sources keep the default segments.
+        (:func:`~edar_rl.vision.state_segments_for`); a LIBERO collection with the privileged
+        observation (``collection.sim_state_layout``) is cut by
+        :data:`~edar_rl.envs.libs.libero_state.LIBERO_PRIVILEGED_SEGMENTS`; other sources keep the
+        default segments.
 
         Args:
             data_dir: an edar_rl dataset directory.
@@ -148,9 +155,14 @@ class ContextSpec:
             The :class:`ContextSpec`.
         """
         if "segments" not in kwargs:
-            source = json.loads((Path(data_dir) / "meta.json").read_text()).get("source", "unknown")
+            meta = json.loads((Path(data_dir) / "meta.json").read_text())
+            source = meta.get("source", "unknown")
             if source in ("metaworld", "calvin"):
                 kwargs["segments"] = state_segments_for(source)
+            elif (meta.get("collection") or {}).get("sim_state_layout") == "privileged":
+                from edar_rl.envs.libs.libero_state import LIBERO_PRIVILEGED_SEGMENTS
+
+                kwargs["segments"] = LIBERO_PRIVILEGED_SEGMENTS
         return cls(**kwargs)
 
     @functools.cached_property
@@ -240,6 +252,17 @@ def check_context(spec: ContextSpec, meta: DatasetMeta, *, where: str = "the dat
     elif meta.sim_state_dim <= 0:
         raise UserValueError(f"context.kind=sim_state but {where} holds no simulator state",
                              hint="use context=images, or collect the dataset with its simulator state")
+    elif dataset_benchmark(meta) == "libero":
+        from edar_rl.envs.libs.libero_state import LIBERO_PRIVILEGED_SEGMENTS, check_privileged_state
+
+        # a LIBERO state is the privileged observation or nothing a policy can read (the MuJoCo state's layout
+        # changes with the scene)
+        check_privileged_state(meta.sim_state_dim, where=f"context.kind=sim_state: {where}")
+        if tuple(spec.segments) != LIBERO_PRIVILEGED_SEGMENTS:
+            raise UserValueError(
+                f"the sim_state context cuts {where}'s privileged LIBERO observation into segments "
+                f"{[list(r) for r in spec.segments]}, not its entities",
+                hint="pass context=libero_state (or context=sim_state, whose segments follow the dataset)")
     else:
         needed = max(b for _, b in spec.segments)
         if needed > meta.sim_state_dim:

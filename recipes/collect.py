@@ -41,8 +41,10 @@ DEFAULTS: dict[str, dict[str, Any]] = {
     "metaworld": {"tasks": list(METAWORLD_TASKS), "image_size": 64, "camera_names": ["corner", "corner2"],
                   "max_episode_steps": 500},
     "libero": {"tasks": None, "image_size": 128, "camera_names": ["agentview", "robot0_eye_in_hand"],
-               "max_episode_steps": None},
+               "max_episode_steps": None, "sim_state": "privileged"},
 }
+#: Options only ``benchmark=libero`` reads, and the value that leaves them unset for Meta-World.
+LIBERO_ONLY = {"sim_state": None, "first_init_state": 0}
 
 
 def resolve(c: dict[str, Any]) -> dict[str, Any]:
@@ -59,6 +61,11 @@ def resolve(c: dict[str, Any]) -> dict[str, Any]:
     for key, default in DEFAULTS[benchmark].items():
         if out.get(key) is None:
             out[key] = default
+    if benchmark == "metaworld":
+        for key, unset in LIBERO_ONLY.items():
+            if out.get(key, unset) != unset:
+                raise ConfigError(f"{key}={out[key]} with benchmark=metaworld", key=key,
+                                  hint=f"{key} is a LIBERO option: leave it unset, or pass benchmark=libero")
     if benchmark == "libero" and float(out.get("goal_marker_size") or 0.0) > 0:
         raise ConfigError(f"goal_marker_size={out['goal_marker_size']} with benchmark=libero", key="goal_marker_size",
                           hint="goal markers are Meta-World's: leave goal_marker_size at 0")
@@ -85,7 +92,8 @@ def main(cfg: DictConfig) -> dict[str, Any]:
         steps = c["max_episode_steps"]
         out = collect_libero_demos(
             list(c["suites"]), int(c["episodes_per_task"]), c["out_dir"], task_ids=c["tasks"],
-            render_quality=str(c.get("render_quality", "default")),
+            render_quality=str(c.get("render_quality", "default")), sim_state=str(c["sim_state"]),
+            first_init_state=int(c.get("first_init_state", 0)),
             max_episode_steps=None if steps is None else int(steps), **common,
         )
     else:

@@ -160,11 +160,9 @@ def _evaluate_other(benchmark: str, cfg: DictConfig, agent, agent_dir: str, opti
     if benchmark == "libero":
         from edar_rl.eval.libero import evaluate_libero
 
-        if agent.context.kind != "images":
-            raise ConfigError(f"benchmark=libero with a {agent.context.kind} agent", key="benchmark",
-                              hint="LIBERO agents see images: train with context=images (+paper=libero) on LIBERO data")
-        # before the first episode: a view no LIBERO camera renders would fail every episode in its worker
-        check_views("libero", agent.context.camera_names, where=f"the agent {agent_dir}")
+        # before the first episode: a view no LIBERO camera renders, or a simulator state other than LIBERO's
+        # privileged observation, would fail every episode in its worker
+        agent.check_libero_context(where=f"the agent {agent_dir}")
         lib = c.get("libero") or {}
         return evaluate_libero(
             AgentEnvFactory(agent_dir, benchmark="libero", max_episode_steps=lib.get("max_episode_steps"), **options),

@@ -211,12 +211,14 @@ class TestAgentBenchmarks:
         agent = _seven_dof_agent(ContextSpec(kind="sim_state"), (5, 18), 8)
         with pytest.raises(ValueError, match="Unknown benchmark 'maniskill'"):
             agent.make_env("maniskill", "x")
-        # LIBERO's state is per-task MuJoCo state: an image context is required, said before any simulator
-        with pytest.raises(ValueError, match="LIBERO agents see images.*context=images"):
+        # a 39-d state is not LIBERO's privileged observation (the MuJoCo state differs per scene): said before
+        # any simulator
+        with pytest.raises(ValueError, match="the agent holds a 39-d simulator state, not LIBERO's 50-d privileged "
+                                             "observation .*sim_state=privileged .*context=images"):
             agent.make_env("libero", "libero_spatial/0")
         agent.save_pretrained(tmp_path / "agent")
         factory = AgentEnvFactory(str(tmp_path / "agent"), benchmark="libero", max_episode_steps=None)
-        with pytest.raises(ValueError, match="LIBERO agents see images"):
+        with pytest.raises(ValueError, match="not LIBERO's 50-d privileged observation"):
             factory("libero_spatial/0", 0, 0)
         import pickle
 
@@ -245,6 +247,28 @@ class TestAgentBenchmarks:
         with pytest.raises(Stop):
             agent.make_libero_env("libero_spatial/3", render_quality="fast")
         assert made["render_quality"] == "fast"
+
+    def test_privileged_state_agent_asks_libero_for_its_layout(self, monkeypatch):
+        import edar_rl.envs.libs.libero as libero_mod
+        from edar_rl.envs.libs.libero_state import LIBERO_PRIVILEGED_DIM, LIBERO_PRIVILEGED_SEGMENTS
+        from edar_rl.normalization import NormalizationStats
+
+        made = {}
+
+        class Stop(Exception):
+            pass
+
+        def fake_env(suite, task_id, **kwargs):
+            made.update(kwargs)
+            raise Stop
+
+        monkeypatch.setattr(libero_mod, "LiberoEnv", fake_env)
+        agent = _seven_dof_agent(ContextSpec(kind="sim_state", segments=LIBERO_PRIVILEGED_SEGMENTS), (7, 8), 8)
+        agent.normalization = NormalizationStats.from_data(
+            action=torch.rand(50, 7), state=torch.randn(50, 8), sim_state=torch.randn(50, LIBERO_PRIVILEGED_DIM))
+        with pytest.raises(Stop):
+            agent.make_env("libero", "libero_object/2")
+        assert made["sim_state"] == "privileged"
 
     @pytest.mark.calvin
     @pytest.mark.slow

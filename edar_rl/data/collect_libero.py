@@ -13,7 +13,7 @@ per task in ``meta.json`` and ``<out>/collection.md``); what is LIBERO's:
   benchmark=libero`` reports), checked before anything starts: an unknown suite, a task index out of
   range, and a task whose goal the expert cannot do (:func:`check_collectable`) are one-line errors;
 - each episode runs :class:`~edar_rl.envs.libs.libero.LiberoEnv` (the evaluation env: initial state
-  ``attempt % 50`` of the suite's fixed ones, 10 no-op settle steps, the suite's step limit, success
+  ``(first_init_state + attempt) % 50`` of the suite's fixed ones, 10 no-op settle steps, the suite's step limit, success
   by the task's own predicate) with :class:`~edar_rl.envs.libs.libero_experts.LiberoPickPlaceExpert`
   acting, as ``benchmarks/libero_experts.py`` drives it; attempt ``a`` of a task is seeded from
   ``(seed, suite, task_id, a)`` only, so the data do not depend on the number of workers;
@@ -24,8 +24,11 @@ per task in ``meta.json`` and ``<out>/collection.md``); what is LIBERO's:
   ``robot0_eye_in_hand`` upright, named after those cameras (as the converted LIBERO datasets are,
   :mod:`edar_rl.envs.cameras`), rendered with robosuite's own settings (``render_quality="default"``,
   what ``edar-rl evaluate`` renders for an agent); ``STATE_KEY`` the 8-d state (end-effector
-  position, axis-angle, gripper joints); ``SIM_STATE_KEY`` the flattened MuJoCo state, when every
-  task collected has one size (the suites' scenes differ: mixing suites drops it, with a warning);
+  position, axis-angle, gripper joints); ``SIM_STATE_KEY`` the privileged observation of
+  :mod:`~edar_rl.envs.libs.libero_state` (``sim_state="privileged"``, the default: the same 50 values
+  for every task, what ``context=libero_state`` trains on), or the flattened MuJoCo state
+  (``sim_state="mujoco"``), when every task collected has one size (the suites' scenes differ: mixing
+  suites drops it, with a warning);
 - the dataset's tasks are LIBERO's task names and its instructions the tasks' language (what the
   env's ``language_instruction`` and the LeRobot LIBERO datasets' task strings hold), ``fps`` 20,
   ``source`` and ``benchmark`` ``"libero"``.
@@ -82,6 +85,10 @@ class LiberoCollectConfig(ExpertCollection):
     max_episode_steps: int | None = None
     teleop_noise_scale: float = 0.0
     sim_state: bool = True
+    #: what ``SIM_STATE_KEY`` holds: ``"privileged"`` (the fixed 50-d layout) or ``"mujoco"``
+    sim_state_layout: Literal["privileged", "mujoco"] = "privileged"
+    #: attempt ``a`` starts from initial state ``(first_init_state + a) % 50``
+    first_init_state: int = 0
 
 
 def _suites_and_limits() -> tuple[dict[str, int], dict[str, int]]:
@@ -213,13 +220,13 @@ def _sim_state_size(task: str) -> int:
 
 
 def _run_libero_episode(env, task: str, attempt: int, cfg: LiberoCollectConfig) -> tuple[TensorDict, bool]:
-    """One expert episode from initial state ``attempt % 50`` -> (frames [L], success)."""
+    """One expert episode from initial state ``(first_init_state + attempt) % 50`` -> (frames [L], success)."""
     from edar_rl.envs.libs.libero_experts import LiberoPickPlaceExpert
 
     ep_seed = _episode_seed(cfg.seed, task, attempt)
     env.set_seed(ep_seed)
     noise = cfg.teleop_noise.start(torch.Generator().manual_seed(ep_seed))
-    env.set_episode_index(attempt)
+    env.set_episode_index(cfg.first_init_state + attempt)
     td = env.reset()  # the initial state, then the settle steps
     # built after the reset, as benchmarks/libero_experts.py drives it
     expert = LiberoPickPlaceExpert(env.robosuite_env)
@@ -251,7 +258,8 @@ def _collect_libero_task(task: str, cfg: LiberoCollectConfig, shard_dir: Path, p
     suite, tid = parse_libero_task(task)
     # a tuple: the env dispatches list-valued arguments over its workers
     env = LiberoEnv(suite, tid, camera_names=tuple(cfg.camera_names), image_size=cfg.image_size,
-                    render_quality=cfg.render_quality, max_episode_steps=cfg.max_episode_steps)
+                    render_quality=cfg.render_quality, max_episode_steps=cfg.max_episode_steps,
+                    sim_state=cfg.sim_state_layout)
     env.set_render_images(cfg.render)  # off: the expert reads the simulator, not pixels
     return collect_shard(
         task, cfg, shard_dir, progress, env, lambda attempt: _run_libero_episode(env, task, attempt, cfg),
@@ -277,6 +285,8 @@ def collect_libero_demos(
     steps_after_success: int = 8,
     max_episode_steps: int | None = None,
     teleop_noise_scale: float = 0.0,
+    sim_state: Literal["privileged", "mujoco"] = "privileged",
+    first_init_state: int = 0,
     keep_shards: bool = False,
     overwrite: bool = False,
     progress: bool = True,
@@ -301,6 +311,11 @@ def collect_libero_demos(
         max_episode_steps: the step limit (default: the suite's, :data:`~edar_rl.envs.libs.libero.LIBERO_MAX_STEPS`).
         teleop_noise_scale: teleoperation-style perturbations of the expert's translation
             (:class:`~edar_rl.data.demo_noise.TeleopNoise` at this scale); ``0``: clean.
+        sim_state: what ``SIM_STATE_KEY`` stores: ``"privileged"`` (default; the fixed-size layout of
+            :mod:`~edar_rl.envs.libs.libero_state`, the same for every task) or ``"mujoco"`` (the flattened
+            MuJoCo state; dropped, with a warning, when the tasks' sizes differ).
+        first_init_state: attempt ``a`` of a task starts from initial state ``(first_init_state + a) % 50``;
+            a value past the states an evaluation uses keeps the demonstrations' states out of it.
         keep_shards: keep ``<out_dir>.shards`` after the merge.
         overwrite: replace an existing ``out_dir``.
         progress: show a tqdm progress bar over kept episodes.
@@ -310,7 +325,8 @@ def collect_libero_demos(
 
     Raises:
         UserValueError: an unknown suite, a task index out of range, a task the expert cannot do,
-            a view no LIBERO camera renders, LIBERO not installed (with its install line).
+            a view no LIBERO camera renders, an unknown ``sim_state``, a ``first_init_state`` outside
+            [0, 49], LIBERO not installed (with its install line).
 
     Examples:
         >>> collect_libero_demos(["libero_object"], 20, "data/libero_object", num_workers=2)  # doctest: +SKIP
@@ -323,11 +339,22 @@ def collect_libero_demos(
     if render_quality not in ("fast", "default"):
         raise UserValueError(f"render_quality={render_quality!r} is not 'fast' or 'default'",
                              hint="pass default (the evaluation's renders) or fast")
+    if sim_state not in ("privileged", "mujoco"):
+        raise UserValueError(f"sim_state={sim_state!r} is not a LIBERO simulator state",
+                             hint="pass privileged (the fixed 50-d layout, the default) or mujoco (the flattened "
+                             "MuJoCo state of each scene)")
+    from edar_rl.envs.libs.libero import LIBERO_NUM_INIT_STATES
+
+    if isinstance(first_init_state, bool) or not 0 <= int(first_init_state) < LIBERO_NUM_INIT_STATES:
+        raise UserValueError(f"first_init_state={first_init_state} is out of range",
+                             hint=f"pass an initial-state index in [0, {LIBERO_NUM_INIT_STATES - 1}]")
     _require_libero()
     check_collectable(tasks, _libero_goal, lambda t: _libero_task(t).language)
-    sizes = {t: _sim_state_size(t) for t in tasks}
-    sim_state = len(set(sizes.values())) == 1
-    if not sim_state:
+    keep_sim = True
+    if sim_state == "mujoco":
+        sizes = {t: _sim_state_size(t) for t in tasks}
+        keep_sim = len(set(sizes.values())) == 1
+    if not keep_sim:
         logger.warning("The tasks' simulator states differ in size (%s): the dataset stores none (collect one suite "
                        "per dataset to keep it).", sorted(set(sizes.values())))
     cfg = LiberoCollectConfig(
@@ -343,7 +370,9 @@ def collect_libero_demos(
         steps_after_success=int(steps_after_success),
         max_episode_steps=None if max_episode_steps is None else int(max_episode_steps),
         teleop_noise_scale=float(teleop_noise_scale),
-        sim_state=sim_state,
+        sim_state=keep_sim,
+        sim_state_layout=sim_state,
+        first_init_state=int(first_init_state),
     )
     return collect_sharded(cfg, _collect_libero_task, out_dir, fps=LIBERO_FPS, source="libero",
                            num_workers=num_workers, keep_shards=keep_shards, overwrite=overwrite, progress=progress)

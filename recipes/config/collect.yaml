@@ -19,4 +19,7 @@ steps_after_success: 8        # expert steps recorded after the first success (t
 goal_marker_size: 0.0         # metaworld, > 0: the goal marker drawn this large (m) in the views: a departure from the benchmark
 teleop_noise_scale: 0.0       # > 0: teleoperation-style perturbations of the experts (edar_rl.data.demo_noise)
 max_episode_steps: null       # null: 500 (metaworld), the suite's limit (libero: 220 / 280 / 300 / 520, 400 for libero_90)
+sim_state: null               # benchmark=libero: privileged (null: the fixed 50-d robot + goal-object layout that
+                              #   context=libero_state reads) | mujoco (the flattened MuJoCo state, its size per scene)
+first_init_state: 0           # benchmark=libero: attempt a starts from initial state (first_init_state + a) % 50
 progress: true

@@ -81,6 +81,14 @@ def test_missing_libero_is_one_line_with_the_install_line(tmp_path, capsys):
     assert not list(tmp_path.iterdir())
 
 
+def test_state_options_are_checked_before_the_simulator(tmp_path):
+    with pytest.raises(ValueError, match=r"sim_state='flat' is not a LIBERO simulator state — pass privileged"):
+        collect_libero_demos(["libero_object"], 1, tmp_path / "d", sim_state="flat")
+    with pytest.raises(ValueError, match=r"first_init_state=50 is out of range — pass an initial-state index in \[0, 49\]"):
+        collect_libero_demos(["libero_object"], 1, tmp_path / "d", first_init_state=50)
+    assert not list(tmp_path.iterdir())
+
+
 class TestRecipeConfig:
     def test_null_options_take_the_benchmark_defaults(self):
         from edar_rl.cli import compose_config
@@ -93,8 +101,8 @@ class TestRecipeConfig:
             "metaworld", list(METAWORLD_TASKS), 64, ["corner", "corner2"], 500)
         lib_cfg = compose_config("collect", ["benchmark=libero", "tasks=[0,3]"])
         lib = resolve(dict(check_config(lib_cfg, command="collect")))
-        assert (lib["tasks"], lib["image_size"], lib["camera_names"], lib["max_episode_steps"]) == (
-            [0, 3], 128, ["agentview", "robot0_eye_in_hand"], None)
+        assert (lib["tasks"], lib["image_size"], lib["camera_names"], lib["max_episode_steps"], lib["sim_state"]) == (
+            [0, 3], 128, ["agentview", "robot0_eye_in_hand"], None, "privileged")
         assert resolve({"benchmark": "libero", "image_size": 32})["image_size"] == 32  # a value set is kept
 
     def test_refusals(self):
@@ -106,6 +114,10 @@ class TestRecipeConfig:
             resolve({"benchmark": "calvin"})
         with pytest.raises(ValueError, match="goal markers are Meta-World's"):
             resolve({"benchmark": "libero", "goal_marker_size": 0.05})
+        with pytest.raises(ValueError, match="sim_state=mujoco with benchmark=metaworld — sim_state is a LIBERO option"):
+            resolve({"benchmark": "metaworld", "sim_state": "mujoco"})
+        with pytest.raises(ValueError, match="first_init_state=5 with benchmark=metaworld"):
+            resolve({"benchmark": "metaworld", "first_init_state": 5})
         with pytest.raises(ValueError, match="render_quality='nice' is not one of"):
             check_config(compose_config("collect", ["render_quality=nice"]), command="collect")
         # null is the benchmark's horizon for collect only; evaluate's stays a positive integer
@@ -172,6 +184,10 @@ class TestEpisodeRunner:
         # attempt 2 starts from initial state 2, seeded from (seed, suite, task, attempt) only
         assert env.calls == [("seed", _episode_seed(7, "libero_object/3", 2)), ("episode", 2)]
         assert _episode_seed(7, "libero_object/3", 2) != _episode_seed(7, "libero_object/4", 2)
+        # first_init_state shifts the initial state, not the seed
+        env = FakeLiberoEnv()
+        _run_libero_episode(env, "libero_object/3", 2, self.cfg(seed=7, first_init_state=25))
+        assert env.calls == [("seed", _episode_seed(7, "libero_object/3", 2)), ("episode", 27)]
 
     def test_failure_stops_at_the_step_limit(self, monkeypatch):
         monkeypatch.setattr(experts_mod, "LiberoPickPlaceExpert", FakeExpert)
@@ -267,7 +283,10 @@ class TestRealCollection:
             "libero", "libero", 20.0, ["agentview", "robot0_eye_in_hand"], [32, 32])
         f = ds.frames
         assert len(ds) == 6 and f[IMAGE_KEY].shape[1:] == (2, 3, 32, 32) and f[STATE_KEY].shape[1:] == (8,)
-        assert m.sim_state_dim == 110 and f[ACTION_KEY].shape[1:] == (7,) and f[ACTION_KEY].abs().max() <= 1
+        # the privileged observation by default: the same 50 values for every task
+        assert m.sim_state_dim == 50 and m.collection["sim_state_layout"] == "privileged"
+        assert f[ACTION_KEY].shape[1:] == (7,) and f[ACTION_KEY].abs().max() <= 1
+        assert torch.equal(f[SIM_STATE_KEY][:, :8], f[STATE_KEY]) and (f[SIM_STATE_KEY][:, 21] == 1).all()
         assert m.collection["expert_success"]["libero_object/0"]["attempts"] == 1
         assert (tmp_path / "a" / REPORT_NAME).exists()
         # the first frame is what the evaluation env shows an agent at initial state 0 (upright, same names, same
@@ -298,7 +317,7 @@ class TestRealCollection:
         assert set(ds.frames[ACTION_KEY][:, 6].tolist()) == {-1.0, 1.0}  # the gripper only opens or closes
         report = ds.meta.collection["expert_success"]["libero_object/0"]
         assert (report["attempts"], report["successes"], report["rate"]) == (1, 1, 1.0)
-        check_context(ContextSpec(kind="sim_state", segments=((0, ds.meta.sim_state_dim),)), ds.meta)
+        check_context(ContextSpec.for_dataset(path, kind="sim_state"), ds.meta)
 
     def test_refusals_with_the_simulator(self, tmp_path):
         with pytest.raises(ValueError, match=r"libero_goal/0 \('open the middle drawer of the cabinet'\).* the "

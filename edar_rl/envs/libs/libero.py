@@ -25,8 +25,10 @@ Layout (keys from :mod:`edar_rl.keys`)::
     observation/image      uint8   [M, 3, S, S]  IMAGE_KEY: agentview, robot0_eye_in_hand; upright
     observation/state      float32 [8]           STATE_KEY: eef pos, eef axis-angle, gripper qpos (2),
                                                   the state of the LeRobot LIBERO datasets
-    observation/sim_state  float32 [D]           SIM_STATE_KEY: the flattened MuJoCo state (what the
-                                                  initial-state files hold)
+    observation/sim_state  float32 [D]           SIM_STATE_KEY: sim_state="mujoco" (default): the flattened
+                                                  MuJoCo state (what the initial-state files hold; D varies
+                                                  per scene); sim_state="privileged": the fixed 50-d layout of
+                                                  edar_rl.envs.libs.libero_state (robot, goal objects, targets)
     language_instruction   str                   INSTRUCTION_KEY
     episode_index          int64   [1]           EPISODE_INDEX_KEY
     success                bool    [1]           SUCCESS_KEY (the episode terminates on success)
@@ -199,6 +201,10 @@ class LiberoEnv(SimulatorLayout, _TorchRLLiberoEnv):
         render_quality ("fast" | "default"): ``"fast"`` turns MSAA, shadows and reflections off;
             ``"default"`` keeps robosuite's settings. Defaults to ``"fast"``.
         max_episode_steps (int, optional): defaults to the suite's :data:`LIBERO_MAX_STEPS`.
+        sim_state ("mujoco" | "privileged"): what ``SIM_STATE_KEY`` holds: the flattened MuJoCo state
+            (``"mujoco"``, default; its size depends on the scene) or the fixed-size privileged
+            observation of :mod:`~edar_rl.envs.libs.libero_state` (``"privileged"``, the same
+            :data:`~edar_rl.envs.libs.libero_state.LIBERO_PRIVILEGED_DIM` values for every task).
         settle_steps (int): no-op steps after the initial state. Defaults to ``10``.
         episode_index (int): first episode (initial state ``episode_index % 50``). Defaults to ``0``.
         episode_stride (int): increment between resets. Defaults to ``1``.
@@ -226,8 +232,13 @@ class LiberoEnv(SimulatorLayout, _TorchRLLiberoEnv):
         render_quality: Literal["fast", "default"] = "fast",
         max_episode_steps: int | None = None,
         settle_steps: int = LIBERO_SETTLE_STEPS,
+        sim_state: Literal["mujoco", "privileged"] = "mujoco",
         **kwargs,
     ):
+        if sim_state not in ("mujoco", "privileged"):
+            raise UserValueError(f"sim_state={sim_state!r} is not a LIBERO simulator state",
+                                 hint="pass sim_state='mujoco' (the flattened MuJoCo state) or 'privileged' (the "
+                                 "fixed-size layout of edar_rl.envs.libs.libero_state)")
         _require_libero()
         cams = tuple(camera_names)
         if not 1 <= len(cams) <= 2:
@@ -250,6 +261,8 @@ class LiberoEnv(SimulatorLayout, _TorchRLLiberoEnv):
             raise ValueError(f"render_quality must be 'fast' or 'default', got {render_quality!r}.")
         _ensure_libero_config()
         self.render_quality = render_quality
+        self.sim_state = sim_state
+        self._goal_stages = None
         self._tuned_context: int | None = None
         self.camera_names = cams
         self.image_size = int(image_size)
@@ -347,7 +360,14 @@ class LiberoEnv(SimulatorLayout, _TorchRLLiberoEnv):
         obs = env.reset()
         self._disable_camera_observables()
         self._action_dim = len(env.env.action_spec[0])
-        sim_dim = int(np.asarray(env.get_sim_state()).shape[-1])
+        if self.sim_state == "privileged":
+            from edar_rl.envs.libs.libero_state import LIBERO_PRIVILEGED_DIM, goal_stages
+
+            # parsed once: the goal is the task's, the same at every reset
+            self._goal_stages = goal_stages(env.env.parsed_problem["goal_state"], task=f"{self.task_suite}/{self.task_id}")
+            sim_dim = LIBERO_PRIVILEGED_DIM
+        else:
+            sim_dim = int(np.asarray(env.get_sim_state()).shape[-1])
         low, high = env.env.action_spec
         self._set_layout_specs(
             state_dim=8,
@@ -363,12 +383,17 @@ class LiberoEnv(SimulatorLayout, _TorchRLLiberoEnv):
         )
         del obs
 
+    def _privileged_state(self, state8: torch.Tensor) -> torch.Tensor:
+        from edar_rl.envs.libs.libero_state import read_privileged_state
+
+        return torch.from_numpy(read_privileged_state(self.robosuite_env, state8.numpy(), self._goal_stages,
+                                                      task=f"{self.task_suite}/{self.task_id}"))
+
     def _read_obs(self, obs: dict, *, success: bool) -> TensorDict:  # type: ignore[override]
-        return layout_observation(
-            self, state=self._state8(obs),
-            sim_state=torch.as_tensor(np.asarray(self._env.get_sim_state()), dtype=torch.float32),
-            success=success, images=current_views(self),
-        )
+        state = self._state8(obs)
+        sim = (self._privileged_state(state) if self.sim_state == "privileged"
+               else torch.as_tensor(np.asarray(self._env.get_sim_state()), dtype=torch.float32))
+        return layout_observation(self, state=state, sim_state=sim, success=success, images=current_views(self))
 
 
 def make_libero_env(
