@@ -32,7 +32,7 @@ HuggingFace LIBERO dataset of human demonstrations, all 10 tasks x 50 initial st
 Commands::
 
     # the default comparison (privileged state, LIBERO-Object tasks 0-3, initial states 0 and 1, 3 seeds, the five
-    # rows; about 83 min on 2 idle cores, see below)
+    # rows; about 85 min on 2 idle cores, see below)
     OMP_NUM_THREADS=1 MUJOCO_GL=egl .venv-libero/bin/python benchmarks/compare_libero.py \\
         --seeds 0 1 2 --out benchmarks/results/compare_libero/sim_state
     # more of the protocol: both suites the expert covers, every task, 10 initial states each
@@ -57,17 +57,16 @@ level has been measured to set one).
   9.3 CPU-s;
 * a policy evaluation episode that fails (an untrained 128 x 4 adaLN raw-chunk policy, so the whole 280-step limit
   of LIBERO-Object, 35 chunks of 8; a fresh env per episode, as the protocol's runner builds it): at most 35 CPU-s
-  for the first, which also paid the one-time LIBERO import; about 28 CPU-s taken for the estimate below (the build's
-  9.3 s plus 280 steps at the collection's ~25 steps per CPU-s plus the 35 policy calls). A successful episode
-  ends earlier and costs less;
+  for the first, which also paid the one-time LIBERO import; the second had taken 25 CPU-s when the measurement was
+  stopped; about 30 CPU-s taken for the estimate below. A successful episode ends earlier and costs less;
 * training (stage 1 3000 steps, stage 2 1500 steps at batch 64, the 128 x 4 adaLN backbone): not measured here;
   estimated from the Meta-World cells' idle figures at 6000 / 2500 steps (RESULTS.md section 7b) scaled by the
   steps, about 98 core-minutes for the 15 cells, ~49 min with ``--jobs 2``;
-* **estimate of the default run on 2 idle cores: about 83 min** — collection ~3 min (4 tasks x ~11 attempts x
-  7.4 CPU-s + a build per task, 2 workers), training ~49 min, evaluation ~30 min (15 cells x 8 episodes x 28 CPU-s
+* **estimate of the default run on 2 idle cores: about 85 min** — collection ~3 min (4 tasks x ~11 attempts x
+  7.4 CPU-s + a build per task, 2 workers), training ~49 min, evaluation ~32 min (15 cells x 8 episodes x 30 CPU-s
   + the workers' start, 2 workers). The default's 4 tasks x 2 initial states per task are what that budget
   leaves; ``--episodes-per-task`` / ``--task-ids`` / ``--suites`` widen it (every added evaluation episode costs
-  about 15 x 28 CPU-s over the 15 cells).
+  about 15 x 30 CPU-s over the 15 cells).
 """
 
 from __future__ import annotations
