@@ -25,11 +25,13 @@ COMPARE = Path(__file__).resolve().parent / "results" / "compare"
 
 #: (folder, label) in the page's order
 CONDITIONS = [
-    ("sim_state", "clean demos, state (default)"),
-    ("sim_state_teleop0.5", "noisy demos, state (stage 1 1.5k)"),
-    ("images_effnet", "images (stage 1 1.5k)"),
-    ("sim_state_policy1000", "stage 2 1k steps (stage 1 1.5k)"),
-    ("sim_state_stage1_10000", "stage 1 10k steps"),
+    ("sim_state_128x4_adaln", "clean demos, state (default)"),
+    ("images_128x4_adaln", "images (default)"),
+    ("sim_state", "state, earlier 64×3 backbone"),
+    ("sim_state_teleop0.5", "noisy demos, state, 64×3 (stage 1 1.5k)"),
+    ("images_effnet", "images, 64×3 (stage 1 1.5k)"),
+    ("sim_state_policy1000", "stage 2 1k steps, 64×3 (stage 1 1.5k)"),
+    ("sim_state_stage1_10000", "stage 1 10k steps, 64×3"),
 ]
 #: (method, baseline, label): paired[baseline][method] is method - baseline
 PAIRS = [
@@ -54,7 +56,7 @@ def paired_rows(compare: Path = COMPARE) -> list[tuple[str, str, float, float, f
 
 def plot(rows, out: Path) -> None:
     colours = {"EDAR − raw chunks": "tab:blue", "action-only − raw chunks": "tab:orange", "EDAR − action-only": "tab:green"}
-    fig, ax = plt.subplots(figsize=(8, 4.5))
+    fig, ax = plt.subplots(figsize=(8.5, 5.5))
     labels = [label for _, label in CONDITIONS]
     offsets = {pair: 0.22 * (1 - i) for i, (_, _, pair) in enumerate(PAIRS)}
     for label, pair, diff, low, high in rows:
