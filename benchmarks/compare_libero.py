@@ -97,6 +97,7 @@ from benchmarks.compare_metaworld import (  # noqa: E402 - the Meta-World harnes
     _run_cells,
     _write,
     aggregate_cells,
+    per_task_markdown,
 )
 
 __all__ = [
@@ -293,11 +294,7 @@ def comparison_markdown(agg: dict[str, dict[str, Any]], *, title: str, notes: st
     lines = [f"# {title}", "", notes, "", paper_layout_table(agg, labels=labels), ""]
     if paired:
         lines.append(paired_markdown(paired, labels=labels, groups=suites, group_names=names))
-    lines += ["## Per task", ""]
-    tasks = list(first["per_task"])
-    lines += ["| Method | " + " | ".join(tasks) + " |", "|---|" + "---:|" * len(tasks)]
-    for variant, a in agg.items():
-        lines.append(f"| {labels[variant]} | " + " | ".join(_pm(a["per_task"][t]) for t in tasks) + " |")
+    lines += per_task_markdown(agg)
     return "\n".join(lines) + "\n"
 
 

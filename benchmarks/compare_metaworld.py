@@ -486,13 +486,18 @@ def comparison_markdown(agg: dict[str, dict[str, Any]], *, title: str, notes: st
 
         labels = {v: VARIANTS[v].label if v in VARIANTS else v for v in {*agg, *paired}}
         lines.append(paired_markdown(paired, labels=labels, groups=groups, group_names=GROUP_NAMES))
-    lines += ["## Per task", ""]
-    tasks = list(first["per_task"])
-    lines += ["| Method | " + " | ".join(tasks) + " |", "|---|" + "---:|" * len(tasks)]
+    lines += per_task_markdown(agg)
+    return "\n".join(lines) + "\n"
+
+
+def per_task_markdown(agg: dict[str, dict[str, Any]]) -> list[str]:
+    """The report's "Per task" section: one row per variant, mean ± std over seeds per task (lines)."""
+    tasks = list(next(iter(agg.values()))["per_task"])
+    lines = ["## Per task", "", "| Method | " + " | ".join(tasks) + " |", "|---|" + "---:|" * len(tasks)]
     for variant, a in agg.items():
         label = VARIANTS[variant].label if variant in VARIANTS else variant
         lines.append(f"| {label} | " + " | ".join(_pm(a["per_task"][t]) for t in tasks) + " |")
-    return "\n".join(lines) + "\n"
+    return lines
 
 
 def _plot(agg: dict[str, dict[str, Any]], path: Path, title: str,
