@@ -158,13 +158,18 @@ DEFAULT_STAGE1_STEPS = 6000
 #: Sizes: demos per task, stage-1 / stage-2 overrides (Hydra syntax), evaluation horizon.
 #: ``default`` are 2-core sizes: the ``cpu_small`` presets (the policy: 128 wide x 4 blocks with adaLN conditioning,
 #: the backbone chosen by closed-loop measurement, RESULTS.md section 7; until 2026-12-22 it was 64 x 3 with token
-#: conditioning), the demo's 2500-step stage 2 and the longer stage 1 above.
+#: conditioning), the demo's 2500-step stage 2 (10 000 from images: ``policy_by_setting``) and the longer stage 1
+#: above.
 SCALES: dict[str, dict[str, Any]] = {
     "default": dict(
         demos_per_task=20, max_episode_steps=500, episodes_per_task=10,
         edar=["model=cpu_small", f"optim.steps={DEFAULT_STAGE1_STEPS}", "optim.batch_size=64", "data.chunk_size=16"],
         policy=["policy=cpu_small", "policy_optim.steps=2500",
                 "policy_optim.batch_size=64", "policy.n_exec=8", "data.chunk_size=16"],
+        # From images 2500 stage-2 steps leave every row far from trained (action-only latents 46 -> 78%,
+        # the MLP peer 52 -> 88% at 10 000; RESULTS.md section 7d); with privileged state every row is at
+        # 95-98% at 2500 (section 7b). Every row of a setting shares its budget.
+        policy_by_setting={"images": ["policy_optim.steps=10000"]},
         mlp_hidden=256, mlp_depth=3,
     ),
     "toy": dict(
@@ -259,7 +264,8 @@ class _Plan:
     def stage2_overrides(self, variant: str, seed: int, run: Path, edar_dir: str | None) -> list[str]:
         """The ``train_policy`` overrides of one cell (the MLP peer reads the same config)."""
         interface = VARIANTS[variant].interface
-        return [*self.sizes["policy"], *self.common(seed),
+        by_setting = self.sizes.get("policy_by_setting", {}).get(self.setting, ())
+        return [*self.sizes["policy"], *by_setting, *self.common(seed),
                 f"policy.interface={'raw_chunk' if interface == 'mlp' else interface}", f"out_dir={run}",
                 *self.policy_overrides, *([f"edar_dir={edar_dir}"] if edar_dir is not None else [])]
 

@@ -26,7 +26,8 @@ COMPARE = Path(__file__).resolve().parent / "results" / "compare"
 #: (folder, label) in the page's order
 CONDITIONS = [
     ("sim_state_128x4_adaln", "clean demos, state (default)"),
-    ("images_128x4_adaln", "images (default)"),
+    ("images_128x4_adaln_policy10000", "images (default: stage 2 10k; 2 seeds)"),
+    ("images_128x4_adaln", "images, stage 2 2.5k"),
     ("sim_state", "state, earlier 64×3 backbone"),
     ("sim_state_teleop0.5", "noisy demos, state, 64×3 (stage 1 1.5k)"),
     ("images_effnet", "images, 64×3 (stage 1 1.5k)"),
@@ -67,7 +68,7 @@ def plot(rows, out: Path) -> None:
     ax.axvline(0, color="grey", lw=0.8)
     ax.set_yticks(range(len(labels)), labels[::-1])
     ax.set_xlabel("paired difference in success, points (mean of difficulty groups, 95% interval)")
-    ax.set_title("Meta-World, 10 MT50 tasks, 3 seeds × 100 episodes (2-core CPU)", fontsize=10)
+    ax.set_title("Meta-World, 10 MT50 tasks, 3 seeds (2 where labelled) × 100 episodes (2-core CPU)", fontsize=10)
     fig.legend(fontsize=8, loc="lower center", ncol=3, frameon=False)
     fig.tight_layout(rect=(0, 0.06, 1, 1))
     fig.savefig(out, dpi=110)

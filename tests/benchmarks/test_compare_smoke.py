@@ -151,6 +151,21 @@ def test_default_stage1_budget_and_user_override(user, steps, tmp_path):
         assert cfg.optim.steps == steps and cfg.model.variant == variant and cfg.model.preset == "cpu_small"
 
 
+@pytest.mark.parametrize(("setting", "user", "steps"), [
+    ("sim_state", (), 2500), ("images", (), 10000), ("images", ("policy_optim.steps=2500",), 2500)])
+def test_default_stage2_budget_per_setting_and_user_override(setting, user, steps, tmp_path):
+    """Every row of a setting, the MLP peer included, shares one stage-2 budget: 10 000 steps from images (2500 left
+    every image row far from trained, RESULTS section 7d), 2500 with privileged state; ``--policy-override`` wins."""
+    from edar_rl.cli import compose_config
+
+    plan = cm._Plan(out=str(tmp_path), setting=setting, scale="default", data_dir="/nonexistent",
+                    tasks=("reach-v3",), episodes_per_task=1, eval_seed=1000, eval_workers=1,
+                    context_overrides=(), edar_overrides=(), policy_overrides=user)
+    for variant in ("raw_chunk", "action_only", "edar", "no_future", "mlp"):
+        cfg = compose_config("train_policy", plan.stage2_overrides(variant, 0, tmp_path / "policy", None))
+        assert cfg.policy_optim.steps == steps and cfg.context.kind == setting
+
+
 def test_resume_refuses_a_cell_trained_for_another_budget(tmp_path):
     """A rerun in a folder made with the earlier 1500-step stage 1 must not report those checkpoints as 6000."""
     from edar_rl.errors import ConfigError
