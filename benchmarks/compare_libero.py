@@ -32,7 +32,7 @@ HuggingFace LIBERO dataset of human demonstrations, all 10 tasks x 50 initial st
 Commands::
 
     # the default comparison (privileged state, LIBERO-Object tasks 0-3, initial states 0 and 1, 3 seeds, the five
-    # rows; about 85 min on 2 idle cores, see below)
+    # rows; about 62 min on 2 idle cores: 2 seeds took 41.7 min, RESULTS.md section 8c)
     OMP_NUM_THREADS=1 MUJOCO_GL=egl .venv-libero/bin/python benchmarks/compare_libero.py \\
         --seeds 0 1 2 --out benchmarks/results/compare_libero/sim_state
     # more of the protocol: both suites the expert covers, every task, 10 initial states each
@@ -62,7 +62,11 @@ level has been measured to set one).
 * training (stage 1 3000 steps, stage 2 1500 steps at batch 64, the 128 x 4 adaLN backbone): not measured here;
   estimated from the Meta-World cells' idle figures at 6000 / 2500 steps (RESULTS.md section 7b) scaled by the
   steps, about 98 core-minutes for the 15 cells, ~49 min with ``--jobs 2``;
-* **estimate of the default run on 2 idle cores: about 85 min** — collection ~3 min (4 tasks x ~11 attempts x
+* **measured** (RESULTS.md section 8c, 2 seeds, idle): 41.7 min wall, 79.7 CPU-min; collection 2.3 min, per cell
+  stage 1 164-225 s, stage 2 137-138 s (latent rows) / 257-260 s (raw chunks) / 7 s (MLP), evaluation 91-144 s
+  (~25 CPU-s per episode); so about 62 min for the 3 seeds. At that budget the MLP peer gains 25 points from a
+  10 000-step stage 2 (``--policy-override policy_optim.steps=10000``, about 2.5 h for the five rows x 3 seeds);
+* the estimate made before it was run, kept for the record: about 85 min — collection ~3 min (4 tasks x ~11 attempts x
   7.4 CPU-s + a build per task, 2 workers), training ~49 min, evaluation ~32 min (15 cells x 8 episodes x 30 CPU-s
   + the workers' start, 2 workers). The default's 4 tasks x 2 initial states per task are what that budget
   leaves; ``--episodes-per-task`` / ``--task-ids`` / ``--suites`` widen it (every added evaluation episode costs
