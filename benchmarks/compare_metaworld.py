@@ -24,11 +24,13 @@ Variants (``--variants``; default ``raw_chunk action_only edar no_future mlp``, 
 
 Commands::
 
-    # the default comparison (privileged state, 10 tasks, 3 seeds, the five default rows; about 50 min on 2 cores)
+    # the default comparison (privileged state, 10 tasks, 3 seeds, the five default rows; about 90 min on 2 cores,
+    # estimated in RESULTS.md section 7b; 47 min on the earlier 64 x 3 backbone)
     OMP_NUM_THREADS=1 MUJOCO_GL=egl .venv/bin/python benchmarks/compare_metaworld.py \\
         --setting sim_state --seeds 0 1 2 --out benchmarks/results/compare/sim_state
     # the paper's observation setting (two corner views through the frozen ImageNet EfficientNet-Lite0 + proprio;
-    # --context-override context=images_random_conv for the untrained random-conv encoder on 64-px renders)
+    # --context-override context=images_random_conv for the untrained random-conv encoder on 64-px renders; stage 2
+    # 10 000 steps: about 3 h on 2 cores, estimated in RESULTS.md section 7d)
     OMP_NUM_THREADS=1 MUJOCO_GL=egl .venv/bin/python benchmarks/compare_metaworld.py \\
         --setting images --seeds 0 1 2 --out benchmarks/results/compare/images
     # toy scale (minutes; what tests/benchmarks/test_compare_smoke.py runs)
