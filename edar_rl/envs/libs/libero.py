@@ -263,6 +263,7 @@ class LiberoEnv(SimulatorLayout, _TorchRLLiberoEnv):
         self.render_quality = render_quality
         self.sim_state = sim_state
         self._goal_stages = None
+        self._task_name: str | None = None
         self._tuned_context: int | None = None
         self.camera_names = cams
         self.image_size = int(image_size)
@@ -363,8 +364,9 @@ class LiberoEnv(SimulatorLayout, _TorchRLLiberoEnv):
         if self.sim_state == "privileged":
             from edar_rl.envs.libs.libero_state import LIBERO_PRIVILEGED_DIM, goal_stages
 
-            # parsed once: the goal is the task's, the same at every reset
-            self._goal_stages = goal_stages(env.env.parsed_problem["goal_state"], task=f"{self.task_suite}/{self.task_id}")
+            # parsed once: the goal is the task's, the same at every reset; the name is what its errors say
+            self._task_name = f"{self.task_suite}/{self.task_id}"
+            self._goal_stages = goal_stages(env.env.parsed_problem["goal_state"], task=self._task_name)
             sim_dim = LIBERO_PRIVILEGED_DIM
         else:
             sim_dim = int(np.asarray(env.get_sim_state()).shape[-1])
@@ -387,7 +389,7 @@ class LiberoEnv(SimulatorLayout, _TorchRLLiberoEnv):
         from edar_rl.envs.libs.libero_state import read_privileged_state
 
         return torch.from_numpy(read_privileged_state(self.robosuite_env, state8.numpy(), self._goal_stages,
-                                                      task=f"{self.task_suite}/{self.task_id}"))
+                                                      task=self._task_name))
 
     def _read_obs(self, obs: dict, *, success: bool) -> TensorDict:  # type: ignore[override]
         state = self._state8(obs)
