@@ -249,6 +249,17 @@ class _Plan:
         """The recipes' ``context=`` config group option of the setting."""
         return self.setting
 
+    def budgets(self) -> dict[str, int]:
+        """The training steps and batch sizes every cell of this run is asked for (the scale's, the setting's and
+        the user's overrides composed as the cells compose them), for the report's notes."""
+        from edar_rl.cli import compose_config
+
+        run = Path(self.out) / "budgets"
+        edar = compose_config("train_edar", self.stage1_overrides("edar", 0, run))
+        policy = compose_config("train_policy", self.stage2_overrides("raw_chunk", 0, run, None))
+        return {"stage1_steps": int(edar.optim.steps), "stage1_batch": int(edar.optim.batch_size),
+                "stage2_steps": int(policy.policy_optim.steps), "stage2_batch": int(policy.policy_optim.batch_size)}
+
     def evaluate(self, variant: str, seed: int) -> dict[str, Any]:
         """Evaluate one trained cell under the benchmark's protocol; writes and returns ``cell.json``'s record
         (``per_task``, ``per_group``, ``groups_mean``, ``timings``...)."""
@@ -682,6 +693,8 @@ def run_comparison(
         floor_result = _floor_result(records, floor)  # --no-floor or --report-only: reported, not enforced
     timings["total_s"] = time.perf_counter() - t_start
     agg = aggregate_cells(records)
+    budgets = plan.budgets()
+    config["budgets"] = budgets
     machine = f"{os.uname().machine}, {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f} at the end"
     notes = (f"Setting `{setting}`, scale `{scale}`: {len(task_list)} tasks, {demos} scripted demonstrations per "
              f"task (collection seed 0, shared by every variant"
@@ -689,7 +702,9 @@ def run_comparison(
                 "episodes kept" if teleop_noise > 0 else "")
              + f"), {plan.episodes_per_task} evaluation episodes "
              f"per task and seed (episode i: goal i, seed {plan.eval_seed}+i), training seeds {list(seeds)}. "
-             f"Machine: {machine}. "
+             f"Budgets: stage 1 {budgets['stage1_steps']} steps at batch {budgets['stage1_batch']} (the latent rows), "
+             f"stage 2 {budgets['stage2_steps']} steps at batch {budgets['stage2_batch']} (every row, the MLP peer "
+             f"included). Machine: {machine}. "
              + ("Report rebuilt from finished cells (--report-only): the wall time of the runs that made them is "
                 "not known here; " if report_only else
                 f"Wall time of this invocation {timings['total_s'] / 60:.1f} min (finished cells are skipped on a "

@@ -66,6 +66,8 @@ def test_toy_comparison_end_to_end_and_resume(tmp_path):
     assert all(c["num_episodes"] == 1 for c in saved["cells"])
     md = (out / "results.md").read_text()
     assert "| MLP chunked BC (peer) |" in md and "| reach-v3 |" in md
+    assert "Budgets: stage 1 10 steps at batch 16 (the latent rows), stage 2 10 steps at batch 16" in md
+    assert saved["config"]["budgets"]["stage2_steps"] == 10
     # paired differences on the same episodes, from the cells' episode logs
     assert set(saved["paired"]["raw_chunk"]) == {"edar", "mlp"} and saved["paired"]["raw_chunk"]["edar"]["num_units"] == 1
     assert "### Against Raw action chunks" in md
@@ -164,6 +166,8 @@ def test_default_stage2_budget_per_setting_and_user_override(setting, user, step
     for variant in ("raw_chunk", "action_only", "edar", "no_future", "mlp"):
         cfg = compose_config("train_policy", plan.stage2_overrides(variant, 0, tmp_path / "policy", None))
         assert cfg.policy_optim.steps == steps and cfg.context.kind == setting
+    # the report's notes state the budget the cells were asked for, not the scale's base value
+    assert plan.budgets() == {"stage1_steps": 6000, "stage1_batch": 64, "stage2_steps": steps, "stage2_batch": 64}
 
 
 def test_resume_refuses_a_cell_trained_for_another_budget(tmp_path):
