@@ -26,7 +26,7 @@ COMPARE = Path(__file__).resolve().parent / "results" / "compare"
 #: (folder, label) in the page's order
 CONDITIONS = [
     ("sim_state_128x4_adaln", "clean demos, state (default)"),
-    ("images_128x4_adaln_policy10000", "images (default: stage 2 10k; 2 seeds)"),
+    ("images_128x4_adaln_policy10000", "images (default: stage 2 10k)"),
     ("images_128x4_adaln", "images, stage 2 2.5k"),
     ("sim_state", "state, earlier 64×3 backbone"),
     ("sim_state_teleop0.5", "noisy demos, state, 64×3 (stage 1 1.5k)"),
