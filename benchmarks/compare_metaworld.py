@@ -251,7 +251,8 @@ class _Plan:
 
     def budgets(self) -> dict[str, int]:
         """The training steps and batch sizes every cell of this run is asked for (the scale's, the setting's and
-        the user's overrides composed as the cells compose them), for the report's notes."""
+        the user's overrides composed as the cells compose them; no override depends on the variant or seed), for
+        the report's notes and the resume check."""
         from edar_rl.cli import compose_config
 
         run = Path(self.out) / "budgets"
@@ -381,16 +382,14 @@ def check_resumed_budgets(plan: _Plan, variant: str, seed: int) -> None:
     A rerun skips finished stages by folder; without this a changed budget (``--edar-override optim.steps=N``,
     or the default's stage 1 moving from 1500 to 6000 steps) would silently report the old checkpoints.
     """
-    from edar_rl.cli import compose_config
     from edar_rl.errors import ConfigError
 
     cell = plan.cell_dir(variant, seed)
+    budgets = plan.budgets()  # the same for every cell of the run, and what its report states
     stages = []
     if VARIANTS[variant].edar_variant is not None:
-        cfg = compose_config("train_edar", plan.stage1_overrides(VARIANTS[variant].edar_variant, seed, cell / "edar"))
-        stages.append(("stage 1", cell / "edar", int(cfg.optim.steps), "--edar-override optim.steps"))
-    cfg = compose_config("train_policy", plan.stage2_overrides(variant, seed, cell / "policy", None))
-    stages.append(("stage 2", cell / "policy", int(cfg.policy_optim.steps), "--policy-override policy_optim.steps"))
+        stages.append(("stage 1", cell / "edar", budgets["stage1_steps"], "--edar-override optim.steps"))
+    stages.append(("stage 2", cell / "policy", budgets["stage2_steps"], "--policy-override policy_optim.steps"))
     for stage, run, asked, flag in stages:
         done = _read(run / "summary.json").get("steps") if (run / "summary.json").exists() else None
         if done is not None and int(done) != asked:
