@@ -414,7 +414,9 @@ def run_comparison(
               "eval_workers": eval_workers, "eval_compile": bool(eval_compile), "jobs": jobs,
               "context": CONTEXTS[setting], "context_overrides": list(context_overrides),
               "edar_overrides": list(edar_overrides), "policy_overrides": list(policy_overrides),
-              "data_dir": plan.data_dir, "scale_sizes": {k: list(v) if isinstance(v, tuple) else v for k, v in sc.items()}}
+              "data_dir": plan.data_dir, "scale_sizes": {k: list(v) if isinstance(v, tuple) else v for k, v in sc.items()},
+              # what every cell is asked for: the scale's sizes and the user's overrides composed as the cells do
+              "budgets": plan.budgets()}
     ordered = [v for v in VARIANTS if v in variants]
     if report_only:
         records = [_read(plan.cell_dir(v, s) / "cell.json") for v in ordered for s in seeds
@@ -431,7 +433,7 @@ def run_comparison(
     timings["total_s"], timings["total_cpu_s"] = time.perf_counter() - t_start, _cpu_seconds() - c_start
     agg = aggregate_cells(records)
     groups = {s: [t for t in tasks if t.startswith(f"{s}/")] for s in suites}
-    from benchmarks.paired_report import paired_comparisons
+    from benchmarks.paired_report import episode_table, paired_comparisons
 
     paired = paired_comparisons({(r["variant"], r["seed"]): plan.cell_dir(r["variant"], r["seed"]) for r in records},
                                 tasks=plan.tasks, episodes_per_task=episodes, groups=groups)
@@ -440,7 +442,10 @@ def run_comparison(
         context_overrides or edar_overrides or policy_overrides) else ")")
     (out / "results.md").write_text(comparison_markdown(agg, title=title, notes=notes, paired=paired))
     _plot(agg, out / "results.png", title, group_names=dict(SUITE_COLUMNS))
-    result = {"aggregate": agg, "paired": paired, "cells": records, "config": config, "timings": timings,
+    # each cell's episode outcomes travel with the report, so a seed run later can be paired with this run
+    cells = [{**r, "episodes": episode_table(plan.cell_dir(r["variant"], r["seed"]), tasks=plan.tasks,
+                                              episodes_per_task=episodes)} for r in records]
+    result = {"aggregate": agg, "paired": paired, "cells": cells, "config": config, "timings": timings,
               "paper": {v: PAPER_LIBERO[PAPER_ROWS[v]] for v in agg if v in PAPER_ROWS}}
     _write(out / "results.json", result)
     return result
@@ -454,7 +459,7 @@ def _notes(plan: _LiberoPlan, config: dict[str, Any], timings: dict[str, float],
                "the agentview and wrist views at 128 px through the frozen EfficientNet-Lite0 (the paper's setting)")
     per_suite = ", ".join(f"{s}: tasks {list(plan.task_ids) if plan.task_ids is not None else 'all 10'}"
                           for s in plan.suites)
-    kept = config["demos_kept"]
+    kept, budgets = config["demos_kept"], config["budgets"]
     cell_cpu = sum(r.get("timings", {}).get("eval_cpu_s", 0.0) for r in records)
     cells_wall = sum(sum(v for k, v in r.get("timings", {}).items() if k.endswith("_s") and "cpu" not in k)
                      for r in records)
@@ -465,8 +470,10 @@ def _notes(plan: _LiberoPlan, config: dict[str, Any], timings: dict[str, float],
             f"{', '.join(f'{t} {n}' for t, n in kept.items())}; the expert's successes only, initial states "
             f"{FIRST_DEMO_INIT_STATE} onwards, collection seed 0, shared by every row); {plan.episodes_per_task} "
             f"evaluation episodes per task and seed (episode i: the suite's fixed initial state i, {limit}), "
-            f"training seeds {config['seeds']}. Stage 1 {list(plan.sizes['edar'])}, stage 2 "
-            f"{list(plan.sizes['policy'])} (the same backbone and budget for every flow row). Machine: {machine}. "
+            f"training seeds {config['seeds']}. Budgets: stage 1 {budgets['stage1_steps']} steps at batch "
+            f"{budgets['stage1_batch']} (the latent rows), stage 2 {budgets['stage2_steps']} steps at batch "
+            f"{budgets['stage2_batch']} (every row, the MLP peer included; the same backbone for every flow row). "
+            f"Machine: {machine}. "
             + ("Report rebuilt from finished cells (--report-only). " if report_only else
                f"Wall time of this invocation {timings['total_s'] / 60:.1f} min, "
                f"{timings['total_cpu_s'] / 60:.1f} CPU-min of its processes (finished cells are skipped on a rerun); ")

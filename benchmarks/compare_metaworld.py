@@ -721,13 +721,16 @@ def run_comparison(
                 f"(threshold {'none' if floor is None else f'{100 * floor:.0f}%'})."))
     title = (f"Meta-World comparison ({setting}, {scale} scale"
              + (", with overrides)" if (context_overrides or edar_overrides or policy_overrides) else ")"))
-    from benchmarks.paired_report import paired_comparisons
+    from benchmarks.paired_report import episode_table, paired_comparisons
 
     paired = paired_comparisons({(r["variant"], r["seed"]): plan.cell_dir(r["variant"], r["seed"]) for r in records},
                                 tasks=plan.tasks, episodes_per_task=plan.episodes_per_task)
     (out / "results.md").write_text(comparison_markdown(agg, title=title, notes=notes, paired=paired))
     _plot(agg, out / "results.png", title)
-    result = {"aggregate": agg, "paired": paired, "cells": records, "config": config, "timings": timings,
+    # each cell's episode outcomes travel with the report, so a seed run later can be paired with this run
+    cells = [{**r, "episodes": episode_table(plan.cell_dir(r["variant"], r["seed"]), tasks=plan.tasks,
+                                              episodes_per_task=plan.episodes_per_task)} for r in records]
+    result = {"aggregate": agg, "paired": paired, "cells": cells, "config": config, "timings": timings,
               "floor": floor_result,
               "task_set_rationale": TASK_SET_RATIONALE if list(task_list) == list(DEFAULT_TASKS) else None}
     _write(out / "results.json", result)

@@ -2,8 +2,8 @@
 
 Command (inside ``.venv-libero``)::
 
-    python benchmarks/libero_experts.py --suites libero_object libero_spatial --init-states 0 1 2 \\
-        --out runs/libero_experts
+    python benchmarks/libero_experts.py --suites libero_object libero_spatial --workers 2 \\
+        --out runs/libero_experts                     # the 50 initial states of each task
     python benchmarks/libero_experts.py --suites libero_10 --tasks 0 1 4 5 6 7 --init-states 0 1
 
 Each episode follows the evaluation protocol of :class:`~edar_rl.envs.libs.libero.LiberoEnv`
@@ -14,16 +14,23 @@ markdown table, per task and per suite, with the check against issue 31's bar (:
 success over a suite's tasks and :data:`BAR_TASK` on every task; for LIBERO-10, at least
 :data:`BAR_LIBERO_10_TASKS` tasks at :data:`BAR_SUITE`); ``--out`` is a folder that gets
 ``results.json`` (every episode, the summary, the wall time, the CPU) and ``results.md``.
+
+The 50 initial states of two suites are 1 000 episodes (~8 CPU-s each): ``--workers`` runs blocks of
+:data:`BLOCK` initial states of a task in parallel processes, every finished episode is appended to
+``OUT/episodes.jsonl`` as it comes, and ``--resume`` runs only the episodes that log lacks, so a run
+stopped at a deadline keeps what it measured.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing as mp
 import os
 import platform
 import subprocess
 import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -32,6 +39,9 @@ import numpy as np
 
 #: Issue 31's bar: mean success over a suite's tasks, success on every task, LIBERO-10 tasks at the suite bar.
 BAR_SUITE, BAR_TASK, BAR_LIBERO_10_TASKS = 0.90, 0.70, 2
+#: Initial states per unit of work: small enough that two workers stay busy to the end, large enough that
+#: building the task's env (~1 s) is a small part of a unit.
+BLOCK = 10
 
 
 def run_task(suite: str, task_id: int, init_states: list[int]) -> list[dict]:
@@ -111,25 +121,98 @@ def cpu_model() -> str:
         return platform.processor() or "unknown"
 
 
-def main() -> None:
+def plan_units(suites: list[str], tasks: list[int], init_states: list[int], done: set[tuple[str, int]]
+               ) -> list[tuple[str, int, list[int]]]:
+    """(suite, task, initial states) units of at most :data:`BLOCK` episodes, leaving out the ``done`` ones.
+
+    ``done`` holds ``(f"{suite}/{task}", init_state)`` pairs already in the episode log.
+    """
+    units = []
+    for suite in suites:
+        for task in tasks:
+            todo = [i for i in init_states if (f"{suite}/{task}", i) not in done]
+            units += [(suite, task, todo[k:k + BLOCK]) for k in range(0, len(todo), BLOCK)]
+    return units
+
+
+def read_log(log: Path) -> list[dict]:
+    """The episodes of an earlier (possibly stopped) run; a line cut by a kill is dropped, not fatal."""
+    rows = []
+    for line in log.read_text().splitlines() if log.exists() else []:
+        try:
+            rows.append(json.loads(line))
+        except json.JSONDecodeError:
+            continue
+    return rows
+
+
+def _run_unit(unit: tuple[str, int, list[int]]) -> list[dict]:
+    return run_task(*unit)
+
+
+def run_units(units: list[tuple[str, int, list[int]]], workers: int, log: Path | None) -> list[dict]:
+    """Runs the units (in ``workers`` spawned processes when > 1), appending each finished unit to ``log``."""
+    from tqdm.auto import tqdm
+
+    rows = []
+
+    def keep(new: list[dict]) -> None:
+        rows.extend(new)
+        if log is not None:
+            with log.open("a") as f:
+                f.writelines(json.dumps(r) + "\n" for r in new)
+        bar.update(len(new))
+
+    with tqdm(total=sum(len(u[2]) for u in units), desc=f"expert episodes ({workers} workers)", unit="ep") as bar:
+        if workers <= 1:
+            for unit in units:
+                keep(_run_unit(unit))
+        else:
+            # spawn, not fork: MuJoCo's GL state and torch's threads do not survive a fork
+            with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
+                for future in as_completed([pool.submit(_run_unit, u) for u in units]):
+                    keep(future.result())
+    return rows
+
+
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--suites", nargs="+", default=["libero_object", "libero_spatial"])
     parser.add_argument("--tasks", nargs="+", type=int, default=list(range(10)))
     parser.add_argument("--init-states", nargs="+", type=int, default=list(range(50)))
-    parser.add_argument("--out", type=Path, default=None, help="folder for results.json and results.md")
-    args = parser.parse_args()
+    parser.add_argument("--workers", type=int, default=1, help="parallel processes (one core each)")
+    parser.add_argument("--out", type=Path, default=None,
+                        help="folder for episodes.jsonl (as the run goes), results.json and results.md")
+    parser.add_argument("--resume", action="store_true",
+                        help="keep the episodes already in OUT/episodes.jsonl and run only the missing ones")
+    args = parser.parse_args(argv)
+    log, earlier = None, []
+    if args.out is not None:
+        log = args.out / "episodes.jsonl"
+        if log.exists() and not args.resume:
+            parser.error(f"{log} already holds episodes: pass --resume to add the missing ones to it, "
+                         "or choose another --out")
+        args.out.mkdir(parents=True, exist_ok=True)
+        wanted = {(f"{s}/{t}", i) for s in args.suites for t in args.tasks for i in args.init_states}
+        earlier = [r for r in read_log(log) if (r["task"], r["init_state"]) in wanted]
     start = time.perf_counter()
-    rows = [r for suite in args.suites for t in args.tasks for r in run_task(suite, t, args.init_states)]
+    units = plan_units(args.suites, args.tasks, args.init_states, {(r["task"], r["init_state"]) for r in earlier})
+    rows = earlier + run_units(units, args.workers, log)
+    # the table in the order asked (suite, task, initial state), whatever order the workers finished in
+    order = {(f"{s}/{t}", i): k for k, (s, t, i) in enumerate((s, t, i) for s in args.suites for t in args.tasks
+                                                             for i in args.init_states)}
+    rows.sort(key=lambda r: order[(r["task"], r["init_state"])])
     wall, summary = time.perf_counter() - start, summarize(rows)
     cpu = cpu_model()
-    text = (table(summary) + f"\ninitial states {args.init_states}; wall time {wall:.0f} s on {cpu} "
-            f"({os.cpu_count()} cores)\n")
+    resumed = f"; {len(earlier)} episodes from the earlier run's log, wall time is this run's" if earlier else ""
+    text = (table(summary) + f"\ninitial states {args.init_states}; {args.workers} worker(s); wall time {wall:.0f} s "
+            f"on {cpu} ({os.cpu_count()} cores){resumed}\n")
     print(text)
     if args.out is not None:
-        args.out.mkdir(parents=True, exist_ok=True)
         (args.out / "results.md").write_text(text)
-        record = {"suites": args.suites, "tasks": args.tasks, "init_states": args.init_states, "wall_s": wall,
-                  "cpu": cpu, "cores": os.cpu_count(), "summary": summary, "episodes": rows}
+        record = {"suites": args.suites, "tasks": args.tasks, "init_states": args.init_states, "workers": args.workers,
+                  "wall_s": wall, "resumed_episodes": len(earlier), "cpu": cpu, "cores": os.cpu_count(),
+                  "summary": summary, "episodes": rows}
         (args.out / "results.json").write_text(json.dumps(record, indent=2) + "\n")
 
 

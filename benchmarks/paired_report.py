@@ -14,6 +14,17 @@ option's cells against the default's), each named ``NAME=FOLDER`` where ``FOLDER
 
     .venv/bin/python benchmarks/paired_report.py --tasks reach-v3 push-v3 --episodes-per-task 10 \
         --cell default=runs/cmp/cells/edar per_coordinate=runs/cmp_pc/cells/edar --reference default
+
+Rows are paired on the (training seed, task, episode) units they share; ``--seeds 0 1`` keeps only those
+training seeds (e.g. two 3-seed rows compared on the seeds a 2-seed option was run on).
+
+A row can also come from a committed report: ``NAME=results.json:VARIANT`` reads the episode outcomes the
+comparison's ``results.json`` keeps per cell (:func:`episode_table`), so a seed or option run later on
+another machine pairs with a run whose cell folders are gone. A NAME given twice merges its seeds::
+
+    .venv/bin/python benchmarks/paired_report.py --tasks ... --episodes-per-task 2 --reference raw \
+        --cell raw=benchmarks/results/compare_libero/<run>/results.json:raw_chunk raw=runs/seed2/cells/raw_chunk \
+        edar=benchmarks/results/compare_libero/<run>/results.json:edar edar=runs/seed2/cells/edar
 """
 
 from __future__ import annotations
@@ -24,7 +35,8 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-__all__ = ["REFERENCES", "cell_outcomes", "paired_comparisons", "paired_markdown", "main"]
+__all__ = ["REFERENCES", "cell_outcomes", "episode_table", "paired_comparisons", "paired_markdown", "paired_rows",
+           "results_outcomes", "main"]
 
 #: Rows every other row is compared against, in the order the report prints them.
 REFERENCES: tuple[str, ...] = ("raw_chunk", "action_only")
@@ -43,6 +55,39 @@ def cell_outcomes(cell: str | Path, *, seed: int, tasks: Sequence[str], episodes
     wanted = set(tasks)
     return episode_outcomes([r for r in records if r["task"] in wanted and int(r["episode_index"]) < episodes_per_task],
                             train_seed=seed)
+
+
+def episode_table(cell: str | Path, *, tasks: Sequence[str], episodes_per_task: int) -> list[list]:
+    """``[[task, episode_index, success], ...]`` of one cell's evaluation log, sorted: the plan's tasks and
+    episodes only, success 0 or 1 (an episode that ended in an error counts as a failure, as in
+    :func:`edar_rl.eval.stats.episode_outcomes`).
+
+    The comparisons keep this per cell in ``results.json`` (``cells[i]["episodes"]``): the cell folders stay
+    local, and without the per-episode outcomes a later seed could not be paired with a committed run.
+    Returns ``[]`` when the cell has no episode log.
+    """
+    outcomes = cell_outcomes(cell, seed=0, tasks=tasks, episodes_per_task=episodes_per_task)
+    return [[task, index, int(ok)] for (_, task, index), ok in sorted(outcomes.items())]
+
+
+def results_outcomes(results: str | Path, variant: str, *, tasks: Sequence[str], episodes_per_task: int
+                     ) -> dict[int, dict]:
+    """``{training seed: {(seed, task, episode_index): success}}`` of one row of a comparison's ``results.json``.
+
+    Raises:
+        SystemExit: the file lacks the row, or its cells were written without per-episode outcomes.
+    """
+    import json
+
+    cells = [c for c in json.loads(Path(results).read_text()).get("cells", []) if c.get("variant") == variant]
+    if not cells:
+        raise SystemExit(f"{results}: no cell of row {variant!r} in it.")
+    if any("episodes" not in c for c in cells):
+        raise SystemExit(f"{results}: its {variant!r} cells hold no per-episode outcomes (written before "
+                         "results.json kept them); pass the comparison's cells/<variant> folder instead.")
+    wanted = set(tasks)
+    return {int(c["seed"]): {(int(c["seed"]), t, int(i)): float(ok) for t, i, ok in c["episodes"]
+                             if t in wanted and int(i) < episodes_per_task} for c in cells}
 
 
 def paired_comparisons(
@@ -71,12 +116,26 @@ def paired_comparisons(
         ``{reference: {variant: paired_bootstrap result}}`` (``variant != reference``), empty when no
         cell has an episode log.
     """
-    from edar_rl.eval.stats import paired_bootstrap
-
     rows: dict[str, dict] = {}
     for (variant, s), path in cells.items():
         rows.setdefault(variant, {}).update(cell_outcomes(path, seed=s, tasks=tasks,
                                                           episodes_per_task=episodes_per_task))
+    return paired_rows(rows, references=references, groups=groups, num_resamples=num_resamples,
+                       confidence=confidence, seed=seed)
+
+
+def paired_rows(
+    rows: Mapping[str, Mapping[tuple[int, str, int], float]],
+    *,
+    references: Sequence[str] = REFERENCES,
+    groups: Mapping[str, Sequence[str]] | None = None,
+    num_resamples: int = 10_000,
+    confidence: float = 0.95,
+    seed: int = 0,
+) -> dict[str, dict[str, Any]]:
+    """:func:`paired_comparisons` on outcomes already read: ``{row: {(training seed, task, episode): success}}``."""
+    from edar_rl.eval.stats import paired_bootstrap
+
     out: dict[str, dict[str, Any]] = {}
     for ref in references:
         if not rows.get(ref):
@@ -128,32 +187,67 @@ def main(argv: Sequence[str] | None = None) -> dict[str, dict[str, Any]]:
     from edar_rl.envs.libs.metaworld_tasks import DIFFICULTY_GROUPS, resolve_tasks
 
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--cell", nargs="+", required=True, metavar="NAME=FOLDER",
-                   help="a row: FOLDER holds seed<k>/eval/episodes.jsonl (a comparison's cells/<variant>)")
+    p.add_argument("--cell", nargs="+", required=True, metavar="NAME=SOURCE",
+                   help="a row: SOURCE is a folder of seed<k>/eval/episodes.jsonl (a comparison's cells/<variant>) "
+                        "or RESULTS.json:VARIANT (a comparison's report); a NAME given twice merges its seeds")
     p.add_argument("--reference", nargs="+", required=True, help="the NAMEs every other row is compared against")
-    p.add_argument("--tasks", nargs="+", required=True, help="task names or one set name (MT10, ...)")
+    p.add_argument("--tasks", nargs="+", required=True,
+                   help="Meta-World task names or one set name (MT10, ...), or LIBERO tasks as suite/index")
     p.add_argument("--episodes-per-task", type=int, required=True)
+    p.add_argument("--seeds", nargs="+", type=int, default=None,
+                   help="only these training seeds (default: every seed<k> folder of each FOLDER)")
     args = p.parse_args(argv)
-    cells: dict[tuple[str, int], Path] = {}
+    if all("/" in t for t in args.tasks):  # LIBERO's "suite/index" tasks, grouped by suite as compare_libero does
+        tasks = list(dict.fromkeys(args.tasks))
+        groups = {suite: [t for t in tasks if t.startswith(f"{suite}/")]
+                  for suite in dict.fromkeys(t.split("/")[0] for t in tasks)}
+    else:
+        tasks = resolve_tasks(args.tasks[0] if len(args.tasks) == 1 and "-v3" not in args.tasks[0] else args.tasks)
+        groups = DIFFICULTY_GROUPS
+    rows: dict[str, dict] = {}
+    source_of: dict[tuple[str, int], str] = {}
     for spec in args.cell:
-        name, sep, folder = spec.partition("=")
+        name, sep, source = spec.partition("=")
         if not sep:
-            raise SystemExit(f"--cell {spec!r}: write NAME=FOLDER (e.g. default=runs/cmp/cells/edar).")
-        seeds = sorted(Path(folder).glob("seed*/eval"))
-        if not seeds:
-            raise SystemExit(f"--cell {spec!r}: no seed<k>/eval folder under {folder}.")
-        for ev in seeds:
-            cells[(name, int(ev.parent.name.removeprefix("seed")))] = ev.parent
-    unknown = [r for r in args.reference if r not in {n for n, _ in cells}]
+            raise SystemExit(f"--cell {spec!r}: write NAME=FOLDER or NAME=results.json:VARIANT "
+                             "(e.g. default=runs/cmp/cells/edar).")
+        per_seed = _source_outcomes(spec, source, tasks=tasks, episodes_per_task=args.episodes_per_task)
+        if args.seeds is not None:
+            per_seed = {s: o for s, o in per_seed.items() if s in args.seeds}
+        for s, outcomes in sorted(per_seed.items()):
+            if (name, s) in source_of:
+                raise SystemExit(f"--cell {name}: seed {s} comes from both {source_of[name, s]} and {source}; "
+                                 "give each seed of a row once.")
+            source_of[name, s] = source
+            rows.setdefault(name, {}).update(outcomes)
+    for name in dict.fromkeys(n for n, _ in source_of) if args.seeds is not None else ():
+        missing = sorted(set(args.seeds) - {s for n, s in source_of if n == name})
+        if missing:
+            raise SystemExit(f"--cell {name}: no seed {missing[0]} among its sources "
+                             f"({', '.join(dict.fromkeys(v for (n, _), v in source_of.items() if n == name))}); "
+                             f"drop {missing} from --seeds or evaluate that seed first.")
+    unknown = [r for r in args.reference if r not in rows]
     if unknown:
-        raise SystemExit(f"--reference {unknown}: not among the --cell names {sorted({n for n, _ in cells})}.")
-    tasks = resolve_tasks(args.tasks[0] if len(args.tasks) == 1 and "-v3" not in args.tasks[0] else args.tasks)
-    paired = paired_comparisons(cells, tasks=tasks, episodes_per_task=args.episodes_per_task,
-                                references=args.reference)
-    names = {n: n for n, _ in cells}
-    sys.stdout.write(paired_markdown(paired, labels=names, groups=list(DIFFICULTY_GROUPS),
-                                     group_names={g: g for g in DIFFICULTY_GROUPS}))
+        raise SystemExit(f"--reference {unknown}: not among the --cell names {sorted(rows)}.")
+    paired = paired_rows(rows, references=args.reference, groups=groups)
+    names = {n: n for n in rows}
+    sys.stdout.write(paired_markdown(paired, labels=names, groups=list(groups), group_names={g: g for g in groups}))
     return paired
+
+
+def _source_outcomes(spec: str, source: str, *, tasks: Sequence[str], episodes_per_task: int) -> dict[int, dict]:
+    """``{training seed: outcomes}`` of one ``--cell`` source: a folder of ``seed<k>/`` cells or ``results.json:VARIANT``."""
+    path, colon, variant = source.rpartition(":")
+    if colon and path.endswith(".json"):
+        if not Path(path).is_file():
+            raise SystemExit(f"--cell {spec!r}: {path} does not exist.")
+        return results_outcomes(path, variant, tasks=tasks, episodes_per_task=episodes_per_task)
+    evals = sorted(Path(source).glob("seed*/eval"))
+    if not evals:
+        raise SystemExit(f"--cell {spec!r}: no seed<k>/eval folder under {source}.")
+    return {int(ev.parent.name.removeprefix("seed")): cell_outcomes(
+        ev.parent, seed=int(ev.parent.name.removeprefix("seed")), tasks=tasks, episodes_per_task=episodes_per_task)
+        for ev in evals}
 
 
 if __name__ == "__main__":

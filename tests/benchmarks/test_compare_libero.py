@@ -84,7 +84,12 @@ def test_toy_comparison_end_to_end(tmp_path):
     assert "| Method | Spatial | Object | Goal | Long | Avg. | seeds |" in md and "| SmolVLA (paper) |" in md
     assert "### Against Raw action chunks" in md and "libero_object: tasks [0]" in md
     assert (out / "results.png").stat().st_size > 0
-    assert json.loads((out / "results.json").read_text())["config"]["context"] == "libero_state"
+    config = json.loads((out / "results.json").read_text())["config"]
+    assert config["context"] == "libero_state"
+    # the notes state the composed budgets, the scale's and the user's overrides together
+    toy = cl.SCALES["toy"]
+    assert f"stage 2 {config['budgets']['stage2_steps']} steps at batch" in md
+    assert f"policy_optim.steps={config['budgets']['stage2_steps']}" in toy["policy"]
     # a rerun resumes: every cell is done, the reports are rebuilt
     again = cl.run_comparison(**kwargs, report_only=True)
     assert again["aggregate"] == json.loads(json.dumps(res["aggregate"]))

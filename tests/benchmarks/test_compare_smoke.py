@@ -64,6 +64,8 @@ def test_toy_comparison_end_to_end_and_resume(tmp_path):
     saved = json.loads((out / "results.json").read_text())
     assert [c["variant"] for c in saved["cells"]] == ["raw_chunk", "edar", "mlp"]
     assert all(c["num_episodes"] == 1 for c in saved["cells"])
+    # each cell's episode outcomes are in the report: a later run pairs with it once the cell folders are gone
+    assert all(c["episodes"] == [["reach-v3", 0, c["per_task"]["reach-v3"]]] for c in saved["cells"])
     md = (out / "results.md").read_text()
     assert "| MLP chunked BC (peer) |" in md and "| reach-v3 |" in md
     assert "Budgets: stage 1 10 steps at batch 16 (the latent rows), stage 2 10 steps at batch 16" in md

@@ -77,3 +77,60 @@ def test_script_compares_cells_of_different_runs(cells, capsys):
         pr.main(["--tasks", *TASKS, "--episodes-per-task", "4", "--reference", "nope", "--cell", f"a={folder['edar']}"])
     with pytest.raises(SystemExit, match="write NAME=FOLDER"):
         pr.main(["--tasks", *TASKS, "--episodes-per-task", "4", "--reference", "a", "--cell", str(folder["edar"])])
+
+
+def test_script_seeds_option(cells, capsys):
+    folder = {v: next(iter(p for (vv, _), p in cells.items() if vv == v)).parent for v, _ in cells}
+    base = ["--tasks", *TASKS, "--episodes-per-task", "4", "--reference", "default",
+            "--cell", f"default={folder['raw_chunk']}", f"option={folder['edar']}"]
+    both = pr.main(base)["default"]["option"]
+    one = pr.main(base + ["--seeds", "1"])["default"]["option"]
+    assert both["num_units"] == 16 and one["num_units"] == 8
+    assert one["groups_mean"]["diff"] == pytest.approx(both["groups_mean"]["diff"])  # the seeds log the same outcomes
+    with pytest.raises(SystemExit, match=r"--cell default: no seed 2 among its sources \(.*raw_chunk\); drop \[2\] from --seeds"):
+        pr.main(base + ["--seeds", "0", "2"])
+
+
+def test_rows_from_a_committed_report(cells, tmp_path, capsys):
+    """NAME=results.json:VARIANT reads the report's per-episode outcomes; a NAME given twice merges its seeds."""
+    folder = {v: next(iter(p for (vv, _), p in cells.items() if vv == v)).parent for v, _ in cells}
+    table = pr.episode_table(cells[("edar", 0)], tasks=TASKS, episodes_per_task=4)
+    assert table == [["push-v3", 0, 1], ["push-v3", 1, 0], ["push-v3", 2, 1], ["push-v3", 3, 1],
+                     ["reach-v3", 0, 0], ["reach-v3", 1, 1], ["reach-v3", 2, 0], ["reach-v3", 3, 0]]
+    report = tmp_path / "results.json"
+    report.write_text(json.dumps({"cells": [
+        {"variant": v, "seed": 0, "episodes": pr.episode_table(cells[(v, 0)], tasks=TASKS, episodes_per_task=4)}
+        for v in ("raw_chunk", "edar")]}))
+    base = ["--tasks", *TASKS, "--episodes-per-task", "4", "--reference", "raw"]
+    from_folders = pr.main(base + ["--cell", f"raw={folder['raw_chunk']}", f"edar={folder['edar']}"])
+    # seed 0 from the report, seed 1 from the folders: the same pairs as both seeds from the folders
+    merged = pr.main(base + ["--cell", f"raw={report}:raw_chunk", f"edar={report}:edar",
+                             f"raw={folder['raw_chunk']}", f"edar={folder['edar']}", "--seeds", "1"])
+    assert merged["raw"]["edar"]["num_units"] == 8
+    mixed = pr.main(base + ["--cell", f"raw={report}:raw_chunk", f"edar={report}:edar"])
+    assert mixed["raw"]["edar"]["groups_mean"]["diff"] == pytest.approx(from_folders["raw"]["edar"]["groups_mean"]["diff"])
+    with pytest.raises(SystemExit, match="seed 0 comes from both"):
+        pr.main(base + ["--cell", f"raw={report}:raw_chunk", f"raw={folder['raw_chunk']}", f"edar={folder['edar']}"])
+    with pytest.raises(SystemExit, match="no cell of row 'mlp'"):
+        pr.main(base + ["--cell", f"raw={report}:mlp"])
+    old = tmp_path / "old.json"
+    old.write_text(json.dumps({"cells": [{"variant": "edar", "seed": 0, "per_task": {}}]}))
+    with pytest.raises(SystemExit, match="hold no per-episode outcomes .* pass the comparison's cells/<variant> folder"):
+        pr.main(base + ["--cell", f"raw={old}:edar"])
+    with pytest.raises(SystemExit, match="does not exist"):
+        pr.main(base + ["--cell", f"raw={tmp_path / 'nope.json'}:edar"])
+
+
+def test_script_groups_libero_tasks_by_suite(tmp_path):
+    lib = ["libero_object/0", "libero_object/1", "libero_spatial/0"]
+    for v, oks in (("a", [1, 1, 0]), ("b", [0, 1, 1])):
+        ev = tmp_path / v / "seed0" / "eval"
+        ev.mkdir(parents=True)
+        ev.joinpath("episodes.jsonl").write_text("".join(
+            json.dumps({"task": t, "episode_index": 0, "seed": 1000, "success": bool(ok)}) + "\n"
+            for t, ok in zip(lib, oks)))
+    paired = pr.main(["--tasks", *lib, "--episodes-per-task", "1", "--reference", "a",
+                      "--cell", f"a={tmp_path / 'a'}", f"b={tmp_path / 'b'}"])["a"]["b"]
+    assert paired["per_group"]["libero_object"]["diff"] == pytest.approx(-0.5)
+    assert paired["per_group"]["libero_spatial"]["diff"] == pytest.approx(1.0)
+    assert paired["groups_mean"]["diff"] == pytest.approx(0.25)
