@@ -20,6 +20,11 @@ timed interleaved step by step in one process so that their ratio shares the mac
 
 Only the update is timed: a real cell also builds each batch (the latent table and the cached image features,
 RESULTS.md section 3.9). Writes ``benchmarks/results/training/bench_policy_training.{json,md}``.
+
+Not reconciled yet: its first run (2026-12-23, images, 128 x 4) timed an eager step of 297 ms (latents) and 662 ms
+(raw chunks), two to four times the per-step wall of the measured 10 000-step image cells (RESULTS.md section 7d:
+~97 and ~170 ms with the batch built), so something here differs from ``train-policy``; until that is found, read
+its eager / compiled ratios, not its absolute times. No figure of it is in RESULTS.md.
 """
 
 from __future__ import annotations
