@@ -146,10 +146,6 @@ def read_log(log: Path) -> list[dict]:
     return rows
 
 
-def _run_unit(unit: tuple[str, int, list[int]]) -> list[dict]:
-    return run_task(*unit)
-
-
 def run_units(units: list[tuple[str, int, list[int]]], workers: int, log: Path | None) -> list[dict]:
     """Runs the units (in ``workers`` spawned processes when > 1), appending each finished unit to ``log``."""
     from tqdm.auto import tqdm
@@ -166,11 +162,11 @@ def run_units(units: list[tuple[str, int, list[int]]], workers: int, log: Path |
     with tqdm(total=sum(len(u[2]) for u in units), desc=f"expert episodes ({workers} workers)", unit="ep") as bar:
         if workers <= 1:
             for unit in units:
-                keep(_run_unit(unit))
+                keep(run_task(*unit))
         else:
             # spawn, not fork: MuJoCo's GL state and torch's threads do not survive a fork
             with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
-                for future in as_completed([pool.submit(_run_unit, u) for u in units]):
+                for future in as_completed([pool.submit(run_task, *u) for u in units]):
                     keep(future.result())
     return rows
 
@@ -186,6 +182,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--resume", action="store_true",
                         help="keep the episodes already in OUT/episodes.jsonl and run only the missing ones")
     args = parser.parse_args(argv)
+    # every (task, initial state) asked, in the order the table lists them
+    order = {(f"{s}/{t}", i): k for k, (s, t, i) in enumerate((s, t, i) for s in args.suites for t in args.tasks
+                                                             for i in args.init_states)}
     log, earlier = None, []
     if args.out is not None:
         log = args.out / "episodes.jsonl"
@@ -193,15 +192,11 @@ def main(argv: list[str] | None = None) -> None:
             parser.error(f"{log} already holds episodes: pass --resume to add the missing ones to it, "
                          "or choose another --out")
         args.out.mkdir(parents=True, exist_ok=True)
-        wanted = {(f"{s}/{t}", i) for s in args.suites for t in args.tasks for i in args.init_states}
-        earlier = [r for r in read_log(log) if (r["task"], r["init_state"]) in wanted]
+        earlier = [r for r in read_log(log) if (r["task"], r["init_state"]) in order]
     start = time.perf_counter()
     units = plan_units(args.suites, args.tasks, args.init_states, {(r["task"], r["init_state"]) for r in earlier})
     rows = earlier + run_units(units, args.workers, log)
-    # the table in the order asked (suite, task, initial state), whatever order the workers finished in
-    order = {(f"{s}/{t}", i): k for k, (s, t, i) in enumerate((s, t, i) for s in args.suites for t in args.tasks
-                                                             for i in args.init_states)}
-    rows.sort(key=lambda r: order[(r["task"], r["init_state"])])
+    rows.sort(key=lambda r: order[(r["task"], r["init_state"])])  # whatever order the workers finished in
     wall, summary = time.perf_counter() - start, summarize(rows)
     cpu = cpu_model()
     resumed = f"; {len(earlier)} episodes from the earlier run's log, wall time is this run's" if earlier else ""

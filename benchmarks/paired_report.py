@@ -195,7 +195,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, dict[str, Any]]:
                    help="Meta-World task names or one set name (MT10, ...), or LIBERO tasks as suite/index")
     p.add_argument("--episodes-per-task", type=int, required=True)
     p.add_argument("--seeds", nargs="+", type=int, default=None,
-                   help="only these training seeds (default: every seed<k> folder of each FOLDER)")
+                   help="only these training seeds (default: every seed each SOURCE has)")
     args = p.parse_args(argv)
     if all("/" in t for t in args.tasks):  # LIBERO's "suite/index" tasks, grouped by suite as compare_libero does
         tasks = list(dict.fromkeys(args.tasks))
