@@ -21,10 +21,16 @@ timed interleaved step by step in one process so that their ratio shares the mac
 Only the update is timed: a real cell also builds each batch (the latent table and the cached image features,
 RESULTS.md section 3.9). Writes ``benchmarks/results/training/bench_policy_training.{json,md}``.
 
-Not reconciled yet: its first run (2026-12-23, images, 128 x 4) timed an eager step of 297 ms (latents) and 662 ms
-(raw chunks), two to four times the per-step wall of the measured 10 000-step image cells (RESULTS.md section 7d:
-~97 and ~170 ms with the batch built), so something here differs from ``train-policy``; until that is found, read
-its eager / compiled ratios, not its absolute times. No figure of it is in RESULTS.md.
+Each step is the :class:`~edar_rl.trainer.Trainer`'s own (``Trainer.step``, built as ``train-policy`` builds it),
+and each row carries its FLOPs (``FlopCounterMode``, matmuls and attention) and GFLOP/s beside this machine's fp32
+``torch.mm`` rate, measured before and after. Why: the first run (2026-12-23 20:41 UTC) timed eager steps of 297 ms
+(latents) and 662 ms (raw chunks), two to four times the per-step wall of RESULTS.md section 7d's 10 000-step image
+cells (~97 and ~170 ms), and the figures point at the machine, not the step: that evening this 2-core AMD EPYC ran
+``torch.mm`` at 25-33 GFLOP/s on one thread and the steps at 13-20 GFLOP/s (40-60% of it), while section 7d's cells
+ran their 4.2 / 7.8 GFLOP steps at 43-46 GFLOP/s, the ~45% of a ~100 GFLOP/s core at which section 3.1 (2026-12-13)
+measured stage-1 steps of this size. The cells themselves vary as much from session to session (section 7b's
+privileged-state raw-chunk cells, 7.05 GFLOP a step, took ~440 ms). No ``train-policy`` run on the slow machine
+checked it directly. Compare sessions by GFLOP/s and % of the matmul rate, not by milliseconds.
 """
 
 from __future__ import annotations
@@ -42,16 +48,17 @@ from typing import Any
 
 import torch
 from tensordict import TensorDict
+from torch.utils.flop_counter import FlopCounterMode
 
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from benchmarks.bench_training import context_shapes  # noqa: E402
+from benchmarks.bench_training import context_shapes, matmul_peak  # noqa: E402
 from edar_rl import keys as K  # noqa: E402
-from edar_rl.compilation import maybe_compile  # noqa: E402
 from edar_rl.objectives import FlowMatchingLoss  # noqa: E402
 from edar_rl.policies import FlowBackboneConfig, LatentFlowPolicy  # noqa: E402
 from edar_rl.precision import cpu_has_bf16_matmul  # noqa: E402
+from edar_rl.trainer import Trainer, _adamw_cosine  # noqa: E402
 
 __all__ = ["TARGETS", "bench_cell", "main"]
 
@@ -63,6 +70,8 @@ TARGETS: dict[str, tuple[Any, int, int]] = {
 STATE_DIM, INSTRUCTION_DIM = 4, 64
 #: the stage-2 budget the break-even is read against (the images default's, RESULTS.md section 7d)
 BUDGET_STEPS = 10_000
+#: ``eager``: ``train-policy``'s default; ``compiled``: ``policy_optim.compile=true``
+VARIANTS = ("eager", "compiled")
 
 
 def _batch(interface: str, batch_size: int, ctx: tuple[int, int], gen: torch.Generator) -> TensorDict:
@@ -75,18 +84,37 @@ def _batch(interface: str, batch_size: int, ctx: tuple[int, int], gen: torch.Gen
     }, batch_size=[batch_size])
 
 
+def _trainer(interface: str, config: FlowBackboneConfig, out_dir: Path, *, compiled: bool) -> Trainer:
+    """``train-policy``'s :class:`~edar_rl.trainer.Trainer` for one variant: the policy, its flow-matching loss,
+    the recipe's AdamW and cosine schedule (``optim/policy.yaml``), gradient clipping at 1, fp32."""
+    key = TARGETS[interface][0]
+    torch.manual_seed(0)
+    policy = LatentFlowPolicy(config, interface="raw_chunk" if interface == "raw_chunk" else "latent").train()
+    loss_fn = FlowMatchingLoss(policy)
+    loss_fn.set_keys(target=key, state=K.STATE_NORM_KEY)
+    optim, sched = _adamw_cosine(policy, steps=BUDGET_STEPS, lr=1e-3, final_lr=1e-5, betas=(0.9, 0.99),
+                                 weight_decay=0.0, device=torch.device("cpu"))
+    return Trainer(model=policy, loss_fn=loss_fn, optimizer=optim, scheduler=sched, next_batch=lambda: None,
+                   steps=BUDGET_STEPS, out_dir=out_dir, grad_clip=1.0, progress=False, compile=compiled,
+                   device="cpu")
+
+
 def bench_cell(interface: str, context: str, ctx: tuple[int, int], *, preset: str = "cpu_small",
                backbone: dict[str, Any] | None = None, batch_size: int = 64, steps: int = 50,
-               warmup: int = 3) -> list[dict[str, Any]]:
-    """Time ``steps`` updates of one (interface, context) in the eager and compiled variants, interleaved.
+               warmup: int = 3, variants: Sequence[str] = VARIANTS, out_dir: Path | None = None) -> list[dict[str, Any]]:
+    """Time ``steps`` updates of one (interface, context) in each of ``variants``, interleaved.
 
-    Both variants start from the same seeded weights and see the same batches.
+    Each step is :meth:`Trainer.step <edar_rl.trainer.Trainer.step>`, the update ``train-policy`` runs.
+    The variants start from the same seeded weights and see the same batches.
 
     Returns:
-        One row per variant: parameters, first-step and per-step wall / CPU times; the compiled row adds
-        ``compile_s``, ``break_even_steps`` and the wall of a :data:`BUDGET_STEPS`-step stage 2 both ways.
+        One row per variant: parameters, first-step and per-step wall / CPU times; with both variants the
+        compiled row adds ``compile_s``, ``break_even_steps`` and the wall of a :data:`BUDGET_STEPS`-step
+        stage 2 both ways.
     """
-    key, tokens, width = TARGETS[interface]
+    import tempfile
+
+    _, tokens, width = TARGETS[interface]
     config = FlowBackboneConfig.from_preset(preset, num_tokens=tokens, token_dim=width, context_dim=ctx[1],
                                             num_context_tokens=ctx[0], state_dim=STATE_DIM,
                                             instruction_dim=INSTRUCTION_DIM,
@@ -94,53 +122,47 @@ def bench_cell(interface: str, context: str, ctx: tuple[int, int], *, preset: st
     gen = torch.Generator().manual_seed(0)
     batches = [_batch(interface, batch_size, ctx, gen) for _ in range(4)]
     steppers = {}
-    for compiled in (False, True):
-        torch.manual_seed(0)
-        policy = LatentFlowPolicy(config, interface="raw_chunk" if interface == "raw_chunk" else "latent").train()
-        loss_fn = FlowMatchingLoss(policy)
-        loss_fn.set_keys(target=key, state=K.STATE_NORM_KEY)
-        optim = torch.optim.AdamW(policy.parameters(), lr=3e-4, betas=(0.9, 0.95), weight_decay=1e-4)
-        sched = torch.optim.lr_scheduler.CosineAnnealingLR(optim, T_max=BUDGET_STEPS, eta_min=3e-5)
-        forward = maybe_compile(loss_fn, enabled=compiled)
-
-        # Trainer._update (edar_rl/trainer.py) in fp32: forward, sum of the loss terms, backward, clip, step
-        def step(batch: TensorDict, forward=forward, optim=optim, sched=sched, policy=policy) -> None:
-            total = sum(v.float() for k, v in forward(batch).items() if k.startswith("loss_"))
-            optim.zero_grad(set_to_none=True)
-            total.backward()
-            torch.nn.utils.clip_grad_norm_(policy.parameters(), 1.0)
-            optim.step()
-            sched.step()
-
-        t0 = time.perf_counter()
-        step(batches[0])
-        first = time.perf_counter() - t0
-        for i in range(1, warmup):
-            step(batches[i % 4])
-        params = sum(p.numel() for p in policy.parameters()) / 1e6
-        steppers["compiled" if compiled else "eager"] = (step, first, params, [], [])
-    for i in range(steps):
-        for step, _, _, wall, cpu in steppers.values():
-            t0, c0 = time.perf_counter(), time.process_time()
-            step(batches[i % 4])
-            wall.append(time.perf_counter() - t0)
-            cpu.append(time.process_time() - c0)
-    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        flops = None
+        for name in variants:
+            trainer = _trainer(interface, config, Path(out_dir or tmp) / name, compiled=name == "compiled")
+            if flops is None:  # counted once, eagerly, on a step of its own (the counter does not trace a compile)
+                counter = FlopCounterMode(display=False)
+                with counter:
+                    trainer.loss_fn(batches[0])["loss_flow"].backward()
+                trainer.optimizer.zero_grad(set_to_none=True)
+                flops = float(counter.get_total_flops())
+            t0 = time.perf_counter()
+            trainer.step(batches[0])
+            first = time.perf_counter() - t0
+            for i in range(1, warmup):
+                trainer.step(batches[i % 4])
+            params = sum(p.numel() for p in trainer.model.parameters()) / 1e6
+            steppers[name] = (trainer.step, first, params, [], [])
+        for i in range(steps):
+            for step, _, _, wall, cpu in steppers.values():
+                t0, c0 = time.perf_counter(), time.process_time()
+                step(batches[i % 4])
+                wall.append(time.perf_counter() - t0)
+                cpu.append(time.process_time() - c0)
+    rows = {}
     for name, (_, first, params, wall, cpu) in steppers.items():
-        rows.append({"interface": interface, "context": context, "context_tokens": list(ctx), "preset": preset,
-                     "backbone": {"hidden_dim": config.hidden_dim, "depth": config.depth,
-                                  "conditioning": config.conditioning},
-                     "batch_size": batch_size, "variant": name, "params_m": params, "first_step_s": first,
-                     "steps_timed": steps, "step_ms_best": 1e3 * min(wall), "step_ms_median": 1e3 * statistics.median(wall),
-                     "cpu_ms_median": 1e3 * statistics.median(cpu)})
-    eager, comp = rows
-    saved = (eager["step_ms_median"] - comp["step_ms_median"]) / 1e3  # wall seconds per step
-    comp["speedup_median"] = eager["step_ms_median"] / comp["step_ms_median"]
-    comp["compile_s"] = comp["first_step_s"] - comp["step_ms_median"] / 1e3
-    comp["break_even_steps"] = comp["compile_s"] / saved if saved > 0 else None
-    comp["budget_s"] = {"eager": BUDGET_STEPS * eager["step_ms_median"] / 1e3,
-                        "compiled": comp["compile_s"] + BUDGET_STEPS * comp["step_ms_median"] / 1e3}
-    return rows
+        rows[name] = {"interface": interface, "context": context, "context_tokens": list(ctx), "preset": preset,
+                      "backbone": {"hidden_dim": config.hidden_dim, "depth": config.depth,
+                                   "conditioning": config.conditioning},
+                      "batch_size": batch_size, "variant": name, "params_m": params, "first_step_s": first,
+                      "steps_timed": steps, "step_ms_best": 1e3 * min(wall),
+                      "step_ms_median": 1e3 * statistics.median(wall), "cpu_ms_median": 1e3 * statistics.median(cpu),
+                      "gflop_per_step": flops / 1e9, "gflops_median": flops / statistics.median(wall) / 1e9}
+    if "eager" in rows and "compiled" in rows:
+        eager, comp = rows["eager"], rows["compiled"]
+        saved = (eager["step_ms_median"] - comp["step_ms_median"]) / 1e3  # wall seconds per step
+        comp["speedup_median"] = eager["step_ms_median"] / comp["step_ms_median"]
+        comp["compile_s"] = comp["first_step_s"] - comp["step_ms_median"] / 1e3
+        comp["break_even_steps"] = comp["compile_s"] / saved if saved > 0 else None
+        comp["budget_s"] = {"eager": BUDGET_STEPS * eager["step_ms_median"] / 1e3,
+                            "compiled": comp["compile_s"] + BUDGET_STEPS * comp["step_ms_median"] / 1e3}
+    return list(rows.values())
 
 
 def _cpu_model() -> str:
@@ -154,27 +176,37 @@ def _cpu_model() -> str:
 
 
 def _markdown(res: dict[str, Any]) -> str:
+    peak = res["matmul_peak"]
     lines = [
         "# Stage-2 training step: eager against torch.compile", "",
         f"{res['date']}, {res['machine']}, torch {res['torch']} ({res['threads']} thread(s)), 1-min load average "
         f"{res['load_before']:.1f} before / {res['load_after']:.1f} after; the two variants of a row are timed "
         f"interleaved, step by step, so their ratio shares the load. Command: `{res['command']}`.", "",
-        "| target | context (N x D) | backbone | params (M) | variant | step ms (best / median / CPU) | × eager "
+        f"This machine's fp32 matmul rate (`torch.mm` {peak['n']}², the same threads, best of a run before and one "
+        f"after): **{peak['gflops_best']:.1f} GFLOP/s**. Step times scale with it from machine to machine; "
+        "GFLOP/s and its % of that rate are what compare across sessions.", "",
+        "| target | context (N x D) | backbone | params (M) | variant | step ms (best / median / CPU) "
+        "| GFLOP/step | GFLOP/s (% of matmul) | × eager "
         f"| first step s | compile s | break-even steps | {BUDGET_STEPS:,}-step stage 2, s |",
-        "|---|---|---|---:|---|---|---:|---:|---:|---:|---:|",
+        "|---|---|---|---:|---|---|---:|---:|---:|---:|---:|---:|---:|",
     ]
+    def rate(r: dict[str, Any]) -> str:
+        return (f"{r['gflop_per_step']:.2f} | {r['gflops_median']:.1f} "
+                f"({100 * r['gflops_median'] / peak['gflops_best']:.0f}%)")
+
     for r in res["rows"]:
-        b, comp = r["backbone"], r["variant"] == "compiled"
+        b, comp = r["backbone"], "speedup_median" in r  # a compiled row timed beside an eager one
         be = r.get("break_even_steps")
         lines.append(
             f"| {r['interface']} | {r['context']} ({r['context_tokens'][0]}x{r['context_tokens'][1]}) "
             f"| {b['hidden_dim']} x {b['depth']} {b['conditioning']} | {r['params_m']:.2f} | {r['variant']} "
-            f"| {r['step_ms_best']:.1f} / {r['step_ms_median']:.1f} / {r['cpu_ms_median']:.1f} "
+            f"| {r['step_ms_best']:.1f} / {r['step_ms_median']:.1f} / {r['cpu_ms_median']:.1f} | {rate(r)} "
             f"| {r['speedup_median']:.2f} | {r['first_step_s']:.1f} | {r['compile_s']:.1f} "
             f"| {'never' if be is None else f'{be:,.0f}'} | {r['budget_s']['compiled']:,.0f} |" if comp else
             f"| {r['interface']} | {r['context']} ({r['context_tokens'][0]}x{r['context_tokens'][1]}) "
             f"| {b['hidden_dim']} x {b['depth']} {b['conditioning']} | {r['params_m']:.2f} | {r['variant']} "
-            f"| {r['step_ms_best']:.1f} / {r['step_ms_median']:.1f} / {r['cpu_ms_median']:.1f} | 1.00 "
+            f"| {r['step_ms_best']:.1f} / {r['step_ms_median']:.1f} / {r['cpu_ms_median']:.1f} | {rate(r)} "
+            f"| {'1.00' if r['variant'] == 'eager' else '–'} "
             f"| {r['first_step_s']:.2f} | – | – | {BUDGET_STEPS * r['step_ms_median'] / 1e3:,.0f} |")
     lines += ["", f"Batch {res['rows'][0]['batch_size']}, fp32, synthetic inputs (speed only). `compile s` is the "
               "first compiled step less one compiled step: it depends on the Inductor cache (cold in a fresh "
@@ -191,6 +223,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     p.add_argument("--hidden-dim", type=int, default=None, help="backbone width (default: the preset's)")
     p.add_argument("--depth", type=int, default=None, help="backbone blocks (default: the preset's)")
     p.add_argument("--conditioning", choices=["adaln", "tokens"], default="adaln", help="the recipe's default: adaln")
+    p.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS),
+                   help="eager: train-policy's default; compiled: policy_optim.compile=true (default: both)")
     p.add_argument("--steps", type=int, default=50, help="timed steps per variant")
     p.add_argument("--batch-size", type=int, default=64)
     p.add_argument("--out", default=str(Path(__file__).resolve().parent / "results" / "training"))
@@ -199,18 +233,21 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     backbone["conditioning"] = args.conditioning
     shapes = context_shapes()
     load_before = os.getloadavg()[0]
+    peaks = [matmul_peak()]
     from tqdm.auto import tqdm
 
     cells = [(i, c) for c in args.contexts for i in args.interfaces]
     rows = []
     for interface, context in tqdm(cells, desc="stage-2 steps", unit="cell"):
         rows += bench_cell(interface, context, shapes[context], preset=args.preset, backbone=backbone,
-                           batch_size=args.batch_size, steps=args.steps)
+                           batch_size=args.batch_size, steps=args.steps, variants=args.variants)
+    peaks.append(matmul_peak())
     res = {"date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
            "machine": f"{_cpu_model()}, {os.cpu_count()} CPUs"
                       + ("" if cpu_has_bf16_matmul() else " (no bf16 matrix units)"),
            "torch": torch.__version__, "threads": torch.get_num_threads(), "load_before": load_before,
-           "load_after": os.getloadavg()[0],
+           "load_after": os.getloadavg()[0], "matmul_peak": max(peaks, key=lambda p: p["gflops_best"]),
+           "matmul_peak_runs": peaks,
            "command": "python benchmarks/bench_policy_training.py " + " ".join(argv if argv is not None else sys.argv[1:]),
            "rows": rows}
     out = Path(args.out)

@@ -432,8 +432,9 @@ def run_comparison(
         records = _run_cells(plan, [(v, s) for v in ordered for s in seeds], jobs)
     timings["total_s"], timings["total_cpu_s"] = time.perf_counter() - t_start, _cpu_seconds() - c_start
     agg = aggregate_cells(records)
-    groups = {s: [t for t in tasks if t.startswith(f"{s}/")] for s in suites}
-    from benchmarks.paired_report import episode_table, paired_comparisons
+    from benchmarks.paired_report import episode_table, paired_comparisons, suite_groups
+
+    groups = suite_groups(tasks)
 
     paired = paired_comparisons({(r["variant"], r["seed"]): plan.cell_dir(r["variant"], r["seed"]) for r in records},
                                 tasks=plan.tasks, episodes_per_task=episodes, groups=groups)

@@ -35,11 +35,21 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-__all__ = ["REFERENCES", "cell_outcomes", "episode_table", "paired_comparisons", "paired_markdown", "paired_rows",
+__all__ = ["REFERENCES", "suite_groups", "cell_outcomes", "episode_table", "paired_comparisons", "paired_markdown", "paired_rows",
            "results_outcomes", "main"]
 
 #: Rows every other row is compared against, in the order the report prints them.
 REFERENCES: tuple[str, ...] = ("raw_chunk", "action_only")
+
+
+def suite_groups(tasks: Sequence[str]) -> dict[str, list[str]]:
+    """LIBERO's ``suite/index`` tasks grouped by suite, in first-seen order: the groups of a LIBERO comparison.
+
+    Examples:
+        >>> suite_groups(["libero_object/0", "libero_10/1", "libero_object/3"])
+        {'libero_object': ['libero_object/0', 'libero_object/3'], 'libero_10': ['libero_10/1']}
+    """
+    return {suite: [t for t in tasks if t.split("/")[0] == suite] for suite in dict.fromkeys(t.split("/")[0] for t in tasks)}
 
 
 def cell_outcomes(cell: str | Path, *, seed: int, tasks: Sequence[str], episodes_per_task: int) -> dict:
@@ -199,8 +209,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, dict[str, Any]]:
     args = p.parse_args(argv)
     if all("/" in t for t in args.tasks):  # LIBERO's "suite/index" tasks, grouped by suite as compare_libero does
         tasks = list(dict.fromkeys(args.tasks))
-        groups = {suite: [t for t in tasks if t.startswith(f"{suite}/")]
-                  for suite in dict.fromkeys(t.split("/")[0] for t in tasks)}
+        groups = suite_groups(tasks)
     else:
         tasks = resolve_tasks(args.tasks[0] if len(args.tasks) == 1 and "-v3" not in args.tasks[0] else args.tasks)
         groups = DIFFICULTY_GROUPS

@@ -134,3 +134,11 @@ def test_script_groups_libero_tasks_by_suite(tmp_path):
     assert paired["per_group"]["libero_object"]["diff"] == pytest.approx(-0.5)
     assert paired["per_group"]["libero_spatial"]["diff"] == pytest.approx(1.0)
     assert paired["groups_mean"]["diff"] == pytest.approx(0.25)
+
+
+def test_suite_groups_keep_the_first_seen_order():
+    tasks = ["libero_object/0", "libero_10/1", "libero_object/3", "libero_10/0"]
+    assert pr.suite_groups(tasks) == {"libero_object": ["libero_object/0", "libero_object/3"],
+                                      "libero_10": ["libero_10/1", "libero_10/0"]}
+    # a suite whose name begins another's is not mixed into it
+    assert pr.suite_groups(["libero_1/0", "libero_10/0"]) == {"libero_1": ["libero_1/0"], "libero_10": ["libero_10/0"]}

@@ -64,27 +64,48 @@ class TestPickPlaceExpert:
         assert (expert.stage, expert.phase) == (0, 0) and not expert.done
 
 
-@pytest.mark.libero
-@pytest.mark.slow
-@pytest.mark.skipif(importlib.util.find_spec("libero") is None, reason="needs LIBERO (the libero extra)")
-def test_one_real_episode():
+def _real_episode(suite: str, task: int, init_state: int) -> tuple[bool, LiberoPickPlaceExpert]:
+    """One expert episode on LIBERO's simulator (no rendering): whether it succeeded, and the expert."""
     from torchrl.envs.utils import step_mdp
 
     from edar_rl.envs.libs.libero import LiberoEnv
     from edar_rl.keys import STATE_KEY, SUCCESS_KEY
 
-    env = LiberoEnv("libero_object", 0, image_size=32, episode_index=0)
+    env = LiberoEnv(suite, task, image_size=32, episode_index=init_state)
     try:
         env.set_render_images(False)  # the expert reads the simulator, not pixels
         expert = LiberoPickPlaceExpert(env.robosuite_env)
-        td, success = env.reset(), False
+        td = env.reset()
         for _ in range(env.max_episode_steps):
             td["action"] = torch.as_tensor(expert(td[STATE_KEY][:3].numpy()), dtype=torch.float32)
             td = env.step(td)
             if td["next", SUCCESS_KEY].item():
-                success = True
-                break
+                return True, expert
             td = step_mdp(td)
-        assert success and expert.stage == 0 and PHASES[expert.phase] in ("lower", "open", "up")
+        return False, expert
     finally:
         env.close()
+
+
+needs_libero = pytest.mark.skipif(importlib.util.find_spec("libero") is None, reason="needs LIBERO (the libero extra)")
+
+
+@pytest.mark.libero
+@pytest.mark.slow
+@needs_libero
+def test_one_real_episode():
+    success, expert = _real_episode("libero_object", 0, 0)
+    assert success and expert.stage == 0 and PHASES[expert.phase] in ("lower", "open", "up")
+
+
+@pytest.mark.libero
+@pytest.mark.slow
+@needs_libero
+@pytest.mark.parametrize("task, init_state", [
+    (1, 7),  # the box's only fitting yaws turned, to keep the hand off the milk carton beside it
+    (7, 3),  # the box after a can: the wrist stays within a quarter turn, the fingertips above the table
+])
+def test_two_stage_tasks_with_the_flat_cream_cheese_box(task, init_state):
+    """LIBERO-10 states that failed before the fully open opening, the start-relative yaws and the fingertip floor."""
+    success, expert = _real_episode("libero_10", task, init_state)
+    assert success and expert.stage == 1

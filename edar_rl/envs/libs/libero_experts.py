@@ -19,12 +19,15 @@ for every stage in turn. When a stage starts it plans, from the geometry:
 
 * **the grasp and its yaw.** The gripper points down (LIBERO's start orientation); its closing axis (the
   line between the finger pads) is turned about the world z to a yaw chosen by :func:`choose_grasp` over yaws 15 degrees apart:
-  the object's footprint along the closing axis must fit the opening between the pads (7.8 cm on the
-  Panda) with 1.5 cm to spare, and the open gripper's collision geoms, lowered onto the grasp, must hit
-  the fewest geoms of the other objects and fixtures that stand above the object's bottom; ties go to
-  the smaller turn (so a can keeps the start yaw). The cream-cheese box (8.1 x 4.3 cm) is gripped across
+  the object's footprint along the closing axis must fit the fully open gripper's opening between the
+  pads (7.9 cm on the Panda) with 1.5 cm to spare, and the open gripper's collision geoms, lowered onto
+  the grasp, must hit the fewest geoms of the other objects and fixtures that stand above the object's
+  bottom; ties go to the smaller turn (so a lone can keeps the start yaw). Of a yaw and the same yaw
+  turned by pi, the one within a quarter turn of the episode's first is commanded, so that two stages
+  never wind the wrist to its joint limit. The cream-cheese box (8.1 x 4.3 cm) is gripped across
   its short side, and turned a further 15 degrees where a tall neighbour stands under the Panda hand,
-  which is some 20 cm long along the closing axis. Objects are gripped at their origin; a bowl is
+  which is some 20 cm long along the closing axis. Objects are gripped at their origin, but no lower
+  than keeps the fingertips ``tip_clearance`` above the object's bottom (the 1.8-cm cream-cheese box); a bowl is
   pinched by its rim wall, the closing axis radial, at the rim point (24 tried all round) whose gripper
   clears the scene, nearest the end effector among equals (in the open top drawer of LIBERO-Spatial's
   task 4 the +y rim put the outer finger on the drawer's front wall; the rim chosen is 30 to 90 degrees
@@ -65,6 +68,8 @@ __all__ = ["PickPlaceStage", "pick_place_stages", "footprint_width", "choose_gra
 PHASES: tuple[str, ...] = ("above", "down", "close", "lift", "carry", "lower", "open", "up")
 #: Corners of a unit box, ``(8, 3)``.
 _SIGNS = np.array(np.meshgrid([-1, 1], [-1, 1], [-1, 1])).reshape(3, -1).T
+#: MuJoCo's ``mjGEOM_MESH``.
+_MESH = 7
 #: Grid over a unit box (4 per side, corners included), ``(64, 3)``: where a gripper geom is sampled.
 _GRID = np.array(np.meshgrid(*[np.linspace(-1, 1, 4)] * 3)).reshape(3, -1).T
 
@@ -200,6 +205,8 @@ class LiberoPickPlaceExpert:
         place_height (float): height above the target where the object is released. Defaults to ``0.10`` m.
         grasp_offset (float): height of the grasp relative to the object's origin. Defaults to ``-0.005`` m.
         close_steps / open_steps (int): steps the gripper is given to close / open. Defaults to ``15`` / ``10``.
+        tip_clearance (float): least height of the fingertips over the grasped object's bottom. Defaults to
+            ``0.004`` m.
         tolerance (float): position error that ends a motion phase. Defaults to ``0.01`` m.
         yaw_step (float): spacing of the grasp yaws tried. Defaults to ``pi / 12`` (15 degrees).
 
@@ -218,6 +225,7 @@ class LiberoPickPlaceExpert:
         grasp_offset: float = -0.005,
         close_steps: int = 15,
         open_steps: int = 10,
+        tip_clearance: float = 0.004,
         tolerance: float = 0.01,
         yaw_step: float = np.pi / 12,
     ) -> None:
@@ -225,6 +233,7 @@ class LiberoPickPlaceExpert:
         self.stages = pick_place_stages(env.parsed_problem["goal_state"])
         self.gain, self.lift_height, self.place_height = float(gain), float(lift_height), float(place_height)
         self.grasp_offset, self.tolerance, self.yaw_step = float(grasp_offset), float(tolerance), float(yaw_step)
+        self.tip_clearance = float(tip_clearance)
         self.close_steps, self.open_steps = int(close_steps), int(open_steps)
         # the sim is read lazily: a namespace with the parsed goal alone can be checked for a refusal
         self._geometry = getattr(getattr(env, "sim", None), "model", None) is not None
@@ -235,6 +244,7 @@ class LiberoPickPlaceExpert:
     def reset(self) -> None:
         """Back to the first stage's first phase (call after each env reset)."""
         self.stage, self.phase, self.count = 0, 0, 0
+        self._start_yaw: float | None = None  # the gripper's closing-axis yaw when the first stage is planned
 
     @property
     def done(self) -> bool:
@@ -283,9 +293,29 @@ class LiberoPickPlaceExpert:
         points = corners if len(corners) else self.position(name)[None]
         return points.min(0), points.max(0)
 
-    def _gripper(self) -> tuple[float, float, np.ndarray]:
-        """The open gripper now: closing-axis yaw, opening between the pads, and points sampled over its
-        collision geoms ``(M, 3)`` as offsets from the end effector."""
+    def _lowest(self, geoms: np.ndarray) -> float:
+        """World height of the lowest point of ``geoms``: a mesh's vertices, other shapes' bounding boxes.
+
+        A mesh's ``geom_aabb`` reaches ~4 mm below the Panda finger's own lowest vertex, too coarse for
+        the clearance over the support of a 1.8-cm-high box.
+        """
+        model, data = self.env.sim.model._model, self.env.sim.data._data
+        lows = []
+        for g in geoms:
+            rot = data.geom_xmat[g].reshape(3, 3)
+            mesh = int(model.geom_dataid[g]) if int(model.geom_type[g]) == _MESH else -1
+            if mesh >= 0:
+                start, count = model.mesh_vertadr[mesh], model.mesh_vertnum[mesh]
+                local = model.mesh_vert[start:start + count]
+            else:
+                local = model.geom_aabb[g, :3] + _SIGNS * model.geom_aabb[g, 3:]
+            lows.append(float((data.geom_xpos[g] + local @ rot.T)[:, 2].min()))
+        return min(lows)
+
+    def _gripper(self) -> tuple[float, float, np.ndarray, float]:
+        """The open gripper now: closing-axis yaw, opening between the pads, points sampled over its
+        collision geoms ``(M, 3)`` as offsets from the end effector, and the height of its lowest point
+        under the end effector (negative)."""
         sim, gripper = self.env.sim, self._robot.gripper
         model = sim.model._model
 
@@ -296,13 +326,18 @@ class LiberoPickPlaceExpert:
         left, right = pads("left"), pads("right")
         axis = left.mean(0) - right.mean(0)
         axis /= np.linalg.norm(axis)
-        opening = float((left @ axis).min() - (right @ axis).max())
+        # the opening when fully open (the pads now plus the fingers' travel left to their stops): after
+        # LIBERO's 10 settle steps the Panda fingers are ~1 mm short of them, and those 2 mm decided whether
+        # the cream-cheese box fitted the turned grasp that keeps the hand off the milk carton beside it
+        joints = [sim.model.joint_name2id(j) for j in gripper.joints]
+        travel = sum(float(np.abs(model.jnt_range[j]).max() - abs(sim.data.qpos[model.jnt_qposadr[j]])) for j in joints)
+        opening = float((left @ axis).min() - (right @ axis).max()) + max(travel, 0.0)
         geoms = self._colliding()
         mine = [g for g in geoms if (sim.model.body_id2name(int(model.geom_bodyid[g])) or "").startswith(gripper.naming_prefix)]
         boxes = self._boxes(np.array(mine))
         points = (boxes.center[:, None] + np.einsum("kij,knj->kni", boxes.rot, _GRID[None] * boxes.half[:, None])).reshape(-1, 3)
         eef = np.asarray(sim.data.site_xpos[self._robot.eef_site_id])
-        return float(np.arctan2(axis[1], axis[0])), opening, points - eef
+        return float(np.arctan2(axis[1], axis[0])), opening, points - eef, self._lowest(np.array(mine)) - float(eef[2])
 
     def _eef_rot(self) -> np.ndarray:
         return np.array(self.env.sim.data.site_xmat[self._robot.eef_site_id]).reshape(3, 3)
@@ -337,7 +372,12 @@ class LiberoPickPlaceExpert:
             best = min(range(len(grasps)), key=lambda i: abs(float(_wrap_half_turn(grasps[i][1]))))
             point = grasps[best][0]
         else:
-            yaw, opening, gripper = self._gripper()
+            yaw, opening, gripper, tip = self._gripper()
+            # the fingertips stay `tip_clearance` above the object's bottom (its support): the 1.8-cm-high
+            # cream-cheese box, gripped 5 mm under its origin, put the fingertips into the table, whose
+            # friction held the fingers open
+            floor = float(low[2]) - tip + self.tip_clearance
+            grasps = [(np.r_[p[:2], max(float(p[2]), floor)], a) for p, a in grasps]
             scene = self._scene_geoms(stage.obj)
             boxes = self._boxes(scene)
             # obstacles: what stands above the object's bottom within the gripper's reach (not its support)
@@ -351,8 +391,12 @@ class LiberoPickPlaceExpert:
             grasp_z = grasps[0][0][2]
             if close.any():
                 self._above = max(self._above, float(top[close].max()) - float(gripper[:, 2].min()) + 0.02 - grasp_z)
-            # yaws as seen from the current axis, so that the turn is the smaller one
-            grasps = [(p, yaw + float(_wrap_half_turn(a - yaw))) for p, a in grasps]
+            # each grasp yaw as the one of its two (a parallel gripper's yaw is the same turned by pi) within
+            # a quarter turn of the episode's first: a second stage that turned the same way again took the
+            # wrist to its joint limit (LIBERO-10 task 7: 90 degrees for the can, 75 more for the box)
+            if self._start_yaw is None:
+                self._start_yaw = yaw
+            grasps = [(p, self._start_yaw + float(_wrap_half_turn(a - self._start_yaw))) for p, a in grasps]
             best = choose_grasp(grasps, yaw, object_points=points, opening=opening, gripper_points=gripper,
                                 obstacles=obstacles, descent=np.arange(0.0, self._above + 1e-9, 0.03))
             point = grasps[best][0]
