@@ -47,6 +47,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from omegaconf import OmegaConf
 from tensordict import TensorDict
 from torch.utils.flop_counter import FlopCounterMode
 
@@ -70,6 +71,8 @@ TARGETS: dict[str, tuple[Any, int, int]] = {
 STATE_DIM, INSTRUCTION_DIM = 4, 64
 #: the stage-2 budget the break-even is read against (the images default's, RESULTS.md section 7d)
 BUDGET_STEPS = 10_000
+#: ``train-policy``'s optimiser settings (lr, final_lr, betas, weight_decay), read rather than copied
+POLICY_OPTIM = Path(__file__).resolve().parents[1] / "recipes" / "config" / "optim" / "policy.yaml"
 #: ``eager``: ``train-policy``'s default; ``compiled``: ``policy_optim.compile=true``
 VARIANTS = ("eager", "compiled")
 
@@ -92,8 +95,10 @@ def _trainer(interface: str, config: FlowBackboneConfig, out_dir: Path, *, compi
     policy = LatentFlowPolicy(config, interface="raw_chunk" if interface == "raw_chunk" else "latent").train()
     loss_fn = FlowMatchingLoss(policy)
     loss_fn.set_keys(target=key, state=K.STATE_NORM_KEY)
-    optim, sched = _adamw_cosine(policy, steps=BUDGET_STEPS, lr=1e-3, final_lr=1e-5, betas=(0.9, 0.99),
-                                 weight_decay=0.0, device=torch.device("cpu"))
+    o = OmegaConf.load(POLICY_OPTIM)
+    optim, sched = _adamw_cosine(policy, steps=BUDGET_STEPS, lr=o.lr, final_lr=o.final_lr, betas=tuple(o.betas),
+                                 weight_decay=o.weight_decay, device=torch.device("cpu"))
+    # the Trainer only writes to out_dir in train(); step() is all that runs here
     return Trainer(model=policy, loss_fn=loss_fn, optimizer=optim, scheduler=sched, next_batch=lambda: None,
                    steps=BUDGET_STEPS, out_dir=out_dir, grad_clip=1.0, progress=False, compile=compiled,
                    device="cpu")
@@ -101,7 +106,7 @@ def _trainer(interface: str, config: FlowBackboneConfig, out_dir: Path, *, compi
 
 def bench_cell(interface: str, context: str, ctx: tuple[int, int], *, preset: str = "cpu_small",
                backbone: dict[str, Any] | None = None, batch_size: int = 64, steps: int = 50,
-               warmup: int = 3, variants: Sequence[str] = VARIANTS, out_dir: Path | None = None) -> list[dict[str, Any]]:
+               warmup: int = 3, variants: Sequence[str] = VARIANTS) -> list[dict[str, Any]]:
     """Time ``steps`` updates of one (interface, context) in each of ``variants``, interleaved.
 
     Each step is :meth:`Trainer.step <edar_rl.trainer.Trainer.step>`, the update ``train-policy`` runs.
@@ -112,8 +117,6 @@ def bench_cell(interface: str, context: str, ctx: tuple[int, int], *, preset: st
         compiled row adds ``compile_s``, ``break_even_steps`` and the wall of a :data:`BUDGET_STEPS`-step
         stage 2 both ways.
     """
-    import tempfile
-
     _, tokens, width = TARGETS[interface]
     config = FlowBackboneConfig.from_preset(preset, num_tokens=tokens, token_dim=width, context_dim=ctx[1],
                                             num_context_tokens=ctx[0], state_dim=STATE_DIM,
@@ -122,29 +125,28 @@ def bench_cell(interface: str, context: str, ctx: tuple[int, int], *, preset: st
     gen = torch.Generator().manual_seed(0)
     batches = [_batch(interface, batch_size, ctx, gen) for _ in range(4)]
     steppers = {}
-    with tempfile.TemporaryDirectory() as tmp:
-        flops = None
-        for name in variants:
-            trainer = _trainer(interface, config, Path(out_dir or tmp) / name, compiled=name == "compiled")
-            if flops is None:  # counted once, eagerly, on a step of its own (the counter does not trace a compile)
-                counter = FlopCounterMode(display=False)
-                with counter:
-                    trainer.loss_fn(batches[0])["loss_flow"].backward()
-                trainer.optimizer.zero_grad(set_to_none=True)
-                flops = float(counter.get_total_flops())
-            t0 = time.perf_counter()
-            trainer.step(batches[0])
-            first = time.perf_counter() - t0
-            for i in range(1, warmup):
-                trainer.step(batches[i % 4])
-            params = sum(p.numel() for p in trainer.model.parameters()) / 1e6
-            steppers[name] = (trainer.step, first, params, [], [])
-        for i in range(steps):
-            for step, _, _, wall, cpu in steppers.values():
-                t0, c0 = time.perf_counter(), time.process_time()
-                step(batches[i % 4])
-                wall.append(time.perf_counter() - t0)
-                cpu.append(time.process_time() - c0)
+    flops = None
+    for name in variants:
+        trainer = _trainer(interface, config, Path("bench_policy_training") / name, compiled=name == "compiled")
+        if flops is None:  # counted once, eagerly, on a step of its own (the counter does not trace a compile)
+            counter = FlopCounterMode(display=False)
+            with counter:
+                trainer.loss_fn(batches[0])["loss_flow"].backward()
+            trainer.optimizer.zero_grad(set_to_none=True)
+            flops = float(counter.get_total_flops())
+        t0 = time.perf_counter()
+        trainer.step(batches[0])
+        first = time.perf_counter() - t0
+        for i in range(1, warmup):
+            trainer.step(batches[i % 4])
+        params = sum(p.numel() for p in trainer.model.parameters()) / 1e6
+        steppers[name] = (trainer.step, first, params, [], [])
+    for i in range(steps):
+        for step, _, _, wall, cpu in steppers.values():
+            t0, c0 = time.perf_counter(), time.process_time()
+            step(batches[i % 4])
+            wall.append(time.perf_counter() - t0)
+            cpu.append(time.process_time() - c0)
     rows = {}
     for name, (_, first, params, wall, cpu) in steppers.items():
         rows[name] = {"interface": interface, "context": context, "context_tokens": list(ctx), "preset": preset,

@@ -300,16 +300,13 @@ class LiberoPickPlaceExpert:
         the clearance over the support of a 1.8-cm-high box.
         """
         model, data = self.env.sim.model._model, self.env.sim.data._data
-        lows = []
-        for g in geoms:
-            rot = data.geom_xmat[g].reshape(3, 3)
-            mesh = int(model.geom_dataid[g]) if int(model.geom_type[g]) == _MESH else -1
-            if mesh >= 0:
-                start, count = model.mesh_vertadr[mesh], model.mesh_vertnum[mesh]
-                local = model.mesh_vert[start:start + count]
-            else:
-                local = model.geom_aabb[g, :3] + _SIGNS * model.geom_aabb[g, 3:]
-            lows.append(float((data.geom_xpos[g] + local @ rot.T)[:, 2].min()))
+        meshes = geoms[(model.geom_type[geoms] == _MESH) & (model.geom_dataid[geoms] >= 0)]
+        others = self._boxes(np.setdiff1d(geoms, meshes)).corners()
+        lows = [float(others[:, 2].min())] if len(others) else []
+        for g in meshes:
+            start, count = model.mesh_vertadr[model.geom_dataid[g]], model.mesh_vertnum[model.geom_dataid[g]]
+            world = data.geom_xpos[g] + model.mesh_vert[start:start + count] @ data.geom_xmat[g].reshape(3, 3).T
+            lows.append(float(world[:, 2].min()))
         return min(lows)
 
     def _gripper(self) -> tuple[float, float, np.ndarray, float]:
