@@ -148,6 +148,49 @@ class TestRealLibero:
         finally:
             env.close()
 
+    def test_an_episode_is_a_function_of_its_initial_state(self):
+        # LIBERO places the fixtures (here a cabinet and a stove) from NumPy's global RNG at every reset, and
+        # the initial states do not hold them: episodes depended on what drew from that RNG before them
+        actions = np.random.default_rng(0).uniform(-0.6, 0.6, size=(12, 7)).astype(np.float32)
+
+        def episode(env, index):
+            env.set_episode_index(index)
+            td = env.reset()
+            model = env.robosuite_env.sim.model
+            fixtures = np.concatenate([model.body_pos.ravel(), model.body_quat.ravel()])
+            states = []
+            for action in actions:
+                td = env.step(td.set("action", torch.from_numpy(action)))["next"]
+                states.append(np.asarray(env.robosuite_env.sim.get_state().flatten()))
+            return fixtures, np.stack(states)
+
+        env = LiberoEnv("libero_spatial", 6, camera_names=("agentview",), image_size=32)
+        try:
+            first = episode(env, 1)
+            episode(env, 0)
+            np.random.seed(999)
+            before = np.random.get_state()[1].copy()
+            again = episode(env, 1)
+            # the caller's global RNG is where it was: a reset no longer draws from it
+            np.testing.assert_array_equal(np.random.get_state()[1], before)
+        finally:
+            env.close()
+        np.testing.assert_array_equal(again[0], first[0])
+        np.testing.assert_array_equal(again[1], first[1])
+        # LIBERO's own behaviour, kept as an option: the fixtures move with the global RNG
+        env = LiberoEnv("libero_spatial", 6, camera_names=("agentview",), image_size=32,
+                        fixture_placement="global_rng")
+        try:
+            np.random.seed(0)
+            fixtures_0 = episode(env, 1)[0]
+            np.random.seed(1)
+            fixtures_1 = episode(env, 1)[0]
+        finally:
+            env.close()
+        assert not np.array_equal(fixtures_0, fixtures_1)
+        with pytest.raises(ValueError, match="fixture_placement='per_process' is not one we know"):
+            LiberoEnv("libero_spatial", 6, fixture_placement="per_process")
+
     def test_latent_transform_and_visual_tokens(self):
         from torchrl.envs import TransformedEnv
         from torchrl.envs.utils import check_env_specs

@@ -18,7 +18,10 @@ Protocol (the one OpenVLA, SmolVLA and the EDAR paper report): the four suites o
 uses state ``i % 50``), 10 no-op settle steps after setting the state, images rotated by 180
 degrees (LIBERO renders upside down), 7-d delta end-effector actions and the per-suite step
 limits of :data:`LIBERO_MAX_STEPS`, from OpenVLA's ``experiments/robot/libero/run_libero_eval.py``
-(each is a little longer than the suite's longest training demonstration).
+(each is a little longer than the suite's longest training demonstration). One addition: the
+fixtures' poses, which LIBERO draws from NumPy's global RNG at each reset and the initial states do
+not hold, are drawn from an RNG seeded by the initial state's index (``fixture_placement``), so an
+episode is a function of its initial state and actions, not of what ran before it in the process.
 
 Layout (keys from :mod:`edar_rl.keys`)::
 
@@ -47,6 +50,7 @@ are re-applied then.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import importlib.util
 import logging
@@ -104,6 +108,10 @@ LIBERO_NUM_TASKS = 10
 LIBERO_NUM_INIT_STATES = 50
 #: No-op steps after setting the initial state ("num_steps_wait" in OpenVLA's evaluation).
 LIBERO_SETTLE_STEPS = 10
+#: where the fixtures' poses come from at a reset (see :class:`LiberoEnv`'s ``fixture_placement``)
+FIXTURE_PLACEMENTS: tuple[str, ...] = ("init_state", "global_rng")
+#: mixed with the initial state's index into the seed fixtures are placed with (any fixed value would do)
+FIXTURE_PLACEMENT_ENTROPY = 20261224
 #: View names of LeRobot's LIBERO datasets (``observation.images.image`` / ``.image2`` / ``.wrist_image``,
 #: upright like this env's views) -> the LIBERO cameras that render them (:mod:`edar_rl.envs.cameras`).
 LIBERO_VIEW_ALIASES: dict[str, str] = LEROBOT_LIBERO_VIEWS
@@ -206,6 +214,14 @@ class LiberoEnv(SimulatorLayout, _TorchRLLiberoEnv):
             observation of :mod:`~edar_rl.envs.libs.libero_state` (``"privileged"``, the same
             :data:`~edar_rl.envs.libs.libero_state.LIBERO_PRIVILEGED_DIM` values for every task).
         settle_steps (int): no-op steps after the initial state. Defaults to ``10``.
+        fixture_placement ("init_state" | "global_rng"): where the poses of the scene's fixtures
+            come from. LIBERO draws them (cabinets, stoves, racks... within their BDDL regions: ~1-2 cm
+            and a few degrees) at every reset from NumPy's *global* RNG, and the suites' initial states
+            do not hold them (fixtures have no joints), so an episode depends on whatever drew from that
+            RNG before it in the process. ``"init_state"`` (default) draws them from an RNG seeded by
+            the initial state's index, leaving the global RNG as it was: an episode is then a function
+            of its initial state and its actions, the same in every process, worker count and row of a
+            paired comparison. ``"global_rng"`` is LIBERO's own behaviour.
         episode_index (int): first episode (initial state ``episode_index % 50``). Defaults to ``0``.
         episode_stride (int): increment between resets. Defaults to ``1``.
         image_key, state_key, sim_state_key, instruction_key, success_key, episode_index_key: output
@@ -233,6 +249,7 @@ class LiberoEnv(SimulatorLayout, _TorchRLLiberoEnv):
         max_episode_steps: int | None = None,
         settle_steps: int = LIBERO_SETTLE_STEPS,
         sim_state: Literal["mujoco", "privileged"] = "mujoco",
+        fixture_placement: Literal["init_state", "global_rng"] = "init_state",
         **kwargs,
     ):
         if sim_state not in ("mujoco", "privileged"):
@@ -259,8 +276,12 @@ class LiberoEnv(SimulatorLayout, _TorchRLLiberoEnv):
             max_episode_steps = LIBERO_MAX_STEPS[task_suite]
         if render_quality not in ("fast", "default"):
             raise ValueError(f"render_quality must be 'fast' or 'default', got {render_quality!r}.")
+        if fixture_placement not in FIXTURE_PLACEMENTS:
+            raise UserValueError(f"fixture_placement={fixture_placement!r} is not one we know",
+                                 hint=f"pass one of {list(FIXTURE_PLACEMENTS)}")
         _ensure_libero_config()
         self.render_quality = render_quality
+        self.fixture_placement = fixture_placement
         self.sim_state = sim_state
         self._goal_stages = None
         self._task_name: str | None = None
@@ -301,8 +322,12 @@ class LiberoEnv(SimulatorLayout, _TorchRLLiberoEnv):
         return self.init_states[index]
 
     def _reset(self, tensordict: TensorDictBase | None = None, *, episode_index: int | None = None, **kwargs):
-        self._start_episode(episode_index)
-        return super()._reset(tensordict, **kwargs)
+        index = self._start_episode(episode_index)
+        if self.fixture_placement == "global_rng":
+            return super()._reset(tensordict, **kwargs)
+        with _numpy_global_rng(fixture_placement_seed(index % len(self.init_states))):
+            # robosuite's hard reset rebuilds the scene and LIBERO's samplers place it here
+            return super()._reset(tensordict, **kwargs)
 
     def _disable_camera_observables(self) -> None:
         # we render ourselves (see the module docstring); the setting survives hard resets
@@ -396,6 +421,24 @@ class LiberoEnv(SimulatorLayout, _TorchRLLiberoEnv):
         sim = (self._privileged_state(state) if self.sim_state == "privileged"
                else torch.as_tensor(np.asarray(self._env.get_sim_state()), dtype=torch.float32))
         return layout_observation(self, state=state, sim_state=sim, success=success, images=current_views(self))
+
+
+def fixture_placement_seed(init_state_index: int) -> int:
+    """The NumPy seed the fixtures of initial state ``init_state_index`` are placed with
+    (``fixture_placement="init_state"``): a fixed function of the index, the same for every task."""
+    return int(np.random.SeedSequence([FIXTURE_PLACEMENT_ENTROPY, int(init_state_index)]).generate_state(1)[0])
+
+
+@contextlib.contextmanager
+def _numpy_global_rng(seed: int):
+    """Seed NumPy's global RNG for the block (LIBERO's and robosuite's samplers draw from it), then put
+    back the state it had, so the caller's draws are not moved by a reset."""
+    saved = np.random.get_state()
+    np.random.seed(seed)
+    try:
+        yield
+    finally:
+        np.random.set_state(saved)
 
 
 def make_libero_env(
