@@ -37,6 +37,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np
 
+from edar_rl.eval.runner import EpisodeLog
+
 #: Issue 31's bar: mean success over a suite's tasks, success on every task, LIBERO-10 tasks at the suite bar.
 BAR_SUITE, BAR_TASK, BAR_LIBERO_10_TASKS = 0.90, 0.70, 2
 #: Initial states per unit of work: small enough that two workers stay busy to the end, large enough that
@@ -48,7 +50,8 @@ def run_task(suite: str, task_id: int, init_states: list[int]) -> list[dict]:
     from libero.libero import benchmark, get_libero_path
     from libero.libero.envs.env_wrapper import ControlEnv
 
-    from edar_rl.envs.libs.libero import LIBERO_MAX_STEPS, LIBERO_SETTLE_STEPS, _ensure_libero_config
+    from edar_rl.envs.libs.libero import (LIBERO_MAX_STEPS, LIBERO_SETTLE_STEPS, _ensure_libero_config,
+                                          fixtures_placed_by_init_state)
     from edar_rl.envs.libs.libero_experts import LiberoPickPlaceExpert
 
     _ensure_libero_config()
@@ -60,7 +63,8 @@ def run_task(suite: str, task_id: int, init_states: list[int]) -> list[dict]:
     try:
         for i in init_states:
             start = time.perf_counter()
-            env.reset()
+            with fixtures_placed_by_init_state(i % len(states)):  # as LiberoEnv places them
+                env.reset()
             obs = env.set_init_state(states[i % len(states)])
             for _ in range(LIBERO_SETTLE_STEPS):
                 obs, *_ = env.step(np.r_[np.zeros(6), -1.0])
@@ -135,28 +139,16 @@ def plan_units(suites: list[str], tasks: list[int], init_states: list[int], done
     return units
 
 
-def read_log(log: Path) -> list[dict]:
-    """The episodes of an earlier (possibly stopped) run; a line cut by a kill is dropped, not fatal."""
-    rows = []
-    for line in log.read_text().splitlines() if log.exists() else []:
-        try:
-            rows.append(json.loads(line))
-        except json.JSONDecodeError:
-            continue
-    return rows
-
-
 def run_units(units: list[tuple[str, int, list[int]]], workers: int, log: Path | None) -> list[dict]:
     """Runs the units (in ``workers`` spawned processes when > 1), appending each finished unit to ``log``."""
     from tqdm.auto import tqdm
 
-    rows = []
+    rows, episode_log = [], None if log is None else EpisodeLog(log, index_key="init_state")
 
     def keep(new: list[dict]) -> None:
         rows.extend(new)
-        if log is not None:
-            with log.open("a") as f:
-                f.writelines(json.dumps(r) + "\n" for r in new)
+        for row in new if episode_log is not None else ():
+            episode_log.append(row)
         bar.update(len(new))
 
     with tqdm(total=sum(len(u[2]) for u in units), desc=f"expert episodes ({workers} workers)", unit="ep") as bar:
@@ -192,7 +184,7 @@ def main(argv: list[str] | None = None) -> None:
             parser.error(f"{log} already holds episodes: pass --resume to add the missing ones to it, "
                          "or choose another --out")
         args.out.mkdir(parents=True, exist_ok=True)
-        earlier = [r for r in read_log(log) if (r["task"], r["init_state"]) in order]
+        earlier = [r for key, r in EpisodeLog(log, index_key="init_state").load().items() if key in order]
     start = time.perf_counter()
     units = plan_units(args.suites, args.tasks, args.init_states, {(r["task"], r["init_state"]) for r in earlier})
     rows = earlier + run_units(units, args.workers, log)

@@ -131,10 +131,16 @@ class EpisodeLog:
 
     Args:
         path: the JSONL file.
+        index_key: the record's field that, with ``"task"``, names an episode. Defaults to
+            ``"episode_index"``.
     """
 
-    def __init__(self, path: str | Path):
+    def __init__(self, path: str | Path, *, index_key: str = "episode_index"):
         self.path = Path(path)
+        self.index_key = index_key
+
+    def _readable(self, rec: Any) -> bool:
+        return isinstance(rec, dict) and "task" in rec and isinstance(rec.get(self.index_key), int)
 
     def load(self) -> dict[tuple[str, int], dict]:
         """Read the finished records, dropping a torn or unparsable line (rewritten atomically)."""
@@ -146,17 +152,18 @@ class EpisodeLog:
                 continue
             try:
                 rec = json.loads(line)
+            except json.JSONDecodeError:
+                rec = None
+            if self._readable(rec):
                 good.append(rec)
-                (rec["task"], rec["episode_index"])  # noqa: B018 - validates the record
-            except (json.JSONDecodeError, KeyError, TypeError):
+            else:
                 bad += 1
         if bad:
             logger.warning("Dropped %d unreadable line(s) from %s (a run was killed mid-write).", bad, self.path)
-            good = [r for r in good if isinstance(r, dict) and "task" in r and "episode_index" in r]
             tmp = self.path.with_suffix(".tmp")
             tmp.write_text("".join(json.dumps(r) + "\n" for r in good))
             os.replace(tmp, self.path)
-        return {(r["task"], int(r["episode_index"])): r for r in good}
+        return {(r["task"], r[self.index_key]): r for r in good}
 
     def append(self, record: Mapping[str, Any]) -> None:
         """Append one record and make it durable before returning."""

@@ -62,3 +62,7 @@ def test_log_results_and_resume(tmp_path, fake_episodes):
     assert [(r["task"], r["init_state"]) for r in record["episodes"]][:6] == [
         ("libero_object/0", i) for i in range(5)] + [("libero_object/1", 0)]
     assert record["summary"]["tasks"]["libero_object/1"]["success"] == 0.8
+    # the cut line was dropped, not glued to the first episode appended after it: every episode reads back
+    log = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
+    assert sorted((r["task"], r["init_state"]) for r in log) == sorted(
+        (r["task"], r["init_state"]) for r in record["episodes"])

@@ -325,7 +325,7 @@ class LiberoEnv(SimulatorLayout, _TorchRLLiberoEnv):
         index = self._start_episode(episode_index)
         if self.fixture_placement == "global_rng":
             return super()._reset(tensordict, **kwargs)
-        with _numpy_global_rng(fixture_placement_seed(index % len(self.init_states))):
+        with fixtures_placed_by_init_state(index % len(self.init_states)):
             # robosuite's hard reset rebuilds the scene and LIBERO's samplers place it here
             return super()._reset(tensordict, **kwargs)
 
@@ -430,11 +430,17 @@ def fixture_placement_seed(init_state_index: int) -> int:
 
 
 @contextlib.contextmanager
-def _numpy_global_rng(seed: int):
-    """Seed NumPy's global RNG for the block (LIBERO's and robosuite's samplers draw from it), then put
-    back the state it had, so the caller's draws are not moved by a reset."""
+def fixtures_placed_by_init_state(init_state_index: int):
+    """Around a LIBERO ``reset``: its samplers (which place the fixtures from NumPy's global RNG) draw
+    from :func:`fixture_placement_seed`, and the global RNG is put back as it was afterwards, so the
+    caller's draws are not moved by a reset. For code that drives LIBERO's ``ControlEnv`` directly::
+
+        with fixtures_placed_by_init_state(i):
+            env.reset()
+        env.set_init_state(init_states[i])
+    """
     saved = np.random.get_state()
-    np.random.seed(seed)
+    np.random.seed(fixture_placement_seed(init_state_index))
     try:
         yield
     finally:
