@@ -64,7 +64,8 @@ level has been measured to set one).
   steps, about 98 core-minutes for the 15 cells, ~49 min with ``--jobs 2``;
 * **measured** (RESULTS.md section 8c, 2 seeds, idle): 41.7 min wall, 79.7 CPU-min; collection 2.3 min, per cell
   stage 1 164-225 s, stage 2 137-138 s (latent rows) / 257-260 s (raw chunks) / 7 s (MLP), evaluation 91-144 s
-  (~25 CPU-s per episode); so about 62 min for the 3 seeds. At that budget the MLP peer gains 25 points from a
+  (~25 CPU-s per episode); so about 62 min for the 3 seeds. The 3 seeds measured on a slow machine (RESULTS.md
+  section 8g, ``torch.mm`` at a fifth of section 3.1's rate): 135.9 min, 257 CPU-min. At that budget the MLP peer gains 25 points from a
   10 000-step stage 2 (``--policy-override policy_optim.steps=10000``, about 2.5 h for the five rows x 3 seeds);
 * the estimate made before it was run, kept for the record: about 85 min — collection ~3 min (4 tasks x ~11 attempts x
   7.4 CPU-s + a build per task, 2 workers), training ~49 min, evaluation ~32 min (15 cells x 8 episodes x 30 CPU-s
