@@ -147,8 +147,9 @@ def run_units(units: list[tuple[str, int, list[int]]], workers: int, log: Path |
 
     def keep(new: list[dict]) -> None:
         rows.extend(new)
-        for row in new if episode_log is not None else ():
-            episode_log.append(row)
+        if episode_log is not None:
+            for row in new:
+                episode_log.append(row)
         bar.update(len(new))
 
     with tqdm(total=sum(len(u[2]) for u in units), desc=f"expert episodes ({workers} workers)", unit="ep") as bar:

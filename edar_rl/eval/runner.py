@@ -140,7 +140,7 @@ class EpisodeLog:
         self.index_key = index_key
 
     def _readable(self, rec: Any) -> bool:
-        return isinstance(rec, dict) and "task" in rec and isinstance(rec.get(self.index_key), int)
+        return isinstance(rec, dict) and "task" in rec and self.index_key in rec
 
     def load(self) -> dict[tuple[str, int], dict]:
         """Read the finished records, dropping a torn or unparsable line (rewritten atomically)."""
@@ -163,7 +163,7 @@ class EpisodeLog:
             tmp = self.path.with_suffix(".tmp")
             tmp.write_text("".join(json.dumps(r) + "\n" for r in good))
             os.replace(tmp, self.path)
-        return {(r["task"], r[self.index_key]): r for r in good}
+        return {(r["task"], int(r[self.index_key])): r for r in good}
 
     def append(self, record: Mapping[str, Any]) -> None:
         """Append one record and make it durable before returning."""
