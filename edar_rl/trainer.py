@@ -63,6 +63,7 @@ if TYPE_CHECKING:  # typing only: the stage functions import their pieces when c
 __all__ = [
     "METRICS_DIR",
     "TENSORBOARD_DIR",
+    "LAST_ITERATE_AGENT",
     "seed_everything",
     "make_loggers",
     "read_scalars",
@@ -80,6 +81,8 @@ logger = logging.getLogger(__name__)
 METRICS_DIR = "metrics"
 #: ``TensorboardLogger`` experiment folder inside a run's ``out_dir``.
 TENSORBOARD_DIR = "tensorboard"
+#: With ``ema_decay``, the run's last iterate is saved as an agent here beside ``agent`` (the average).
+LAST_ITERATE_AGENT = "agent_last_iterate"
 
 _DEFAULT_INSTRUCTION = {"kind": "hashed", "dim": 64}
 
@@ -199,6 +202,10 @@ class Trainer:
             ``next_batch`` returns (a tensor or TensorDict) is copied there from pinned memory, without
             blocking (:func:`~edar_rl.devices.to_device`). ``None`` (default): wherever ``model`` is.
             Under DDP/FSDP the wrapping put the model on its rank's device already.
+        ema_decay: keep an exponential moving average of ``model``'s weights (:mod:`edar_rl.ema`: this cap
+            on the decay, with Diffusion Policy's warm-up), updated after every optimiser step, saved in the
+            resumable state and used by ``periodic_eval``; :attr:`trained_model` is the copy to save.
+            ``None`` (default): no average. Not with FSDP (the average would be of one rank's shard).
 
     Examples:
         >>> model = torch.nn.Linear(3, 1)
@@ -236,6 +243,7 @@ class Trainer:
         precision: PrecisionOption = "fp32",
         compile: TrainingCompile = False,
         device: DeviceLike = None,
+        ema_decay: float | None = None,
     ) -> None:
         if steps < 0:
             raise ValueError(f"steps must be >= 0, got {steps}.")
@@ -261,6 +269,20 @@ class Trainer:
         self.precision = resolve_precision(precision, self.device)
         self.compile = resolve_training_compile(compile, self.device)
         self._forward = maybe_compile(self.loss_fn, enabled=self.compile)
+        if ema_decay is not None and distributed is not None and distributed.strategy == "fsdp":
+            raise ValueError("ema_decay is not supported with distributed=fsdp (each rank holds a shard of the "
+                             "weights); use distributed=ddp or one process, or leave ema_decay unset.")
+        #: the weight average (:func:`edar_rl.ema.make_ema`), ``None`` without ``ema_decay``
+        self.ema = None
+        if ema_decay is not None:
+            from edar_rl.ema import make_ema
+
+            self.ema = make_ema(model, ema_decay)
+
+    @property
+    def trained_model(self) -> nn.Module:
+        """What the run produces: the weight average's copy with ``ema_decay``, else ``model`` itself."""
+        return self.ema.module if self.ema is not None else self.model
 
     def _lr(self) -> float:
         if self.scheduler is not None:
@@ -287,6 +309,8 @@ class Trainer:
         self.optimizer.step()
         if self.scheduler is not None:
             self.scheduler.step()
+        if self.ema is not None:
+            self.ema.update_parameters(self.model)
         return {**{k: v.detach() for k, v in out.items()}, "loss": total.detach()}
 
     def train(self) -> dict[str, float]:
@@ -305,7 +329,7 @@ class Trainer:
         D.barrier()  # every rank has looked before rank 0 can write a state
         if resume:
             start = load_training_state(state_dir, model=state_model, optimizer=state_optim, scheduler=scheduler,
-                                        generators=generators)["step"]
+                                        generators=generators, averaged=self.ema)["step"]
             D.load_rank_generators(state_dir, generators, ctx, seed=self.seed, step=start)
             logger.info("%s: resuming from step %d (%s)", self.desc, start, state_dir)
         loggers: list[Logger] = []
@@ -321,13 +345,13 @@ class Trainer:
         def save(step: int) -> None:
             if not ctx.is_distributed:
                 save_training_state(state_dir, model=model, optimizer=optimizer, scheduler=scheduler, step=step,
-                                    generators=generators)
+                                    generators=generators, averaged=self.ema)
                 return
             # FSDP gathers the full state on every rank (a collective); only rank 0 writes it.
             snapshot = _Snapshot(state_model.state_dict()), _Snapshot(state_optim.state_dict())
             if ctx.is_main:
                 save_training_state(state_dir, model=snapshot[0], optimizer=snapshot[1], scheduler=scheduler,
-                                    step=step, generators=generators)
+                                    step=step, generators=generators, averaged=self.ema)
             D.save_rank_generators(state_dir, generators, ctx)
             D.barrier()
 
@@ -348,6 +372,7 @@ class Trainer:
             if (self.periodic_eval is not None and self.eval_every > 0 and done % self.eval_every == 0
                     and ctx.is_main):
                 model.eval()
+                self.trained_model.eval()
                 scores = {f"eval/{k}": float(v) for k, v in self.periodic_eval(done).items()}
                 model.train()
                 log(done, scores)
@@ -358,6 +383,7 @@ class Trainer:
         for lg in loggers:
             lg.close()
         model.eval()
+        self.trained_model.eval()
         return last
 
 
@@ -576,6 +602,7 @@ def train_policy(
     compile: TrainingCompile = False,
     time_sampling: str = "uniform",
     device: DeviceLike = "auto",
+    ema_decay: float | None = None,
 ) -> dict[str, Any]:
     """Stage 2: train the flow-matching policy (EDAR frozen) or a baseline interface; save the agent.
 
@@ -616,6 +643,10 @@ def train_policy(
             The frozen ``edar`` moves there too, with the instruction table and the latent-target table;
             the target statistics are fitted from a sample encoded there. Under torchrun the
             ``distributed`` context's device.
+        ema_decay: save (and periodically evaluate) an exponential moving average of the policy's weights
+            instead of the last iterate (:mod:`edar_rl.ema`; e.g. ``0.9999``, Diffusion Policy's) as
+            ``out_dir/agent``, and the last iterate as ``out_dir/agent_last_iterate`` (:data:`LAST_ITERATE_AGENT`).
+            ``None`` (default, the paper's recipe as far as it says): the last iterate, as ``out_dir/agent``.
 
     Returns:
         ``{"agent_dir", "interface", "steps", "train/...", "time/seconds"}`` (also
@@ -691,22 +722,28 @@ def train_policy(
         return targets(to_device(sample_batch(dataset, context, int(batch_size), gen), device))
 
     def evaluate(step: int) -> Mapping[str, float]:
-        return periodic_eval(make_agent(policy), step)
+        return periodic_eval(make_agent(trainer.trained_model), step)
 
-    last = Trainer(
+    trainer = Trainer(
         model=policy, loss_fn=train_loss, optimizer=optim, scheduler=sched, next_batch=next_batch, steps=int(steps),
         out_dir=out_dir, generators={"data": gen}, grad_clip=1.0, log_every=log_every,
         checkpoint_every=checkpoint_every, tensorboard=tensorboard, progress=progress,
         desc=f"train-policy[{interface}]", distributed=dctx, seed=int(seed),
         periodic_eval=evaluate if periodic_eval is not None and eval_every > 0 else None, eval_every=eval_every,
-        precision=precision, compile=compile, device=device,
-    ).train()
-    policy = D.export_module(policy, dctx, build)
-    summary = {"agent_dir": str(out_dir / "agent"), "interface": interface, "steps": int(steps), **last}
+        precision=precision, compile=compile, device=device, ema_decay=ema_decay,
+    )
+    last = trainer.train()
+    last_iterate = policy
+    # the average is a plain module (never FSDP-sharded: the Trainer refuses that pairing)
+    policy = trainer.ema.module if trainer.ema is not None else D.export_module(policy, dctx, build)
+    summary = {"agent_dir": str(out_dir / "agent"), "interface": interface, "steps": int(steps),
+               "ema_decay": ema_decay, **last}
     if not dctx.is_main:
         D.barrier()  # rank 0 writes the agent
         return summary
     make_agent(policy).save_pretrained(out_dir / "agent")
+    if trainer.ema is not None:  # the same run's last iterate beside it, so what the average buys can be measured
+        make_agent(last_iterate).save_pretrained(out_dir / LAST_ITERATE_AGENT)
     _write_summary(out_dir, summary)
     D.barrier()
     return summary
@@ -733,6 +770,7 @@ def train_mlp(
     tensorboard: bool = False,
     progress: bool = True,
     device: DeviceLike = "auto",
+    ema_decay: float | None = None,
 ) -> dict[str, Any]:
     """The MLP peer: chunked behaviour cloning with TorchRL's ``BCLoss`` (MSE over valid chunk steps).
 
@@ -747,6 +785,7 @@ def train_mlp(
         steps / batch_size / lr / final_lr / betas / weight_decay / seed: as in :func:`train_policy`.
         log_every / checkpoint_every / tensorboard / progress: see :class:`Trainer`.
         device: where the MLP trains (``"auto"``: the GPU when there is one), with its instruction table.
+        ema_decay: save an exponential moving average of the weights, as in :func:`train_policy`.
 
     Returns:
         ``{"agent_dir", "interface": "mlp", "steps", "train/loss_bc", ...}`` (also ``out_dir/summary.json``).
@@ -774,16 +813,22 @@ def train_mlp(
     optim, sched = adamw_cosine(policy, steps=steps, lr=lr, final_lr=final_lr, betas=betas, weight_decay=weight_decay,
                                  device=device)
     gen = torch.Generator().manual_seed(int(seed) + 1)
-    last = Trainer(
+    trainer = Trainer(
         model=policy, loss_fn=loss_fn, optimizer=optim, scheduler=sched,
         next_batch=lambda: targets(to_device(sample_batch(dataset, context, int(batch_size), gen), device)),
         steps=int(steps), out_dir=out_dir, generators={"data": gen}, grad_clip=1.0, log_every=log_every,
         checkpoint_every=checkpoint_every, tensorboard=tensorboard, progress=progress, desc="train-mlp",
-        seed=int(seed), device=device,
-    ).train()
-    agent = MLPAgent(policy, None, context=context, normalization=dataset.normalizer, instruction=instruction,
-                     n_exec=int(n_exec), chunk_size=dataset.chunk_size, action_dim=action_dim)
-    agent.save_pretrained(out_dir / "agent")
-    summary = {"agent_dir": str(out_dir / "agent"), "interface": "mlp", "steps": int(steps), **last}
+        seed=int(seed), device=device, ema_decay=ema_decay,
+    )
+    last = trainer.train()
+    def save_agent(module: nn.Module, folder: str) -> None:
+        MLPAgent(module, None, context=context, normalization=dataset.normalizer, instruction=instruction,
+                 n_exec=int(n_exec), chunk_size=dataset.chunk_size, action_dim=action_dim).save_pretrained(out_dir / folder)
+
+    save_agent(trainer.trained_model, "agent")
+    if trainer.ema is not None:  # the last iterate beside the average, as train_policy does
+        save_agent(policy, LAST_ITERATE_AGENT)
+    summary = {"agent_dir": str(out_dir / "agent"), "interface": "mlp", "steps": int(steps), "ema_decay": ema_decay,
+               **last}
     _write_summary(out_dir, summary)
     return summary

@@ -30,6 +30,7 @@ logger = logging.getLogger(__name__)
 TRAINING_STATE_DIR = "training_state"
 _TENSORS = "state.safetensors"
 _JSON = "state.json"
+_AVERAGED = "ema"
 
 
 def _flatten_optimizer(optim: torch.optim.Optimizer) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
@@ -65,11 +66,17 @@ def save_training_state(
     step: int,
     generators: dict[str, torch.Generator] | None = None,
     extra: dict[str, Any] | None = None,
+    averaged: torch.nn.Module | None = None,
 ) -> Path:
-    """Write the full training state into directory ``path`` (atomically, JSON last)."""
+    """Write the full training state into directory ``path`` (atomically, JSON last).
+
+    ``averaged``: the run's weight average (:func:`edar_rl.ema.make_ema`), saved beside the model.
+    """
     path = Path(path)
     path.mkdir(parents=True, exist_ok=True)
     tensors = {f"model/{k}": v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
+    if averaged is not None:
+        tensors.update({f"{_AVERAGED}/{k}": v.detach().cpu().contiguous() for k, v in averaged.state_dict().items()})
     optim_tensors, optim_info = _flatten_optimizer(optimizer)
     tensors.update(optim_tensors)
     tensors["rng/torch"] = torch.get_rng_state()
@@ -101,11 +108,15 @@ def load_training_state(
     optimizer: torch.optim.Optimizer,
     scheduler: torch.optim.lr_scheduler.LRScheduler | None,
     generators: dict[str, torch.Generator] | None = None,
+    averaged: torch.nn.Module | None = None,
 ) -> dict[str, Any]:
     """Restore a state written by :func:`save_training_state` in place; returns ``{"step", "extra"}``.
 
+    ``averaged``: the run's weight average, restored when the state holds one.
+
     Raises:
-        CheckpointError: the state is incomplete, corrupted, or from a different model.
+        CheckpointError: the state is incomplete, corrupted, or from a different model, or it was
+            saved with a weight average and the run has none (or the reverse).
     """
     path = Path(path)
     if not (path / _JSON).exists() or not (path / _TENSORS).exists():
@@ -123,6 +134,15 @@ def load_training_state(
             f"use a fresh output directory or the original config."
         )
     model.load_state_dict(model_sd)
+    averaged_sd = {k[len(_AVERAGED) + 1 :]: v for k, v in tensors.items() if k.startswith(f"{_AVERAGED}/")}
+    if bool(averaged_sd) != (averaged is not None):
+        saved, now = ("with", "without") if averaged_sd else ("without", "with")
+        raise CheckpointError(
+            f"Training state in {path} was saved {saved} a weight average (ema_decay) and this run is {now} one; "
+            f"resume with the run's own ema_decay, or use a fresh output directory."
+        )
+    if averaged is not None:
+        averaged.load_state_dict(averaged_sd)
     optimizer.load_state_dict(_unflatten_optimizer(tensors, info["optimizer"]))
     if scheduler is not None and info.get("scheduler") is not None:
         scheduler.load_state_dict(info["scheduler"])

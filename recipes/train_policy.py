@@ -33,7 +33,7 @@ from edar_rl.errors import ConfigError
 from edar_rl.modules import EDAR
 from edar_rl.trainer import MetaWorldPeriodicEval, seed_everything, train_policy
 
-from .utils import logger_kwargs, make_context_spec, make_instruction_config, to_container, training_options
+from .utils import ema_decay, logger_kwargs, make_context_spec, make_instruction_config, to_container, training_options
 
 logger = logging.getLogger(__name__)
 
@@ -81,5 +81,5 @@ def main(cfg: DictConfig) -> dict[str, Any]:
         target_statistics=str(p.get("target_statistics", "per_dimension")), seed=int(cfg.seed), distributed=dctx,
         periodic_eval=periodic, eval_every=int(ev.get("every", 0)), **logger_kwargs(cfg.logger),
         **training_options(o, key="policy_optim"), device=dctx.device,
-        time_sampling=str(p.get("time_sampling", "uniform")),
+        time_sampling=str(p.get("time_sampling", "uniform")), ema_decay=ema_decay(o),
     )

@@ -85,6 +85,21 @@ def training_options(optim_cfg: DictConfig, *, key: str = "optim") -> dict[str, 
     return {"precision": str(optim_cfg.get("precision", "fp32")), "compile": compile}
 
 
+def ema_decay(optim_cfg: DictConfig, *, key: str = "policy_optim") -> float | None:
+    """An ``optim`` section's ``ema_decay`` (``null``: no weight average) as a float, checked.
+
+    Raises:
+        ConfigError: a value that is not a number in ``(0, 1)``.
+    """
+    value = optim_cfg.get("ema_decay")
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0.0 < float(value) < 1.0:
+        raise ConfigError(f"{key}.ema_decay={value!r} is not a decay", key=f"{key}.ema_decay",
+                          hint="write a number in (0, 1), e.g. 0.9999 (Diffusion Policy's), or null for no average")
+    return float(value)
+
+
 def write_json(path: str | Path, obj: Any) -> None:
     from edar_rl.checkpoint import atomic_write_json
 

@@ -123,9 +123,10 @@ def test_ahead_of_time_decode_equals_eager_once_per_signature(mask):
         torch.testing.assert_close(compiled.inv(td.clone()).get(K.EXECUTED_CHUNK_KEY), eager, atol=1e-5, rtol=1e-5)
     (decode,) = compiled_cache(edar).values()
     assert len(decode._runners) == 1 and not decode.failed
-    one = td[:1].clone()
-    torch.testing.assert_close(compiled.inv(one).get(K.EXECUTED_CHUNK_KEY), eager[:1], atol=1e-5, rtol=1e-5)
-    assert len(decode._runners) == 2  # a new batch size is a new signature
+    if mask == "appendix_a":  # (once: each signature is another AOTInductor build, ~40 s on 2 cores)
+        one = td[:1].clone()
+        torch.testing.assert_close(compiled.inv(one).get(K.EXECUTED_CHUNK_KEY), eager[:1], atol=1e-5, rtol=1e-5)
+        assert len(decode._runners) == 2  # a new batch size is a new signature
     bad = td.clone()
     bad.get(K.LATENT_KEY)[1, 0, 0] = float("nan")  # the runner's own finite check refuses it
     with pytest.raises(ValueError, match="non-finite values"):

@@ -153,9 +153,12 @@ class TestDeprecatedPaths:
 
     def test_new_paths_do_not_warn(self):
         # a fresh interpreter: re-importing the modules here would make second copies of their classes
-        code = "import edar_rl.agent, edar_rl.context, edar_rl.data.training_batches, edar_rl.training_state"
+        # (one interpreter for both halves: each start imports torch and TorchRL)
+        code = ("import edar_rl.agent, edar_rl.context, edar_rl.data.training_batches, edar_rl.training_state\n"
+                "print('new paths imported')\n"
+                "import edar_rl.pipeline")
         # only this deprecation is an error: a dependency's own warnings are not what is tested
         strict = [sys.executable, "-W", "error:edar_rl.pipeline is deprecated:DeprecationWarning", "-c"]
-        subprocess.run([*strict, code], check=True)
-        old = subprocess.run([*strict, f"{code}; import edar_rl.pipeline"], capture_output=True, text=True)
-        assert old.returncode != 0 and "DeprecationWarning: edar_rl.pipeline is deprecated" in old.stderr
+        run = subprocess.run([*strict, code], capture_output=True, text=True)
+        assert run.stdout.strip() == "new paths imported", run.stderr  # the new paths raised no deprecation
+        assert run.returncode != 0 and "DeprecationWarning: edar_rl.pipeline is deprecated" in run.stderr

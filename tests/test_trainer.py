@@ -17,8 +17,14 @@ class _Killed(Exception):
     """Stands for SIGKILL: the loop stops between two steps, nothing after it runs."""
 
 
-def _run(out_dir, *, steps: int = 12, kill_at: int | None = None, **kwargs) -> nn.Module:
+def _run(out_dir, **kwargs) -> nn.Module:
     """A noisy regression whose every step uses the data generator and torch's global RNG (dropout)."""
+    trainer = _trainer(out_dir, **kwargs)
+    trainer.train()
+    return trainer.model
+
+
+def _trainer(out_dir, *, steps: int = 12, kill_at: int | None = None, **kwargs) -> Trainer:
     torch.manual_seed(0)
     model = nn.Sequential(nn.Linear(3, 16), nn.Dropout(0.3), nn.Linear(16, 1))
     optim = torch.optim.Adam(model.parameters(), lr=1e-2)
@@ -35,9 +41,8 @@ def _run(out_dir, *, steps: int = 12, kill_at: int | None = None, **kwargs) -> n
     def loss_fn(x: torch.Tensor) -> dict[str, torch.Tensor]:
         return {"loss_mse": (model(x).squeeze(-1) - x.sum(-1)).pow(2).mean(), "x_mean": x.mean()}
 
-    Trainer(model=model, loss_fn=loss_fn, optimizer=optim, scheduler=sched, next_batch=next_batch, steps=steps,
-            out_dir=out_dir, generators={"data": gen}, grad_clip=1.0, progress=False, **kwargs).train()
-    return model
+    return Trainer(model=model, loss_fn=loss_fn, optimizer=optim, scheduler=sched, next_batch=next_batch, steps=steps,
+                   out_dir=out_dir, generators={"data": gen}, grad_clip=1.0, progress=False, **kwargs)
 
 
 class TestTrainer:
@@ -104,6 +109,35 @@ class TestTrainer:
         assert modes == [(2, False), (4, False)] and last["eval/score"] == 4.0
         assert read_scalars(tmp_path)["eval/score"] == [(2, 2.0), (4, 4.0)]
         assert last["train/lr"] == 0.1  # no scheduler: the optimiser's rate
+
+    def test_killed_and_resumed_average_equals_uninterrupted(self, tmp_path):
+        straight = _trainer(tmp_path / "straight", checkpoint_every=4, ema_decay=0.9)
+        straight.train()
+        with pytest.raises(_Killed):
+            _trainer(tmp_path / "killed", checkpoint_every=4, kill_at=7, ema_decay=0.9).train()
+        resumed = _trainer(tmp_path / "killed", checkpoint_every=4, ema_decay=0.9)
+        resumed.train()
+        assert resumed.trained_model is resumed.ema.module and int(resumed.ema.n_averaged) == 12
+        for (k, a), b in zip(straight.ema.state_dict().items(), resumed.ema.state_dict().values()):
+            assert torch.equal(a, b), k
+        assert not torch.equal(straight.trained_model[0].weight, straight.model[0].weight)  # not the last iterate
+        assert not straight.trained_model.training
+
+    def test_a_resume_with_another_ema_setting_is_refused(self, tmp_path):
+        from edar_rl.checkpoint import CheckpointError
+
+        _run(tmp_path / "with", steps=2, ema_decay=0.9)
+        with pytest.raises(CheckpointError, match="saved with a weight average .* this run is without one"):
+            _run(tmp_path / "with", steps=4)
+        _run(tmp_path / "without", steps=2)
+        with pytest.raises(CheckpointError, match="saved without a weight average .* this run is with one"):
+            _run(tmp_path / "without", steps=4, ema_decay=0.9)
+
+    def test_no_average_with_fsdp(self, tmp_path):
+        from edar_rl.distributed import DistributedContext
+
+        with pytest.raises(ValueError, match="ema_decay is not supported with distributed=fsdp"):
+            _trainer(tmp_path, ema_decay=0.9, distributed=DistributedContext(strategy="fsdp"))
 
     def test_bad_arguments(self, tmp_path):
         with pytest.raises(ValueError, match="log_every and checkpoint_every must be >= 1"):

@@ -58,10 +58,26 @@ class TestSequenceGenerator:
         digest = hashlib.sha256(json.dumps([[s, list(q)] for s, q in seqs]).encode()).hexdigest()
         assert digest == GOLDEN_SHA256
 
-    @pytest.mark.slow
     def test_generator_reproduces_the_table(self):
-        # About a minute of CPU: the rejection sampler draws millions of permutations.
-        assert generate_sequences(1000) == get_sequences(1000)
+        # The generator draws every initial state's chains from its own RandomState, then shuffles the
+        # 1000 pairs once: regenerating a spread of 12 of the 192 states (all of them is a minute of
+        # rejection sampling) and undoing the shuffle checks its draws, its per-state counts and its
+        # shuffle against the golden table.
+        from edar_rl.eval.calvin_chains import _chains_for_state
+
+        table = get_sequences(1000)
+        order = np.arange(1000)
+        np.random.RandomState(0).shuffle(order)  # the legacy shuffle draws the same for a list and an array
+        unshuffled = [None] * 1000
+        for position, origin in enumerate(order):
+            unshuffled[origin] = table[position]
+        states = initial_states()
+        counts = [len(part) for part in np.array_split(np.arange(1000), len(states))]
+        for i in range(0, len(states), 16):
+            start = sum(counts[:i])
+            expected = [(states[i], seq) for seq in _chains_for_state(states[i], counts[i], i)]
+            assert unshuffled[start : start + counts[i]] == expected, i
+        assert generate_sequences(5) == generate_sequences(5) and len(generate_sequences(5)) == 5
 
     def test_encode_roundtrip(self):
         chains = get_sequences(1000)[:20]
