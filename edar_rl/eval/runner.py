@@ -546,10 +546,17 @@ def _init_ray(num_workers: int, address: str | None) -> None:
         # Ray starts its workers at niceness 15 (its default `worker_niceness`), so beside any other busy
         # process they get a few percent of a core: a toy Meta-World episode took 102 s instead of 5.5 s
         # beside one training job. The episodes are the work here, as the process backend's workers are: nice 0,
-        # unless the user set RAY_worker_niceness.
-        os.environ.setdefault("RAY_worker_niceness", "0")
-        # a local instance with one CPU per worker: Ray schedules one episode per CPU
-        ray.init(num_cpus=max(num_workers, 1), include_dashboard=False)
+        # unless the user set RAY_worker_niceness. Ray reads it when it starts its raylet, inside ray.init: the
+        # variable is the caller's again afterwards (processes it starts later are not made nice-0 Ray users).
+        ours = "RAY_worker_niceness" not in os.environ
+        if ours:
+            os.environ["RAY_worker_niceness"] = "0"
+        try:
+            # a local instance with one CPU per worker: Ray schedules one episode per CPU
+            ray.init(num_cpus=max(num_workers, 1), include_dashboard=False)
+        finally:
+            if ours:
+                os.environ.pop("RAY_worker_niceness", None)
 
 
 def _run_ray(todo, job, num_workers, timeout, max_retries, finish, fail, address=None) -> None:

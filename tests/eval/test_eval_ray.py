@@ -77,6 +77,7 @@ import os, ray
 from edar_rl.eval.runner import _init_ray
 _init_ray(1, None)
 print("niceness", ray.get(ray.remote(num_cpus=1)(lambda: os.nice(0)).remote()))
+print("left in the environment:", os.environ.get("RAY_worker_niceness"))
 ray.shutdown()
 """
 
@@ -90,3 +91,4 @@ def test_a_local_instance_runs_its_episodes_at_the_callers_priority():
     assert proc.returncode == 0, proc.stderr[-3000:]
     reported = [line.split()[1] for line in proc.stdout.splitlines() if line.startswith("niceness ")]
     assert reported == [str(os.nice(0))], proc.stdout[-2000:]  # whole values: "1" is no match for "15"
+    assert "left in the environment: None" in proc.stdout  # the caller's environment is as it was
