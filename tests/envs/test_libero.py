@@ -164,15 +164,22 @@ class TestRealLibero:
                 states.append(np.asarray(env.robosuite_env.sim.get_state().flatten()))
             return fixtures, np.stack(states)
 
+        def global_rng():  # the whole state: the key, the position in it and the cached Gaussian
+            _, key, pos, has_gauss, gauss = np.random.get_state()
+            return key.tobytes(), pos, has_gauss, gauss
+
+        np.random.seed(7)
+        built_from = global_rng()
         env = LiberoEnv("libero_spatial", 6, camera_names=("agentview",), image_size=32)
+        assert global_rng() == built_from  # building it draws nothing either
         try:
             first = episode(env, 1)
             episode(env, 0)
             np.random.seed(999)
-            before = np.random.get_state()[1].copy()
+            before = global_rng()
             again = episode(env, 1)
             # the caller's global RNG is where it was: a reset no longer draws from it
-            np.testing.assert_array_equal(np.random.get_state()[1], before)
+            assert global_rng() == before
         finally:
             env.close()
         np.testing.assert_array_equal(again[0], first[0])

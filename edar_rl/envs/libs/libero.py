@@ -290,19 +290,24 @@ class LiberoEnv(SimulatorLayout, _TorchRLLiberoEnv):
         self.image_size = int(image_size)
         self.render = True  # always an image entry (see the module docstring)
         self.render_images = True
-        super().__init__(
-            task_suite,
-            task_id,
-            camera_height=self.image_size,
-            camera_width=self.image_size,
-            camera=cams[0],
-            wrist_camera=cams[1] if len(cams) > 1 else None,
-            flip_image=True,
-            max_episode_steps=int(max_episode_steps),
-            settle_steps=int(settle_steps),
-            init_state_mode="cycle",
-            **kwargs,
-        )
+        # building the env resets it once (for its specs), and LIBERO's samplers draw that reset's fixtures
+        # from NumPy's global RNG: placed here as initial state 0's are, the caller's draws stay where they were
+        placement = (contextlib.nullcontext() if fixture_placement == "global_rng"
+                     else fixtures_placed_by_init_state(0))
+        with placement:
+            super().__init__(
+                task_suite,
+                task_id,
+                camera_height=self.image_size,
+                camera_width=self.image_size,
+                camera=cams[0],
+                wrist_camera=cams[1] if len(cams) > 1 else None,
+                flip_image=True,
+                max_episode_steps=int(max_episode_steps),
+                settle_steps=int(settle_steps),
+                init_state_mode="cycle",
+                **kwargs,
+            )
 
     def _build_env(self, task_suite, task_id, camera_height, camera_width, env_kwargs):  # type: ignore[override]
         if self.init_states is None:
