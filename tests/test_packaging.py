@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import shutil
 import subprocess
 import sys
@@ -68,7 +69,10 @@ def test_torch_range_and_the_api_its_lower_end_must_have():
     assert spec == "torch>=2.11,<2.14", spec
     version = tuple(int(x) for x in torch.__version__.split("+")[0].split(".")[:2])
     assert (2, 11) <= version < (2, 14), torch.__version__
-    assert 'pip install -q "torch==2.13.0"' in (ROOT / "run.sh").read_text()  # the CPU pin stays on the pip line
+    # the CPU pin stays on the pip line that installs the project, in each of run.sh's environments
+    installs = [line for line in (ROOT / "run.sh").read_text().splitlines() if "pip install" in line and " -e " in line]
+    assert len(installs) == 3 and all(re.search(r'pip install -q (--[\w-]+ )*"torch==2\.13\.0" -e ', line)
+                                      for line in installs), installs
     for module, names in {
         "torch._inductor": ["aoti_compile_and_package", "aoti_load_package"],
         "torch.export": ["export"],
