@@ -4,7 +4,8 @@ Diffusion Policy (Chi et al., 2023) and openpi's ``TrainConfig.ema_decay`` evalu
 weights rather than the last iterate: a flow/diffusion loss is a noisy per-step estimate (a random
 time and a random ``Z_0`` per sample), so the last iterate carries the last few hundred steps'
 noise. The paper does not say it uses one; here it is an option of stage 2 and of the MLP peer
-(``policy_optim.ema_decay``), off by default.
+(``policy_optim.ema_decay``), off by default. Measured (``benchmarks/RESULTS.md`` §7f, images, 10 000 steps):
+under stage 2's cosine schedule the average lies within 0.8% of the last iterate and scores like it.
 
 The average is :class:`torch.optim.swa_utils.AveragedModel` (a copy of the model whose parameters
 and buffers are updated after each optimiser step) with Diffusion Policy's warm-up of the decay:

@@ -133,14 +133,14 @@ def load_training_state(
             f"Training state in {path} was saved from a different model configuration; "
             f"use a fresh output directory or the original config."
         )
-    model.load_state_dict(model_sd)
     averaged_sd = {k[len(_AVERAGED) + 1 :]: v for k, v in tensors.items() if k.startswith(f"{_AVERAGED}/")}
-    if bool(averaged_sd) != (averaged is not None):
+    if bool(averaged_sd) != (averaged is not None):  # checked before anything is loaded
         saved, now = ("with", "without") if averaged_sd else ("without", "with")
         raise CheckpointError(
             f"Training state in {path} was saved {saved} a weight average (ema_decay) and this run is {now} one; "
             f"resume with the run's own ema_decay, or use a fresh output directory."
         )
+    model.load_state_dict(model_sd)
     if averaged is not None:
         averaged.load_state_dict(averaged_sd)
     optimizer.load_state_dict(_unflatten_optimizer(tensors, info["optimizer"]))
