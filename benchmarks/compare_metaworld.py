@@ -203,6 +203,7 @@ def train_mlp(cfg, *, hidden_dim: int, depth: int) -> dict[str, Any]:
 
     from edar_rl.context import ContextSpec
     from edar_rl.data.training_batches import make_chunk_dataset
+    from edar_rl.recipes.utils import ema_decay
     from edar_rl.trainer import seed_everything
     from edar_rl.trainer import train_mlp as _train_mlp
 
@@ -216,7 +217,7 @@ def train_mlp(cfg, *, hidden_dim: int, depth: int) -> dict[str, Any]:
                       n_exec=int(cfg.policy.n_exec),
                       steps=int(o.steps), batch_size=int(o.batch_size), lr=float(o.lr), final_lr=float(o.final_lr),
                       betas=tuple(o.betas), weight_decay=float(o.weight_decay), seed=int(cfg.seed),
-                      ema_decay=o.get("ema_decay"),
+                      ema_decay=ema_decay(o),
                       **OmegaConf.to_container(cfg.logger, resolve=True))  # log_every, checkpoint_every, ...
 
 

@@ -27,7 +27,12 @@ EMA_WARMUP_POWER = 0.75
 
 def ema_decay_at(update: int, max_decay: float) -> float:
     """The decay applied at the ``update``-th average (0-based): ``min(max_decay, 1 - (1 + update) ** -0.75)``."""
-    return min(float(max_decay), 1.0 - (1.0 + float(update)) ** -EMA_WARMUP_POWER)
+    return float(_decay(torch.tensor(int(update)), float(max_decay)))
+
+
+def _decay(num_averaged: torch.Tensor, max_decay: float) -> torch.Tensor:
+    # on the counter's device, in float64: reading the counter back to the host would wait for the GPU every step
+    return (1.0 - (1.0 + num_averaged.double()) ** -EMA_WARMUP_POWER).clamp(max=max_decay)
 
 
 def make_ema(model: nn.Module, decay: float) -> AveragedModel:
@@ -51,6 +56,7 @@ def make_ema(model: nn.Module, decay: float) -> AveragedModel:
         if not averaged[0].is_floating_point():
             torch._foreach_copy_(averaged, current)
             return
-        torch._foreach_lerp_(averaged, current, 1.0 - ema_decay_at(int(num_averaged), max_decay))
+        weight = (1.0 - _decay(num_averaged, max_decay)).to(averaged[0].dtype)
+        torch._foreach_lerp_(averaged, current, weight)
 
     return AveragedModel(model, multi_avg_fn=average, use_buffers=True)

@@ -249,6 +249,9 @@ class Trainer:
             raise ValueError(f"steps must be >= 0, got {steps}.")
         if log_every < 1 or checkpoint_every < 1:
             raise ValueError(f"log_every and checkpoint_every must be >= 1, got {log_every} and {checkpoint_every}.")
+        if ema_decay is not None and distributed is not None and distributed.strategy == "fsdp":
+            raise ValueError("ema_decay is not supported with distributed=fsdp (each rank holds a shard of the "
+                             "weights); use distributed=ddp or one process, or leave ema_decay unset.")
         self.model, self.loss_fn, self.optimizer, self.scheduler = model, loss_fn, optimizer, scheduler
         self.next_batch, self.steps, self.out_dir = next_batch, int(steps), Path(out_dir)
         self.generators = dict(generators or {})
@@ -269,9 +272,6 @@ class Trainer:
         self.precision = resolve_precision(precision, self.device)
         self.compile = resolve_training_compile(compile, self.device)
         self._forward = maybe_compile(self.loss_fn, enabled=self.compile)
-        if ema_decay is not None and distributed is not None and distributed.strategy == "fsdp":
-            raise ValueError("ema_decay is not supported with distributed=fsdp (each rank holds a shard of the "
-                             "weights); use distributed=ddp or one process, or leave ema_decay unset.")
         #: the weight average (:func:`edar_rl.ema.make_ema`), ``None`` without ``ema_decay``
         self.ema = None
         if ema_decay is not None:
@@ -821,6 +821,7 @@ def train_mlp(
         seed=int(seed), device=device, ema_decay=ema_decay,
     )
     last = trainer.train()
+
     def save_agent(module: nn.Module, folder: str) -> None:
         MLPAgent(module, None, context=context, normalization=dataset.normalizer, instruction=instruction,
                  n_exec=int(n_exec), chunk_size=dataset.chunk_size, action_dim=action_dim).save_pretrained(out_dir / folder)
