@@ -2,8 +2,10 @@
 # One entry point that sets itself up: `./run.sh demo` runs the main job, `./run.sh test` the test suite.
 # It creates .venv inside the checkout on first use (or when pyproject.toml changes) and installs the
 # project with the pins measured on CPU machines (torch==2.13.0 on the same pip line as the rest, so pip
-# never pulls a multi-GB CUDA build). `--no-compile`: pip would byte-compile all ~20 000 installed .py
-# files (about 5 ms of CPU each here); Python compiles the few thousand it imports on first use instead.
+# never pulls a multi-GB CUDA build). pip byte-compiles what it installs: under PYTHONDONTWRITEBYTECODE=1
+# (set on our machines) Python never caches what it compiles, so without pip's .pyc files every fresh
+# process (test subprocesses, evaluation workers, torchrun ranks) recompiled the ~2 800 modules it
+# imports: +16.7 s of CPU per process, measured here; pip's byte-compiling costs that once.
 set -euo pipefail
 cd "$(dirname "$0")"
 
@@ -32,7 +34,7 @@ setup() {
     echo "[run.sh] setting up .venv (first run takes a few minutes)" >&2
     [ -x .venv/bin/python ] || "$PYTHON" -m venv .venv
     .venv/bin/python -m pip install -q --upgrade pip
-    .venv/bin/python -m pip install -q --no-compile "torch==2.13.0" -e ".[${EXTRAS}]"
+    .venv/bin/python -m pip install -q "torch==2.13.0" -e ".[${EXTRAS}]"
     echo "$stamp_want" > .venv/.edar-stamp
   fi
 }
@@ -47,7 +49,7 @@ setup_libero() {
     echo "[run.sh] setting up .venv-libero (LIBERO and its assets: a few minutes)" >&2
     [ -x .venv-libero/bin/python ] || "$PYTHON" -m venv .venv-libero
     .venv-libero/bin/python -m pip install -q --upgrade pip
-    .venv-libero/bin/python -m pip install -q --no-compile "torch==2.13.0" -e ".[libero,test]"
+    .venv-libero/bin/python -m pip install -q "torch==2.13.0" -e ".[libero,test]"
     echo "$stamp_want" > .venv-libero/.edar-stamp
   fi
 }
@@ -60,7 +62,7 @@ setup_docs() {
   [ -f .venv/.edar-docs-stamp ] && stamp_have=$(cat .venv/.edar-docs-stamp)
   if [ "$stamp_want" != "$stamp_have" ]; then
     echo "[run.sh] installing the docs extra into .venv" >&2
-    .venv/bin/python -m pip install -q --no-compile "torch==2.13.0" -e ".[${EXTRAS},docs]"
+    .venv/bin/python -m pip install -q "torch==2.13.0" -e ".[${EXTRAS},docs]"
     echo "$stamp_want" > .venv/.edar-docs-stamp
   fi
 }
