@@ -38,7 +38,8 @@ def _decay(num_averaged: torch.Tensor, max_decay: float) -> torch.Tensor:
 def make_ema(model: nn.Module, decay: float) -> AveragedModel:
     """An :class:`~torch.optim.swa_utils.AveragedModel` of ``model`` (parameters and buffers) with the warm-up.
 
-    Call ``ema.update_parameters(model)`` after each optimiser step; ``ema.module`` is the averaged copy.
+    Call ``ema.update_parameters(model)`` after each optimiser step; ``ema.module`` is the averaged copy,
+    ``ema.max_decay`` the cap.
 
     Raises:
         ValueError: ``decay`` outside ``(0, 1)``.
@@ -59,4 +60,6 @@ def make_ema(model: nn.Module, decay: float) -> AveragedModel:
         weight = (1.0 - _decay(num_averaged, max_decay)).to(averaged[0].dtype)
         torch._foreach_lerp_(averaged, current, weight)
 
-    return AveragedModel(model, multi_avg_fn=average, use_buffers=True)
+    ema = AveragedModel(model, multi_avg_fn=average, use_buffers=True)
+    ema.max_decay = max_decay  # the cap travels with the average: a resume with another one is refused
+    return ema

@@ -96,6 +96,8 @@ def save_training_state(
             "scheduler": scheduler.state_dict() if scheduler is not None else None,
             "generators": sorted(generators or {}),
             "extra": extra or {},
+            # the average's cap (edar_rl.ema): the same weights averaged under another cap are another run
+            "ema_decay": getattr(averaged, "max_decay", None),
         },
     )
     return path
@@ -116,7 +118,7 @@ def load_training_state(
 
     Raises:
         CheckpointError: the state is incomplete, corrupted, or from a different model, or it was
-            saved with a weight average and the run has none (or the reverse).
+            saved with a weight average and the run has none (or the reverse, or another ``ema_decay``).
     """
     path = Path(path)
     if not (path / _JSON).exists() or not (path / _TENSORS).exists():
@@ -139,6 +141,12 @@ def load_training_state(
         raise CheckpointError(
             f"Training state in {path} was saved {saved} a weight average (ema_decay) and this run is {now} one; "
             f"resume with the run's own ema_decay, or use a fresh output directory."
+        )
+    saved_decay, decay = info.get("ema_decay"), getattr(averaged, "max_decay", None)
+    if saved_decay is not None and decay is not None and float(saved_decay) != float(decay):
+        raise CheckpointError(
+            f"Training state in {path} was saved with ema_decay={saved_decay} and this run asks for {decay}; "
+            f"resume with ema_decay={saved_decay}, or use a fresh output directory."
         )
     model.load_state_dict(model_sd)
     if averaged is not None:

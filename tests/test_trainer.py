@@ -132,6 +132,9 @@ class TestTrainer:
         _run(tmp_path / "without", steps=2)
         with pytest.raises(CheckpointError, match="saved without a weight average .* this run is with one"):
             _run(tmp_path / "without", steps=4, ema_decay=0.9)
+        with pytest.raises(CheckpointError, match=r"saved with ema_decay=0.9 and this run asks for 0.99; resume"):
+            _run(tmp_path / "with", steps=4, ema_decay=0.99)
+        _run(tmp_path / "with", steps=4, ema_decay=0.9)  # its own cap resumes
 
     def test_no_average_with_fsdp(self, tmp_path):
         from edar_rl.distributed import DistributedContext
