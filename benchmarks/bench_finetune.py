@@ -281,12 +281,13 @@ def _run_all(a: argparse.Namespace, agent_dir: Path, data_dir: Path, work: Path)
         for task, method, seed in tqdm(todo, desc="runs", unit="run", disable=not todo):
             rl_run(a, agent_dir, data_dir, task, method, seed, work, agent=agent)
         return
-    import multiprocessing as mp
-    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+    from concurrent.futures import FIRST_COMPLETED, wait
+
+    from edar_rl.child_processes import spawn_process_pool
 
     pending, running = list(todo), {}
     finished = {(t, m, s) for t in a.tasks for m in a.rl_methods for s in a.seeds} - set(todo)
-    with ProcessPoolExecutor(max_workers=a.jobs, mp_context=mp.get_context("spawn")) as pool, \
+    with spawn_process_pool(a.jobs) as pool, \
             tqdm(total=len(todo), desc=f"runs ({a.jobs} jobs)", unit="run") as bar:
         while pending or running:
             ready = [i for i in pending if all((i[0], m, i[2]) in finished for m in _depends_on(i[1], a.rl_methods))]

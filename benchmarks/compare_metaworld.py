@@ -62,7 +62,7 @@ import os
 import sys
 import time
 from collections.abc import Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import as_completed
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -74,6 +74,7 @@ if __package__ in (None, ""):  # run as a script: make `benchmarks.` importable
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from edar_rl.agent import MLPAgent  # noqa: E402 - the peer's agent, re-exported for the harness's users
+from edar_rl.child_processes import spawn_process_pool  # noqa: E402
 from edar_rl.policies.mlp import MLPChunkPolicy  # noqa: E402
 
 __all__ = [
@@ -409,9 +410,7 @@ def _run_cells(plan: _Plan, cells: list[tuple[str, int]], jobs: int) -> list[dic
         if c not in todo:
             logger.info("cell %s seed %d: done, skipped", *c)
     if jobs > 1 and len(todo) > 1:
-        import multiprocessing as mp
-
-        with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as pool, \
+        with spawn_process_pool(jobs) as pool, \
                 tqdm(total=len(todo), desc=f"train ({jobs} jobs)", unit="cell") as bar:
             futures = {pool.submit(_train_cell, plan, v, s): (v, s) for v, s in todo}
             for fut in as_completed(futures):

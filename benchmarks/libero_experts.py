@@ -25,18 +25,18 @@ from __future__ import annotations
 
 import argparse
 import json
-import multiprocessing as mp
 import os
 import platform
 import subprocess
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import as_completed
 from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np
 
+from edar_rl.child_processes import spawn_process_pool
 from edar_rl.eval.runner import EpisodeLog
 
 #: Issue 31's bar: mean success over a suite's tasks, success on every task, LIBERO-10 tasks at the suite bar.
@@ -157,8 +157,7 @@ def run_units(units: list[tuple[str, int, list[int]]], workers: int, log: Path |
             for unit in units:
                 keep(run_task(*unit))
         else:
-            # spawn, not fork: MuJoCo's GL state and torch's threads do not survive a fork
-            with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
+            with spawn_process_pool(workers) as pool:
                 for future in as_completed([pool.submit(run_task, *u) for u in units]):
                     keep(future.result())
     return rows

@@ -208,8 +208,10 @@ class _WorkerState:
 
 
 def _worker_main(worker_id: int, job: _Job, inbox, outbox) -> None:
+    from edar_rl.child_processes import exit_with_parent
     from edar_rl.devices import assign_worker_gpu
 
+    exit_with_parent()  # a killed parent's workers would stay blocked on their inboxes
     torch.set_num_threads(1)  # one core per worker: N workers must not oversubscribe N cores
     assign_worker_gpu(worker_id)  # several GPUs: "cuda" in this worker is GPU worker_id % count
     state = _WorkerState(job)
