@@ -16,8 +16,9 @@ import os
 import signal
 import sys
 from concurrent.futures import ProcessPoolExecutor
+from multiprocessing.managers import SyncManager
 
-__all__ = ["exit_with_parent", "spawn_process_pool"]
+__all__ = ["exit_with_parent", "spawn_process_pool", "spawn_sync_manager"]
 
 logger = logging.getLogger(__name__)
 
@@ -51,3 +52,11 @@ def spawn_process_pool(max_workers: int) -> ProcessPoolExecutor:
     """
     return ProcessPoolExecutor(max_workers=max_workers, mp_context=mp.get_context("spawn"),
                                initializer=exit_with_parent)
+
+
+def spawn_sync_manager() -> SyncManager:
+    """A started ``spawn`` :class:`~multiprocessing.managers.SyncManager` (``ctx.Manager()``) whose server
+    process ends with this process; use it as a context manager to shut it down."""
+    manager = SyncManager(ctx=mp.get_context("spawn"))
+    manager.start(exit_with_parent)
+    return manager

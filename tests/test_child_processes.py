@@ -17,15 +17,11 @@ PARENT = """
 import os, sys, time
 from concurrent.futures import ProcessPoolExecutor
 import multiprocessing as mp
-from edar_rl.child_processes import spawn_process_pool
+from edar_rl.child_processes import spawn_process_pool, spawn_sync_manager
 
 if __name__ == "__main__":
     if sys.argv[1] == "manager":  # the demo collection's queue server (edar_rl.data.collect)
-        from multiprocessing.managers import SyncManager
-        from edar_rl.child_processes import exit_with_parent
-
-        manager = SyncManager(ctx=mp.get_context("spawn"))
-        manager.start(exit_with_parent)
+        manager = spawn_sync_manager()  # held: a collected manager shuts its server down
         print(manager._process.pid, flush=True)
     else:
         pool = (ProcessPoolExecutor(1, mp_context=mp.get_context("spawn")) if sys.argv[1] == "plain"

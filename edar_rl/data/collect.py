@@ -50,7 +50,7 @@ import torch
 from tensordict import TensorDict
 from torchrl.envs.utils import step_mdp
 
-from edar_rl.child_processes import exit_with_parent
+from edar_rl.child_processes import exit_with_parent, spawn_sync_manager
 from edar_rl.data.demo_noise import TeleopNoise
 from edar_rl.data.format import DatasetWriter, EdarDataset, merge_datasets
 from edar_rl.errors import UserFileExistsError, UserValueError
@@ -375,12 +375,8 @@ def collect_sharded(
             for t in todo:
                 results.append(collect_task(t, cfg, shard[t], _Bar()))
         else:
-            from multiprocessing.managers import SyncManager
-
             ctx = mp.get_context("spawn")  # MuJoCo's GL contexts do not survive fork
-            manager = SyncManager(ctx=ctx)  # ctx.Manager(), with its server process ending with this one too
-            manager.start(exit_with_parent)
-            with manager:
+            with spawn_sync_manager() as manager:
                 q = manager.Queue()
                 with ctx.Pool(min(num_workers, len(todo)), initializer=exit_with_parent) as pool:
                     pending = [pool.apply_async(collect_task, (t, cfg, shard[t], q)) for t in todo]
