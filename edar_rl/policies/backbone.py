@@ -36,7 +36,10 @@ Token sequence (RMSNorm pre-norm blocks shared with EDAR, :mod:`edar_rl.modules.
   get a per-sample shift, scale and gate from ``c = time + Pool(observation)``, where ``Pool`` is
   an MLP over the concatenated raw conditions (flattened visual tokens, state, instruction: the
   input of the MLP peer, :class:`~edar_rl.policies.mlp.MLPChunkPolicy`), and the output norm a
-  shift and scale. The modulation layers start at zero, so the untrained field is the
+  shift and scale. ``Pool`` is two layers as wide as the backbone by default; ``pool_hidden_dim`` /
+  ``pool_layers`` widen and deepen it (``pool_hidden_dim=256, pool_layers=4`` is the MLP peer's trunk
+  of three 256-wide hidden layers), an option for conditions wider than the backbone (image tokens:
+  ``N * D`` in the hundreds). The modulation layers start at zero, so the untrained field is the
   ``"tokens"`` one (gates enter as ``1 + g``, not DiT's zero gates: the block starts as a plain
   block, not as the identity). The condition prefix is not modulated, so the prefix cache holds.
   Checkpoints saved before the option existed are ``"tokens"``.
@@ -95,6 +98,9 @@ class FlowBackboneConfig:
         conditioning: ``"tokens"`` (attention to the condition prefix only) or ``"adaln"`` (plus an
             adaLN modulation of the time and action tokens by ``time + Pool(observation)``; needs
             ``attention="prefix"``). See the module docstring.
+        pool_hidden_dim: hidden width of ``Pool`` (``"adaln"``); 0 (default) is ``hidden_dim``.
+        pool_layers: linear layers of ``Pool`` (SiLU between them), >= 2; the last maps to ``hidden_dim``.
+            The defaults ``(0, 2)`` are the layout of checkpoints saved before these fields existed.
     """
 
     num_tokens: int
@@ -109,6 +115,8 @@ class FlowBackboneConfig:
     ffn_ratio: int = 4
     attention: AttentionLayout = "prefix"
     conditioning: Conditioning = "tokens"
+    pool_hidden_dim: int = 0
+    pool_layers: int = 2
 
     def __post_init__(self) -> None:
         if self.attention not in _LAYOUTS:
@@ -119,6 +127,12 @@ class FlowBackboneConfig:
             # with "full" the condition tokens share the sequence with the modulated suffix
             raise ValueError("conditioning='adaln' modulates the suffix of the 'prefix' layout; "
                              "use attention='prefix' with it.")
+        if self.pool_hidden_dim < 0 or self.pool_layers < 2:
+            raise ValueError(f"pool_hidden_dim must be >= 0 (0: hidden_dim) and pool_layers >= 2, got "
+                             f"{self.pool_hidden_dim} and {self.pool_layers}.")
+        if (self.pool_hidden_dim or self.pool_layers != 2) and self.conditioning != "adaln":
+            raise ValueError("pool_hidden_dim / pool_layers size the adaLN pool; set conditioning='adaln' "
+                             "or leave them at 0 / 2.")
         if self.num_tokens < 1 or self.token_dim < 1:
             raise ValueError(
                 f"num_tokens and token_dim must be >= 1, got {self.num_tokens} and {self.token_dim}."
@@ -203,6 +217,15 @@ def timestep_embedding(tau: torch.Tensor, dim: int, max_period: float = 10_000.0
     return emb.to(tau.dtype)
 
 
+def _pool_mlp(n_in: int, hidden: int, n_out: int, layers: int) -> nn.Sequential:
+    # Linear, SiLU, ..., Linear: the (0, 2) default builds the same modules (and state-dict keys) as before.
+    widths = [n_in, *[hidden] * (layers - 1), n_out]
+    modules: list[nn.Module] = []
+    for i, (a, b) in enumerate(zip(widths[:-1], widths[1:])):
+        modules += [nn.Linear(a, b)] + ([nn.SiLU()] if i < layers - 1 else [])
+    return nn.Sequential(*modules)
+
+
 class FlowTransformer(nn.Module):
     """Velocity field ``v_psi(Z_tau, tau, c)`` over action tokens.
 
@@ -249,7 +272,7 @@ class FlowTransformer(nn.Module):
         self.pool = self.modulation = self.out_modulation = None
         if config.conditioning == "adaln":
             if config.pooled_dim:
-                self.pool = nn.Sequential(nn.Linear(config.pooled_dim, d), nn.SiLU(), nn.Linear(d, d))
+                self.pool = _pool_mlp(config.pooled_dim, config.pool_hidden_dim or d, d, config.pool_layers)
             # per block: shift, scale, gate of attention and FFN; the output norm: shift, scale
             self.modulation = nn.ModuleList(nn.Linear(d, 6 * d) for _ in range(config.depth))
             self.out_modulation = nn.Linear(d, 2 * d)

@@ -167,6 +167,25 @@ class TestFlowTransformer:
         assert unconditional.pool is None  # time alone modulates
         assert unconditional(torch.randn(2, K, D_LAT), torch.rand(2)).shape == (2, K, D_LAT)
 
+    def test_pool_size_option_and_old_configs(self):
+        default = FlowTransformer(_cfg(conditioning="adaln"))
+        # a config.json from before the fields existed builds the same two-layer pool, same keys
+        old = {k: v for k, v in _cfg(conditioning="adaln").to_dict().items() if not k.startswith("pool_")}
+        assert FlowBackboneConfig.from_dict(old) == _cfg(conditioning="adaln")
+        assert [k for k in default.state_dict() if k.startswith("pool.")] == ["pool.0.weight", "pool.0.bias",
+                                                                             "pool.2.weight", "pool.2.bias"]
+        wide = FlowTransformer(_cfg(conditioning="adaln", pool_hidden_dim=48, pool_layers=4))
+        linears = [m for m in wide.pool if isinstance(m, torch.nn.Linear)]
+        assert [(m.in_features, m.out_features) for m in linears] == [
+            (N * D + S + E, 48), (48, 48), (48, 48), (48, wide.config.hidden_dim)]
+        assert sum(isinstance(m, torch.nn.SiLU) for m in wide.pool) == 3  # none after the last layer
+        args = [torch.randn(3, K, D_LAT), torch.rand(3), torch.randn(3, N, D), torch.randn(3, S), torch.randn(3, E)]
+        assert wide(*args).shape == (3, K, D_LAT)
+        with pytest.raises(ValueError, match="pool_layers >= 2"):
+            _cfg(conditioning="adaln", pool_layers=1)
+        with pytest.raises(ValueError, match="set conditioning='adaln'"):
+            _cfg(pool_hidden_dim=64)
+
     def test_shapes_and_zero_init(self):
         net = FlowTransformer(_cfg())
         v = net(torch.randn(2, K, D_LAT), torch.rand(2), torch.randn(2, N, D), torch.randn(2, S), torch.randn(2, E))

@@ -6,7 +6,7 @@ attention: prefix          # prefix: conditions encoded once per sample (pi0/Smo
 conditioning: tokens       # tokens: action tokens read the observation by attention | adaln: plus adaLN on time + pooled observation
 n_exec: 8                  # actions executed per chunk (paper: 8 of 16)
 stats_samples: 4096        # training chunks the target's normalisation statistics are fitted on
-backbone: {}               # size overrides of the preset, e.g. {hidden_dim: 64, depth: 3}
+backbone: {}               # size overrides of the preset, e.g. {hidden_dim: 64, depth: 3}; adaln pool: pool_hidden_dim, pool_layers
 target_statistics: per_dimension  # per_dimension | per_coordinate (one mean/std per latent token and dim)
 time_sampling: uniform     # uniform (the paper's) | beta (pi0's Beta(1.5, 1), weighted toward noise)
 instruction:
