@@ -218,7 +218,7 @@ def train_mlp(cfg, *, hidden_dim: int, depth: int) -> dict[str, Any]:
                       n_exec=int(cfg.policy.n_exec),
                       steps=int(o.steps), batch_size=int(o.batch_size), lr=float(o.lr), final_lr=float(o.final_lr),
                       betas=tuple(o.betas), weight_decay=float(o.weight_decay), seed=int(cfg.seed),
-                      ema_decay=ema_decay(o),
+                      ema_decay=ema_decay(o), state_noise=float(o.get("state_noise", 0.0)),
                       **OmegaConf.to_container(cfg.logger, resolve=True))  # log_every, checkpoint_every, ...
 
 

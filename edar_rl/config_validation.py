@@ -263,6 +263,7 @@ RANGES: tuple[tuple[str, _Range], ...] = (
     ("*optim.critic_lr", _POS),
     ("*optim.final_lr", _NONNEG),
     ("*optim.weight_decay", _NONNEG),
+    ("policy_optim.state_noise", _NONNEG),
     ("data.chunk_size", _POS_INT),
     ("*episodes_per_task", _POS_INT),
     ("*max_episode_steps", _POS_INT),

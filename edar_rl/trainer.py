@@ -603,6 +603,7 @@ def train_policy(
     time_sampling: str = "uniform",
     device: DeviceLike = "auto",
     ema_decay: float | None = None,
+    state_noise: float = 0.0,
 ) -> dict[str, Any]:
     """Stage 2: train the flow-matching policy (EDAR frozen) or a baseline interface; save the agent.
 
@@ -647,6 +648,9 @@ def train_policy(
             instead of the last iterate (:mod:`edar_rl.ema`; e.g. ``0.9999``, Diffusion Policy's) as
             ``out_dir/agent``, and the last iterate as ``out_dir/agent_last_iterate`` (:data:`LAST_ITERATE_AGENT`).
             ``None`` (default, the paper's recipe as far as it says): the last iterate, as ``out_dir/agent``.
+        state_noise: std of Gaussian noise added to the normalised proprio state of every training batch
+            (:func:`~edar_rl.data.training_batches.add_state_noise`; drawn from its own generator, saved with
+            the training state). 0 (default): none, the paper's recipe.
 
     Returns:
         ``{"agent_dir", "interface", "steps", "train/...", "time/seconds"}`` (also
@@ -660,7 +664,7 @@ def train_policy(
         raise ValueError(f"target_statistics must be one of {_TARGET_STATISTICS}, got {target_statistics!r}.")
     from edar_rl import distributed as D
     from edar_rl.agent import Agent
-    from edar_rl.data.training_batches import TargetBuilder, context_shape, sample_batch
+    from edar_rl.data.training_batches import TargetBuilder, add_state_noise, context_shape, sample_batch
     from edar_rl.objectives.flow_matching import FlowMatchingLoss
     from edar_rl.policies import FlowBackboneConfig, LatentFlowPolicy
     from edar_rl.policies.instruction import make_instruction_encoder
@@ -706,6 +710,7 @@ def train_policy(
     # Wrapped before the optimiser is built (FSDP replaces the parameters). Every rank fitted the
     # same target statistics from the same sample; from here on each samples its own batches.
     train_loss = D.wrap_model(loss_fn, dctx.strategy, context=dctx)
+    noise_gen = torch.Generator().manual_seed(D.rank_seed(int(seed) + 2, dctx.rank))
     if dctx.rank > 0:
         torch.manual_seed(D.rank_seed(int(seed), dctx.rank))
         gen.manual_seed(D.rank_seed(int(seed) + 1, dctx.rank))
@@ -719,15 +724,16 @@ def train_policy(
                      n_exec=int(n_exec), chunk_size=dataset.chunk_size, action_dim=action_dim)
 
     def next_batch():  # the targets are looked up (or encoded) on the device, where their tables are
-        return targets(to_device(sample_batch(dataset, context, int(batch_size), gen), device))
+        batch = add_state_noise(sample_batch(dataset, context, int(batch_size), gen), state_noise, noise_gen)
+        return targets(to_device(batch, device))
 
     def evaluate(step: int) -> Mapping[str, float]:
         return periodic_eval(make_agent(trainer.trained_model), step)
 
     trainer = Trainer(
         model=policy, loss_fn=train_loss, optimizer=optim, scheduler=sched, next_batch=next_batch, steps=int(steps),
-        out_dir=out_dir, generators={"data": gen}, grad_clip=1.0, log_every=log_every,
-        checkpoint_every=checkpoint_every, tensorboard=tensorboard, progress=progress,
+        out_dir=out_dir, generators=_batch_generators(gen, noise_gen, state_noise), grad_clip=1.0,
+        log_every=log_every, checkpoint_every=checkpoint_every, tensorboard=tensorboard, progress=progress,
         desc=f"train-policy[{interface}]", distributed=dctx, seed=int(seed),
         periodic_eval=evaluate if periodic_eval is not None and eval_every > 0 else None, eval_every=eval_every,
         precision=precision, compile=compile, device=device, ema_decay=ema_decay,
@@ -737,7 +743,7 @@ def train_policy(
     # the average is a plain module (never FSDP-sharded: the Trainer refuses that pairing)
     policy = trainer.ema.module if trainer.ema is not None else D.export_module(policy, dctx, build)
     summary = {"agent_dir": str(out_dir / "agent"), "interface": interface, "steps": int(steps),
-               "ema_decay": ema_decay, **last}
+               "ema_decay": ema_decay, "state_noise": float(state_noise), **last}
     if not dctx.is_main:
         D.barrier()  # rank 0 writes the agent
         return summary
@@ -747,6 +753,11 @@ def train_policy(
     _write_summary(out_dir, summary)
     D.barrier()
     return summary
+
+
+def _batch_generators(data: torch.Generator, noise: torch.Generator, state_noise: float) -> dict[str, torch.Generator]:
+    # the noise generator is saved only when it draws, so states written without the option resume as before
+    return {"data": data, **({"state_noise": noise} if state_noise > 0 else {})}
 
 
 def train_mlp(
@@ -771,6 +782,7 @@ def train_mlp(
     progress: bool = True,
     device: DeviceLike = "auto",
     ema_decay: float | None = None,
+    state_noise: float = 0.0,
 ) -> dict[str, Any]:
     """The MLP peer: chunked behaviour cloning with TorchRL's ``BCLoss`` (MSE over valid chunk steps).
 
@@ -786,6 +798,7 @@ def train_mlp(
         log_every / checkpoint_every / tensorboard / progress: see :class:`Trainer`.
         device: where the MLP trains (``"auto"``: the GPU when there is one), with its instruction table.
         ema_decay: save an exponential moving average of the weights, as in :func:`train_policy`.
+        state_noise: noise on the normalised proprio state of the batches, as in :func:`train_policy`.
 
     Returns:
         ``{"agent_dir", "interface": "mlp", "steps", "train/loss_bc", ...}`` (also ``out_dir/summary.json``).
@@ -793,7 +806,7 @@ def train_mlp(
     from torchrl.objectives import BCLoss
 
     from edar_rl.agent import MLPAgent
-    from edar_rl.data.training_batches import TargetBuilder, context_shape, sample_batch
+    from edar_rl.data.training_batches import TargetBuilder, add_state_noise, context_shape, sample_batch
     from edar_rl.policies.instruction import make_instruction_encoder
     from edar_rl.policies.mlp import MLPChunkActor, MLPChunkPolicy
 
@@ -813,10 +826,16 @@ def train_mlp(
     optim, sched = adamw_cosine(policy, steps=steps, lr=lr, final_lr=final_lr, betas=betas, weight_decay=weight_decay,
                                  device=device)
     gen = torch.Generator().manual_seed(int(seed) + 1)
+    noise_gen = torch.Generator().manual_seed(int(seed) + 2)
+
+    def next_batch():
+        batch = add_state_noise(sample_batch(dataset, context, int(batch_size), gen), state_noise, noise_gen)
+        return targets(to_device(batch, device))
+
     trainer = Trainer(
-        model=policy, loss_fn=loss_fn, optimizer=optim, scheduler=sched,
-        next_batch=lambda: targets(to_device(sample_batch(dataset, context, int(batch_size), gen), device)),
-        steps=int(steps), out_dir=out_dir, generators={"data": gen}, grad_clip=1.0, log_every=log_every,
+        model=policy, loss_fn=loss_fn, optimizer=optim, scheduler=sched, next_batch=next_batch,
+        steps=int(steps), out_dir=out_dir, generators=_batch_generators(gen, noise_gen, state_noise),
+        grad_clip=1.0, log_every=log_every,
         checkpoint_every=checkpoint_every, tensorboard=tensorboard, progress=progress, desc="train-mlp",
         seed=int(seed), device=device, ema_decay=ema_decay,
     )
@@ -830,6 +849,6 @@ def train_mlp(
     if trainer.ema is not None:  # the last iterate beside the average, as train_policy does
         save_agent(policy, LAST_ITERATE_AGENT)
     summary = {"agent_dir": str(out_dir / "agent"), "interface": "mlp", "steps": int(steps), "ema_decay": ema_decay,
-               **last}
+               "state_noise": float(state_noise), **last}
     _write_summary(out_dir, summary)
     return summary

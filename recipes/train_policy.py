@@ -82,4 +82,5 @@ def main(cfg: DictConfig) -> dict[str, Any]:
         periodic_eval=periodic, eval_every=int(ev.get("every", 0)), **logger_kwargs(cfg.logger),
         **training_options(o, key="policy_optim"), device=dctx.device,
         time_sampling=str(p.get("time_sampling", "uniform")), ema_decay=ema_decay(o),
+        state_noise=float(o.get("state_noise", 0.0)),
     )

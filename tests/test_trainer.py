@@ -10,7 +10,7 @@ from torchrl.record.loggers import CSVLogger
 
 import edar_rl.data.training_batches
 from edar_rl.data.synthetic import write_synthetic_dataset
-from edar_rl.trainer import METRICS_DIR, Trainer, read_scalars, seed_everything, train_edar
+from edar_rl.trainer import METRICS_DIR, Trainer, read_scalars, seed_everything, train_edar, train_policy
 
 
 class _Killed(Exception):
@@ -150,22 +150,26 @@ class TestTrainer:
             read_scalars(tmp_path / "nothing")
 
 
+def _kill_at_call(monkeypatch, name: str, kill_at: int) -> None:
+    """``edar_rl.data.training_batches.<name>`` raises :class:`_Killed` on its ``kill_at``-th call."""
+    real, calls = getattr(edar_rl.data.training_batches, name), [0]
+
+    def counted(*args, **kwargs):
+        calls[0] += 1
+        if calls[0] == kill_at:
+            raise _Killed
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(edar_rl.data.training_batches, name, counted)
+
+
 def _edar_run(data, out, monkeypatch=None, kill_at=None):
     from edar_rl.context import ContextSpec
     from edar_rl.data.training_batches import context_shape, make_chunk_dataset
     from edar_rl.modules import EDAR, EDARConfig
 
     if kill_at is not None:
-        real = edar_rl.data.training_batches.sample_batch
-        calls = [0]
-
-        def sample(*args, **kwargs):
-            calls[0] += 1
-            if calls[0] == kill_at:
-                raise _Killed
-            return real(*args, **kwargs)
-
-        monkeypatch.setattr(edar_rl.data.training_batches, "sample_batch", sample)
+        _kill_at_call(monkeypatch, "sample_batch", kill_at)
     seed_everything(0)
     spec = ContextSpec(kind="sim_state")
     ds = make_chunk_dataset(data, spec, chunk_size=4, seed=0)
@@ -194,6 +198,42 @@ def test_train_edar_resumes_identically(tmp_path, monkeypatch):
 
     meta = EDAR.from_pretrained(tmp_path / "straight" / "edar").metadata
     assert meta["context"]["kind"] == "sim_state" and "normalization" in meta and meta["steps"] == 6
+
+
+@pytest.mark.parametrize("stage", ["flow", "mlp"])
+def test_state_noise_reaches_the_batches_and_resumes_identically(tmp_path, monkeypatch, stage):
+    """Stage 2 with ``state_noise``: other weights than without it; killed after its step-3 state and rerun,
+    the noise generator saved with the state replays the noise and the run ends on the uninterrupted weights."""
+    from edar_rl.context import ContextSpec
+    from edar_rl.data.training_batches import make_chunk_dataset
+    from edar_rl.trainer import train_mlp
+
+    data = write_synthetic_dataset(tmp_path / "data", with_images=False)
+    spec = ContextSpec(kind="sim_state")
+    ds = make_chunk_dataset(data, spec, chunk_size=4, seed=0)
+
+    def run(name, noise, kill_at=None):
+        if kill_at is not None:
+            _kill_at_call(monkeypatch, "add_state_noise", kill_at)
+        seed_everything(0)
+        kw = dict(context=spec, out_dir=tmp_path / name, steps=6, batch_size=8, progress=False, log_every=3,
+                  checkpoint_every=3, state_noise=noise)
+        try:
+            if stage == "flow":
+                train_policy(ds, interface="raw_chunk", preset="cpu_tiny", stats_samples=64, **kw)
+            else:
+                train_mlp(ds, hidden_dim=16, depth=1, **kw)
+        finally:
+            monkeypatch.undo()
+        return load_file(tmp_path / name / "training_state" / "state.safetensors")
+
+    clean, straight = run("clean", 0.0), run("straight", 0.3)
+    weights = [k for k in straight if k.startswith("model/")]
+    assert any(not torch.equal(clean[k], straight[k]) for k in weights)  # the option reaches the batches
+    with pytest.raises(_Killed):
+        run("killed", 0.3, kill_at=5)  # step 4's batch: the state of step 3 is on disk
+    resumed = run("killed", 0.3)
+    assert all(torch.equal(resumed[k], straight[k]) for k in weights)
 
 
 def _regression(out_dir, **kwargs) -> tuple[nn.Module, dict[str, float]]:

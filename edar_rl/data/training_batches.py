@@ -8,6 +8,7 @@ context tokens of training are those the agent's env produces:
   once by the spec's image encoder (``"images"``);
 * :func:`sample_batch`: one batch, its context cut into the env's tokens
   (:func:`~edar_rl.context.prepare_context`); :func:`context_shape`: their ``(N, D)``;
+  :func:`add_state_noise`: stage 2's optional noise on the proprio state the policy reads;
 * stage 2's targets: :class:`TargetBuilder` (the instruction embedding and the regression
   target, EDAR's latents or the normalised chunk) and :func:`encode_latent_table` (every
   chunk's latent, encoded once by the frozen EDAR).
@@ -36,6 +37,7 @@ if TYPE_CHECKING:
 __all__ = [
     "make_chunk_dataset",
     "sample_batch",
+    "add_state_noise",
     "context_shape",
     "encode_latent_table",
     "TargetBuilder",
@@ -107,6 +109,32 @@ def sample_batch(
     policy conditions on), as the agent's env does.
     """
     return prepare_context(dataset.sample(batch_size, generator=generator), spec)
+
+
+def add_state_noise(batch: TensorDictBase, std: float, generator: torch.Generator) -> TensorDictBase:
+    """Adds ``N(0, std^2)`` to the normalised proprio state the policy reads (``STATE_NORM_KEY``), in place.
+
+    A training-time perturbation of the policy's proprio input (the raw ``STATE_KEY`` and the context
+    tokens are left as they are), so that the policy cannot key its chunk on the demonstrated hand
+    position alone: off the demonstrations' path in closed loop a small error in the hand position then
+    moves the chunk as little as it moves the scene (measured: benchmarks/RESULTS.md §7g). Not in the
+    paper: stage 2's ``state_noise`` option, 0 (off) by default.
+
+    Args:
+        batch: a :func:`sample_batch` result.
+        std: the noise's standard deviation in normalised-state units (the state's dataset std is 1
+            for mean/std statistics); 0 returns ``batch`` untouched and draws nothing.
+        generator: a CPU generator, saved with the training state so that a resume replays the noise.
+    """
+    if std <= 0:
+        return batch
+    state = batch.get(K.STATE_NORM_KEY, None)
+    if state is None:
+        raise KeyError(f"state_noise={std} perturbs the proprio state {K.STATE_NORM_KEY!r}, but the batch has none "
+                       "(a dataset without a proprio state); set state_noise to 0.")
+    noise = torch.randn(state.shape, generator=generator, dtype=state.dtype)
+    batch.set(K.STATE_NORM_KEY, state + float(std) * noise.to(state.device))
+    return batch
 
 
 def context_shape(dataset: ChunkDataset, spec: ContextSpec) -> tuple[int, int]:

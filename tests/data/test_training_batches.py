@@ -11,6 +11,7 @@ from edar_rl.context import ContextSpec
 from edar_rl.data.synthetic import write_synthetic_dataset
 from edar_rl.data.training_batches import (
     TargetBuilder,
+    add_state_noise,
     context_shape,
     encode_latent_table,
     make_chunk_dataset,
@@ -45,6 +46,23 @@ class TestDatasetGlue:
         a = sample_batch(ds, spec, 8, torch.Generator().manual_seed(3))
         b = sample_batch(ds, spec, 8, torch.Generator().manual_seed(3))
         assert (a == b).all()
+
+    def test_state_noise_moves_the_policy_state_only(self, data_dir):
+        spec = ContextSpec(kind="sim_state")
+        ds = make_chunk_dataset(data_dir, spec, chunk_size=H, seed=0)
+        clean = sample_batch(ds, spec, 512, torch.Generator().manual_seed(3))
+        noisy = add_state_noise(clean.clone(), 0.5, torch.Generator().manual_seed(9))
+        delta = noisy.get(K.STATE_NORM_KEY) - clean.get(K.STATE_NORM_KEY)
+        assert abs(delta.std().item() - 0.5) < 0.03 and abs(delta.mean().item()) < 0.03
+        for key in (K.STATE_KEY, K.VISUAL_TOKENS_KEY, K.ACTION_CHUNK_KEY):  # everything else as sampled
+            torch.testing.assert_close(noisy.get(key), clean.get(key))
+        again = add_state_noise(clean.clone(), 0.5, torch.Generator().manual_seed(9))
+        torch.testing.assert_close(again.get(K.STATE_NORM_KEY), noisy.get(K.STATE_NORM_KEY))
+        gen = torch.Generator().manual_seed(9)
+        assert add_state_noise(clean, 0.0, gen) is clean and torch.equal(gen.get_state(),
+                                                                          torch.Generator().manual_seed(9).get_state())
+        with pytest.raises(KeyError, match="set state_noise to 0"):
+            add_state_noise(clean.exclude(K.STATE_NORM_KEY), 0.1, gen)
 
     def test_images_use_the_feature_cache(self, data_dir, tmp_path):
         spec = ContextSpec(kind="images", camera_names=("view0", "view1"), image_size=16,
