@@ -9,7 +9,10 @@ demonstration chunks (from the run's own dataset, seeded):
   the MLP peer's regressed chunk), against the demonstrated chunk.
 
 Errors are the mean squared error in normalised action units over the first ``n_exec`` (executed)
-steps, per task. Success rates say *that* a variant fails a task; this says whether the decoder
+steps, per task. With ``--state-noise`` / ``--token-noise`` the stage-2 prediction is repeated with
+Gaussian noise of ``sigma`` times each dimension's spread over the sample added to the policy's
+normalised proprio state / to the context tokens (the same draw for every cell): how far the chunk
+moves when the observation is a little off the demonstrations, as it is in closed loop. Success rates say *that* a variant fails a task; this says whether the decoder
 (stage 1) or the latent policy (stage 2) is where the chunk goes wrong. It is an open-loop figure:
 a small error near a goal can still fail a closed-loop episode.
 
@@ -17,6 +20,7 @@ Command::
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/action_error_probe.py \\
         --compare-dir benchmarks/results/compare/sim_state --out benchmarks/results/probe/sim_state
+        # + --state-noise 0.1 0.2 0.4 --token-noise 0.1 0.2 0.4: the perturbed-condition errors
 
 Writes ``probe.json`` and ``probe.md`` in ``--out``.
 """
@@ -46,9 +50,25 @@ def _per_task(err: torch.Tensor, task: torch.Tensor, names: Sequence[str]) -> di
     return {n: float(err[task == i].mean()) for i, n in enumerate(names) if bool((task == i).any())}
 
 
+def perturbations(batch, state_noise: Sequence[float], token_noise: Sequence[float],
+                  seed: int) -> dict[str, tuple[torch.Tensor, torch.Tensor]]:
+    """``{"state@s" | "tokens@s": (context, state)}``: the batch's conditions with ``N(0, (s * spread)^2)`` added
+    to one of them, ``spread`` being each dimension's standard deviation over the batch."""
+    context, state = batch.get(K.VISUAL_TOKENS_KEY), batch.get(K.STATE_NORM_KEY)
+    out = {}
+    for what, sigmas, x in (("state", state_noise, state), ("tokens", token_noise, context)):
+        spread = x.std(0, keepdim=True)
+        for s in sigmas:
+            moved = x + float(s) * spread * torch.randn(x.shape, generator=torch.Generator().manual_seed(seed + 1))
+            out[f"{what}@{s:g}"] = (moved, state) if what == "tokens" else (context, moved)
+    return out
+
+
 @torch.no_grad()
-def probe_cell(cell: Path, batch, names: Sequence[str], instructions: torch.Tensor) -> dict[str, Any]:
-    """Stage-1 and stage-2 errors of one ``cells/<variant>/seed<k>`` folder on ``batch``."""
+def probe_cell(cell: Path, batch, names: Sequence[str], instructions: torch.Tensor,
+               perturbed: dict[str, tuple[torch.Tensor, torch.Tensor]] | None = None) -> dict[str, Any]:
+    """Stage-1 and stage-2 errors of one ``cells/<variant>/seed<k>`` folder on ``batch`` (and, per entry of
+    ``perturbed``, the stage-2 error on those conditions: :func:`perturbations`)."""
     from edar_rl.agent import load_agent_cached
 
     mlp = cell.parent.name == "mlp"
@@ -62,13 +82,18 @@ def probe_cell(cell: Path, batch, names: Sequence[str], instructions: torch.Tens
         z = edar.encode(actions, context if edar.config.encoder_context else None)
         recon = ((edar.decode_actions(z, context) - actions) ** 2).mean(-1)[:, :n_exec]
         out["reconstruction"] = {"all": float(recon.mean()), "per_task": _per_task(recon, task, names)}
-    if mlp:  # the peer regresses the normalised chunk directly
-        pred = agent.policy(context, batch.get(K.STATE_NORM_KEY), instructions[task])
-    else:
-        pred = agent.policy.sample(context, batch.get(K.STATE_NORM_KEY), instructions[task], deterministic=True)
-    chunk = pred if agent.edar is None else agent.edar.decode_actions(pred, context)
-    err = ((chunk - actions) ** 2).mean(-1)[:, :n_exec]
+
+    def predicted(ctx: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+        if mlp:  # the peer regresses the normalised chunk directly
+            return agent.policy(ctx, state, instructions[task])
+        pred = agent.policy.sample(ctx, state, instructions[task], deterministic=True)
+        return pred if agent.edar is None else agent.edar.decode_actions(pred, ctx)
+
+    err = ((predicted(context, batch.get(K.STATE_NORM_KEY)) - actions) ** 2).mean(-1)[:, :n_exec]
     out["prediction"] = {"all": float(err.mean()), "per_task": _per_task(err, task, names)}
+    if perturbed:
+        out["perturbed"] = {name: float(((predicted(ctx, state) - actions) ** 2).mean(-1)[:, :n_exec].mean())
+                            for name, (ctx, state) in perturbed.items()}
     return out
 
 
@@ -84,6 +109,8 @@ def _markdown(res: dict[str, Any]) -> str:
              f"the seeds {res['seeds']}. Command: `{res['command']}`.", ""]
     for stage, title in (("prediction", "Stage 2: policy prediction, decoded"),
                          ("reconstruction", "Stage 1: reconstruction through the frozen EDAR")):
+        if not any(stage in c for per_seed in res["cells"].values() for c in per_seed.values()):
+            continue  # no latent variant: no stage-1 table
         lines += [f"## {title}", "", "| variant | all | " + " | ".join(tasks) + " |",
                   "|---|---:|" + "---:|" * len(tasks)]
         for variant, per_seed in res["cells"].items():
@@ -93,6 +120,18 @@ def _markdown(res: dict[str, Any]) -> str:
             cols = [_mean([r["per_task"][t] for r in rows if t in r["per_task"]]) for t in tasks]
             lines.append(f"| {VARIANTS[variant].label if variant in VARIANTS else variant} | "
                          f"{_mean([r['all'] for r in rows]):.4f} | " + " | ".join(f"{c:.4f}" for c in cols) + " |")
+        lines.append("")
+    names = list(res.get("perturbed", []))
+    if names:
+        lines += ["## Stage 2 with perturbed conditions (all tasks)", "",
+                  "Noise of sigma x each dimension's spread over the sample, on the normalised proprio state "
+                  "(`state@sigma`) or on the context tokens (`tokens@sigma`).", "",
+                  "| variant | clean | " + " | ".join(names) + " |", "|---|---:|" + "---:|" * len(names)]
+        for variant, per_seed in res["cells"].items():
+            rows = list(per_seed.values())
+            lines.append(f"| {VARIANTS[variant].label if variant in VARIANTS else variant} | "
+                         f"{_mean([r['prediction']['all'] for r in rows]):.4f} | "
+                         + " | ".join(f"{_mean([r['perturbed'][n] for r in rows]):.4f}" for n in names) + " |")
         lines.append("")
     return "\n".join(lines)
 
@@ -107,6 +146,10 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     p.add_argument("--compare-dir", required=True)
     p.add_argument("--num-chunks", type=int, default=1000)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--state-noise", type=float, nargs="*", default=[],
+                   help="sigmas of noise on the policy's normalised proprio state (x each dimension's spread)")
+    p.add_argument("--token-noise", type=float, nargs="*", default=[],
+                   help="sigmas of noise on the context tokens (x each dimension's spread)")
     p.add_argument("--out", required=True)
     args = p.parse_args(argv)
     torch.set_num_threads(1)
@@ -115,7 +158,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     if not cells:
         raise FileNotFoundError(f"no finished cell (cells/<variant>/seed<k>/cell.json) under {root}")
     config = json.loads((root / "results.json").read_text())["config"] if (root / "results.json").exists() else {}
-    first = load_agent_cached(str(cells[0].parent / "policy" / "agent"))
+    first_cell = cells[0].parent  # the spec, chunk size and instruction set every cell shares
+    first = load_agent_cached(str(first_cell / "policy" / "agent"), MLPAgent if first_cell.parent.name == "mlp" else None)
     spec: ContextSpec = first.context
     ds = make_chunk_dataset(config.get("data_dir", root / "data"), spec, chunk_size=first.chunk_size, seed=args.seed,
                             progress=False)
@@ -127,10 +171,13 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
                            "command": "python benchmarks/action_error_probe.py "
                                       + " ".join(argv if argv is not None else sys.argv[1:]),
                            "tasks": sorted(names, key=_task_order), "cells": {}}
+    perturbed = perturbations(batch, args.state_noise, args.token_noise, args.seed)
+    if perturbed:
+        res["perturbed"] = list(perturbed)
     order = {v: i for i, v in enumerate(VARIANTS)}
     for path in sorted(cells, key=lambda c: (order.get(c.parent.parent.name, 99), c.parent.name)):
         variant, seed = path.parent.parent.name, path.parent.name
-        res["cells"].setdefault(variant, {})[seed] = probe_cell(path.parent, batch, names, instructions)
+        res["cells"].setdefault(variant, {})[seed] = probe_cell(path.parent, batch, names, instructions, perturbed)
     res["seeds"] = sorted({s for per_seed in res["cells"].values() for s in per_seed})
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

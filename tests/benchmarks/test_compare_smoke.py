@@ -93,8 +93,14 @@ def test_toy_comparison_end_to_end_and_resume(tmp_path):
     # the offline probe reads the same cells: reconstruction for EDAR only, prediction for every row
     from benchmarks import action_error_probe
 
-    probe = action_error_probe.main(["--compare-dir", str(out), "--num-chunks", "32", "--out", str(tmp_path / "probe")])
+    probe = action_error_probe.main(["--compare-dir", str(out), "--num-chunks", "32", "--state-noise", "0.5",
+                                     "--token-noise", "0.5", "--out", str(tmp_path / "probe")])
     assert set(probe["cells"]) == {"raw_chunk", "edar", "mlp"}
+    for variant in ("raw_chunk", "edar", "mlp"):  # the perturbed conditions move every row's chunk
+        row = probe["cells"][variant]["seed0"]
+        assert set(row["perturbed"]) == {"state@0.5", "tokens@0.5"}
+        assert row["perturbed"]["state@0.5"] != row["prediction"]["all"]
+    assert "| variant | clean | state@0.5 | tokens@0.5 |" in (tmp_path / "probe" / "probe.md").read_text()
     assert "reconstruction" in probe["cells"]["edar"]["seed0"]
     assert "reconstruction" not in probe["cells"]["raw_chunk"]["seed0"]
     assert probe["cells"]["edar"]["seed0"]["prediction"]["per_task"]["reach-v3"] >= 0.0
@@ -214,3 +220,25 @@ def test_scale_overrides_compose(scale, setting):
         size = FlowBackboneConfig.from_preset(policy.policy.preset, num_tokens=4, token_dim=4,
                                               **dict(policy.policy.backbone))
         assert (size.hidden_dim, size.depth, policy.policy.conditioning) == (128, 4, "adaln")
+
+
+def test_probe_perturbations_scale_with_each_dimensions_spread():
+    from tensordict import TensorDict
+
+    from benchmarks.action_error_probe import perturbations
+    from edar_rl import keys as K
+
+    g = torch.Generator().manual_seed(0)
+    batch = TensorDict({K.VISUAL_TOKENS_KEY: torch.randn(4000, 2, 3, generator=g) * torch.tensor([1.0, 10.0, 0.1]),
+                        K.STATE_NORM_KEY: torch.randn(4000, 4, generator=g) * 3.0}, [4000])
+    out = perturbations(batch, [0.2], [0.5], seed=0)
+    assert set(out) == {"state@0.2", "tokens@0.5"}
+    ctx, state = out["state@0.2"]
+    assert ctx is batch.get(K.VISUAL_TOKENS_KEY)  # one condition moved at a time
+    assert abs((state - batch.get(K.STATE_NORM_KEY)).std().item() - 0.2 * 3.0) < 0.03
+    ctx, state = out["tokens@0.5"]
+    assert state is batch.get(K.STATE_NORM_KEY)
+    moved = (ctx - batch.get(K.VISUAL_TOKENS_KEY)).std(dim=(0, 1))
+    torch.testing.assert_close(moved, torch.tensor([0.5, 5.0, 0.05]), rtol=0.05, atol=0)
+    again = perturbations(batch, [0.2], [0.5], seed=0)  # seeded: every cell sees the same draw
+    assert torch.equal(again["tokens@0.5"][0], ctx)
