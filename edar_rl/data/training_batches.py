@@ -115,10 +115,11 @@ def add_state_noise(batch: TensorDictBase, std: float, generator: torch.Generato
     """Adds ``N(0, std^2)`` to the normalised proprio state the policy reads (``STATE_NORM_KEY``), in place.
 
     A training-time perturbation of the policy's proprio input (the raw ``STATE_KEY`` and the context
-    tokens are left as they are), so that the policy cannot key its chunk on the demonstrated hand
-    position alone: off the demonstrations' path in closed loop a small error in the hand position then
-    moves the chunk as little as it moves the scene (measured: benchmarks/RESULTS.md §7g). Not in the
-    paper: stage 2's ``state_noise`` option, 0 (off) by default.
+    tokens are left as they are), meant to keep the policy from keying its chunk on the demonstrated hand
+    position: from images the flow policy's chunk follows a centimetre's move of the hand far more than
+    the MLP peer's does, a shortcut that breaks once a closed loop leaves the demonstrated path
+    (benchmarks/RESULTS.md §7g, where the remedy's closed-loop effect is reported). Not in the paper:
+    stage 2's ``state_noise`` option, 0 (off) by default.
 
     Args:
         batch: a :func:`sample_batch` result.
