@@ -12,8 +12,9 @@ Errors are the mean squared error in normalised action units over the first ``n_
 steps, per task. With ``--state-noise`` / ``--token-noise`` the stage-2 prediction is repeated with
 Gaussian noise of ``sigma`` times each dimension's spread over the sample added to the policy's
 normalised proprio state / to the context tokens (the same draw for every cell): how far the chunk
-moves when the observation is a little off the demonstrations, as it is in closed loop. Success rates say *that* a variant fails a task; this says whether the decoder
-(stage 1) or the latent policy (stage 2) is where the chunk goes wrong. It is an open-loop figure:
+moves when the observation is a little off the demonstrations, as it is in closed loop. Success
+rates say *that* a variant fails a task; this says whether the decoder (stage 1) or the latent
+policy (stage 2) is where the chunk goes wrong. It is an open-loop figure:
 a small error near a goal can still fail a closed-loop episode.
 
 Command::
@@ -159,7 +160,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         raise FileNotFoundError(f"no finished cell (cells/<variant>/seed<k>/cell.json) under {root}")
     config = json.loads((root / "results.json").read_text())["config"] if (root / "results.json").exists() else {}
     first_cell = cells[0].parent  # the spec, chunk size and instruction set every cell shares
-    first = load_agent_cached(str(first_cell / "policy" / "agent"), MLPAgent if first_cell.parent.name == "mlp" else None)
+    first = load_agent_cached(str(first_cell / "policy" / "agent"),
+                              MLPAgent if first_cell.parent.name == "mlp" else None)
     spec: ContextSpec = first.context
     ds = make_chunk_dataset(config.get("data_dir", root / "data"), spec, chunk_size=first.chunk_size, seed=args.seed,
                             progress=False)
