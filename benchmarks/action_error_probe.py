@@ -58,9 +58,10 @@ def perturbations(batch, state_noise: Sequence[float], token_noise: Sequence[flo
     context, state = batch.get(K.VISUAL_TOKENS_KEY), batch.get(K.STATE_NORM_KEY)
     out = {}
     for what, sigmas, x in (("state", state_noise, state), ("tokens", token_noise, context)):
-        spread = x.std(0, keepdim=True)
+        # one draw per condition, scaled per sigma: the sigma columns are one curve
+        unit = x.std(0, keepdim=True) * torch.randn(x.shape, generator=torch.Generator().manual_seed(seed + 1))
         for s in sigmas:
-            moved = x + float(s) * spread * torch.randn(x.shape, generator=torch.Generator().manual_seed(seed + 1))
+            moved = x + float(s) * unit
             out[f"{what}@{s:g}"] = (moved, state) if what == "tokens" else (context, moved)
     return out
 

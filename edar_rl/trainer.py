@@ -54,9 +54,12 @@ from edar_rl.devices import DeviceLike, fused_optimizer, prepare_device, resolve
 from edar_rl.precision import PrecisionOption, autocast, module_device, resolve_precision
 
 if TYPE_CHECKING:  # typing only: the stage functions import their pieces when called
+    from tensordict import TensorDictBase
+
     from edar_rl.agent import Agent
     from edar_rl.context import ContextSpec
     from edar_rl.data.chunks import ChunkDataset
+    from edar_rl.data.training_batches import TargetBuilder
     from edar_rl.distributed import DistributedContext
     from edar_rl.modules import EDAR
 
@@ -664,7 +667,7 @@ def train_policy(
         raise ValueError(f"target_statistics must be one of {_TARGET_STATISTICS}, got {target_statistics!r}.")
     from edar_rl import distributed as D
     from edar_rl.agent import Agent
-    from edar_rl.data.training_batches import TargetBuilder, add_state_noise, context_shape, sample_batch
+    from edar_rl.data.training_batches import TargetBuilder, context_shape, sample_batch
     from edar_rl.objectives.flow_matching import FlowMatchingLoss
     from edar_rl.policies import FlowBackboneConfig, LatentFlowPolicy
     from edar_rl.policies.instruction import make_instruction_encoder
@@ -710,7 +713,6 @@ def train_policy(
     # Wrapped before the optimiser is built (FSDP replaces the parameters). Every rank fitted the
     # same target statistics from the same sample; from here on each samples its own batches.
     train_loss = D.wrap_model(loss_fn, dctx.strategy, context=dctx)
-    noise_gen = torch.Generator().manual_seed(D.rank_seed(int(seed) + 2, dctx.rank))
     if dctx.rank > 0:
         torch.manual_seed(D.rank_seed(int(seed), dctx.rank))
         gen.manual_seed(D.rank_seed(int(seed) + 1, dctx.rank))
@@ -723,17 +725,15 @@ def train_policy(
         return Agent(p, edar, context=context, normalization=dataset.normalizer, instruction=instruction,
                      n_exec=int(n_exec), chunk_size=dataset.chunk_size, action_dim=action_dim)
 
-    def next_batch():  # the targets are looked up (or encoded) on the device, where their tables are
-        batch = add_state_noise(sample_batch(dataset, context, int(batch_size), gen), state_noise, noise_gen)
-        return targets(to_device(batch, device))
+    next_batch, generators = _stage2_batches(dataset, context, batch_size, targets, device, gen, state_noise,
+                                             noise_seed=D.rank_seed(int(seed) + 2, dctx.rank))
 
     def evaluate(step: int) -> Mapping[str, float]:
         return periodic_eval(make_agent(trainer.trained_model), step)
 
     trainer = Trainer(
         model=policy, loss_fn=train_loss, optimizer=optim, scheduler=sched, next_batch=next_batch, steps=int(steps),
-        out_dir=out_dir, generators=_batch_generators(gen, noise_gen, state_noise), grad_clip=1.0,
-        log_every=log_every, checkpoint_every=checkpoint_every, tensorboard=tensorboard, progress=progress,
+        out_dir=out_dir, generators=generators, grad_clip=1.0, log_every=log_every, checkpoint_every=checkpoint_every, tensorboard=tensorboard, progress=progress,
         desc=f"train-policy[{interface}]", distributed=dctx, seed=int(seed),
         periodic_eval=evaluate if periodic_eval is not None and eval_every > 0 else None, eval_every=eval_every,
         precision=precision, compile=compile, device=device, ema_decay=ema_decay,
@@ -755,9 +755,24 @@ def train_policy(
     return summary
 
 
-def _batch_generators(data: torch.Generator, noise: torch.Generator, state_noise: float) -> dict[str, torch.Generator]:
+def _stage2_batches(dataset: ChunkDataset, context: ContextSpec, batch_size: int, targets: TargetBuilder,
+                    device: torch.device, gen: torch.Generator, state_noise: float, *, noise_seed: int
+                    ) -> tuple[Callable[[], TensorDictBase], dict[str, torch.Generator]]:
+    """Stage 2's batch stream (the policy's and the MLP peer's): ``(next_batch, generators for the Trainer)``.
+
+    A batch is drawn from ``gen``, its proprio state perturbed by ``state_noise`` (its own generator, seeded
+    ``noise_seed``), then moved to ``device`` where ``targets`` looks up (or encodes) its targets.
+    """
+    from edar_rl.data.training_batches import add_state_noise, sample_batch
+
+    noise_gen = torch.Generator().manual_seed(int(noise_seed))
+
+    def next_batch() -> TensorDictBase:
+        batch = add_state_noise(sample_batch(dataset, context, int(batch_size), gen), state_noise, noise_gen)
+        return targets(to_device(batch, device))
+
     # the noise generator is saved only when it draws, so states written without the option resume as before
-    return {"data": data, **({"state_noise": noise} if state_noise > 0 else {})}
+    return next_batch, {"data": gen, **({"state_noise": noise_gen} if state_noise > 0 else {})}
 
 
 def train_mlp(
@@ -806,7 +821,7 @@ def train_mlp(
     from torchrl.objectives import BCLoss
 
     from edar_rl.agent import MLPAgent
-    from edar_rl.data.training_batches import TargetBuilder, add_state_noise, context_shape, sample_batch
+    from edar_rl.data.training_batches import TargetBuilder, context_shape
     from edar_rl.policies.instruction import make_instruction_encoder
     from edar_rl.policies.mlp import MLPChunkActor, MLPChunkPolicy
 
@@ -826,16 +841,11 @@ def train_mlp(
     optim, sched = adamw_cosine(policy, steps=steps, lr=lr, final_lr=final_lr, betas=betas, weight_decay=weight_decay,
                                  device=device)
     gen = torch.Generator().manual_seed(int(seed) + 1)
-    noise_gen = torch.Generator().manual_seed(int(seed) + 2)
-
-    def next_batch():
-        batch = add_state_noise(sample_batch(dataset, context, int(batch_size), gen), state_noise, noise_gen)
-        return targets(to_device(batch, device))
-
+    next_batch, generators = _stage2_batches(dataset, context, batch_size, targets, device, gen, state_noise,
+                                             noise_seed=int(seed) + 2)
     trainer = Trainer(
         model=policy, loss_fn=loss_fn, optimizer=optim, scheduler=sched, next_batch=next_batch,
-        steps=int(steps), out_dir=out_dir, generators=_batch_generators(gen, noise_gen, state_noise),
-        grad_clip=1.0, log_every=log_every,
+        steps=int(steps), out_dir=out_dir, generators=generators, grad_clip=1.0, log_every=log_every,
         checkpoint_every=checkpoint_every, tensorboard=tensorboard, progress=progress, desc="train-mlp",
         seed=int(seed), device=device, ema_decay=ema_decay,
     )
