@@ -62,7 +62,7 @@ import os
 import sys
 import time
 from collections.abc import Sequence
-from concurrent.futures import as_completed
+from concurrent.futures import FIRST_COMPLETED, wait
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -402,6 +402,41 @@ def check_resumed_budgets(plan: _Plan, variant: str, seed: int) -> None:
                 f"that budget.")
 
 
+#: seconds between updates of the parallel training bar's per-cell steps
+PROGRESS_POLL_S = 30.0
+
+
+def _stage_step(run: Path) -> int | None:
+    """The last step a training run logged: its finished summary's, else the newest of its CSV loss (every
+    ``log_every`` steps) and its resumable state (every ``save_every``); ``None`` before it starts."""
+    if (run / "summary.json").exists():
+        return int(_read(run / "summary.json").get("steps", 0))
+    steps = []
+    loss = run / "metrics" / "scalars" / "train" / "loss.csv"
+    if loss.exists():
+        lines = loss.read_text().strip().splitlines()
+        if lines and lines[-1].split(",")[0].isdigit():
+            steps.append(int(lines[-1].split(",")[0]))
+    state = run / "training_state" / "state.json"
+    if state.exists():
+        steps.append(int(_read(state).get("step", 0)))
+    return max(steps) if steps else None
+
+
+def cell_progress(cell: Path, budgets: dict[str, int]) -> str:
+    """Where one cell's training is, for a progress bar: ``"stage 2 3500/10000"`` (``"stage 1 ..."`` while its
+    autoencoder trains; ``"starting"`` before any stage has logged a step)."""
+    policy = _stage_step(cell / "policy")
+    if policy is not None:
+        return f"stage 2 {policy}/{budgets['stage2_steps']}"
+    edar = _stage_step(cell / "edar")
+    if edar is None:
+        return "starting"
+    if (cell / "edar" / "summary.json").exists():  # stage 1 done (or copied in), stage 2 not logged yet
+        return f"stage 2 0/{budgets['stage2_steps']}"
+    return f"stage 1 {edar}/{budgets['stage1_steps']}"
+
+
 def _run_cells(plan: _Plan, cells: list[tuple[str, int]], jobs: int) -> list[dict[str, Any]]:
     for c in cells:
         check_resumed_budgets(plan, *c)
@@ -410,13 +445,20 @@ def _run_cells(plan: _Plan, cells: list[tuple[str, int]], jobs: int) -> list[dic
         if c not in todo:
             logger.info("cell %s seed %d: done, skipped", *c)
     if jobs > 1 and len(todo) > 1:
+        budgets = plan.budgets()
         with spawn_process_pool(jobs) as pool, \
                 tqdm(total=len(todo), desc=f"train ({jobs} jobs)", unit="cell") as bar:
             futures = {pool.submit(_train_cell, plan, v, s): (v, s) for v, s in todo}
-            for fut in as_completed(futures):
-                fut.result()
-                bar.set_postfix_str("{} seed {}".format(*futures[fut]))
-                bar.update()
+            pending = set(futures)
+            while pending:
+                # a cell trains for up to hours: every half minute the bar says where the running cells are
+                done, pending = wait(pending, timeout=PROGRESS_POLL_S, return_when=FIRST_COMPLETED)
+                for fut in done:
+                    fut.result()
+                    bar.update()
+                running = [futures[f] for f in pending if f.running()]
+                bar.set_postfix_str(", ".join(f"{v} seed {s} {cell_progress(plan.cell_dir(v, s), budgets)}"
+                                              for v, s in sorted(running)))
     with tqdm(total=len(todo), desc="train + evaluate" if jobs <= 1 else "evaluate", unit="cell",
               disable=not todo) as bar:
         for v, s in todo:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import sys
 from pathlib import Path
 
@@ -127,13 +128,16 @@ def test_toy_comparison_end_to_end_and_resume(tmp_path):
 
 @pytest.mark.metaworld
 @pytest.mark.slow
-def test_toy_images_comparison_with_parallel_cells(tmp_path):
-    """Images: the feature cache is built once before the cells, then two cells train in parallel."""
+def test_toy_images_comparison_with_parallel_cells(tmp_path, monkeypatch, capsys):
+    """Images: the feature cache is built once before the cells, then two cells train in parallel, the bar saying
+    where each running cell is."""
     pytest.importorskip("metaworld")
+    monkeypatch.setattr(cm, "PROGRESS_POLL_S", 0.2)
     out = tmp_path / "cmp"
     res = cm.run_comparison(out=out, setting="images", tasks=["reach-v3"], seeds=[0], scale="toy",
                             variants=["raw_chunk", "edar", "no_future"], eval_workers=0, jobs=2, floor=None)
     assert [c["variant"] for c in res["cells"]] == ["raw_chunk", "edar", "no_future"]  # all three in one pool (no floor to check first)
+    assert re.search(r"(raw_chunk|edar|no_future) seed 0 (starting|stage [12] \d+/\d+)", capsys.readouterr().err)
     assert res["timings"]["feature_cache_s"] > 0
     from omegaconf import OmegaConf
 
@@ -176,6 +180,28 @@ def test_default_stage2_budget_per_setting_and_user_override(setting, user, step
         assert cfg.policy_optim.steps == steps and cfg.context.kind == setting
     # the report's notes state the budget the cells were asked for, not the scale's base value
     assert plan.budgets() == {"stage1_steps": 6000, "stage1_batch": 64, "stage2_steps": steps, "stage2_batch": 64}
+
+
+def test_cell_progress_reads_each_stages_last_step(tmp_path):
+    """The parallel bar's per-cell text: the newest of a stage's CSV loss and resumable state, a finished stage's
+    summary, stage 1 before stage 2."""
+    budgets = {"stage1_steps": 6000, "stage2_steps": 10000}
+    cell = tmp_path / "cells" / "edar" / "seed0"
+    assert cm.cell_progress(cell, budgets) == "starting"
+    scalars = cell / "edar" / "metrics" / "scalars" / "train"
+    scalars.mkdir(parents=True)
+    (scalars / "loss.csv").write_text("50,0.9\n100,0.5\n")
+    assert cm.cell_progress(cell, budgets) == "stage 1 100/6000"
+    (cell / "edar" / "training_state").mkdir()
+    (cell / "edar" / "training_state" / "state.json").write_text(json.dumps({"step": 500}))  # a resumed run
+    assert cm.cell_progress(cell, budgets) == "stage 1 500/6000"
+    (cell / "edar" / "summary.json").write_text(json.dumps({"steps": 6000}))
+    assert cm.cell_progress(cell, budgets) == "stage 2 0/10000"
+    (cell / "policy" / "metrics" / "scalars" / "train").mkdir(parents=True)
+    (cell / "policy" / "metrics" / "scalars" / "train" / "loss.csv").write_text("step,value\n")  # header only
+    assert cm.cell_progress(cell, budgets) == "stage 2 0/10000"
+    (cell / "policy" / "metrics" / "scalars" / "train" / "loss.csv").write_text("3450,0.2\n")
+    assert cm.cell_progress(cell, budgets) == "stage 2 3450/10000"
 
 
 def test_resume_refuses_a_cell_trained_for_another_budget(tmp_path):
