@@ -12,7 +12,10 @@ Errors are the mean squared error in normalised action units over the first ``n_
 steps, per task. With ``--state-noise`` / ``--token-noise`` the stage-2 prediction is repeated with
 Gaussian noise of ``sigma`` times each dimension's spread over the sample added to the policy's
 normalised proprio state / to the context tokens (the same draw for every cell): how far the chunk
-moves when the observation is a little off the demonstrations, as it is in closed loop. Success
+moves when the observation is a little off the demonstrations, as it is in closed loop. With
+``--episode-step N`` the sample is instead the chunk at step ``N`` of every demonstration (``0``: each
+episode's first chunk; where the robot starts every episode in the same pose, as in Meta-World, those
+chunks differ only by the scene, so their error says how precisely a variant reads it). Success
 rates say *that* a variant fails a task; this says whether the decoder (stage 1) or the latent
 policy (stage 2) is where the chunk goes wrong. It is an open-loop figure:
 a small error near a goal can still fail a closed-loop episode.
@@ -107,7 +110,9 @@ def _markdown(res: dict[str, Any]) -> str:
     tasks = res["tasks"]
     lines = ["# Offline action-error probe", "",
              f"{res['date']}; comparison folder `{res['compare_dir']}`; {res['num_chunks']} demonstration chunks "
-             f"(sampling seed {res['seed']}); MSE in normalised action units over the executed steps, mean over "
+             + (f"(sampling seed {res['seed']})" if res.get("episode_step") is None
+                else f"(the chunk at step {res['episode_step']} of every demonstration)")
+             + "; MSE in normalised action units over the executed steps, mean over "
              f"the seeds {res['seeds']}. Command: `{res['command']}`.", ""]
     for stage, title in (("prediction", "Stage 2: policy prediction, decoded"),
                          ("reconstruction", "Stage 1: reconstruction through the frozen EDAR")):
@@ -140,7 +145,7 @@ def _markdown(res: dict[str, Any]) -> str:
 
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     from edar_rl.agent import load_agent_cached
-    from edar_rl.context import ContextSpec
+    from edar_rl.context import ContextSpec, prepare_context
     from edar_rl.data.training_batches import make_chunk_dataset, sample_batch
     from edar_rl.policies.instruction import make_instruction_encoder
 
@@ -152,6 +157,9 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
                    help="sigmas of noise on the policy's normalised proprio state (x each dimension's spread)")
     p.add_argument("--token-noise", type=float, nargs="*", default=[],
                    help="sigmas of noise on the context tokens (x each dimension's spread)")
+    p.add_argument("--episode-step", type=int, default=None,
+                   help="probe the chunk at this step of every demonstration (0: the first chunks) instead of "
+                        "--num-chunks random ones")
     p.add_argument("--out", required=True)
     args = p.parse_args(argv)
     torch.set_num_threads(1)
@@ -166,11 +174,17 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     spec: ContextSpec = first.context
     ds = make_chunk_dataset(config.get("data_dir", root / "data"), spec, chunk_size=first.chunk_size, seed=args.seed,
                             progress=False)
-    batch = sample_batch(ds, spec, args.num_chunks, torch.Generator().manual_seed(args.seed))
+    if args.episode_step is None:
+        batch = sample_batch(ds, spec, args.num_chunks, torch.Generator().manual_seed(args.seed))
+    else:
+        starts = ds.starts_at_step(args.episode_step)
+        if not starts.numel():
+            raise ValueError(f"--episode-step {args.episode_step}: no demonstration of {root} is that long")
+        batch = prepare_context(ds.chunks_at(starts), spec)
     names = list(ds.tasks)
     instructions = make_instruction_encoder(**first.instruction).encode(list(ds.instructions)).float()
     res: dict[str, Any] = {"date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "compare_dir": str(root),
-                           "num_chunks": args.num_chunks, "seed": args.seed,
+                           "num_chunks": int(batch.shape[0]), "seed": args.seed, "episode_step": args.episode_step,
                            "command": "python benchmarks/action_error_probe.py "
                                       + " ".join(argv if argv is not None else sys.argv[1:]),
                            "tasks": sorted(names, key=_task_order), "cells": {}}

@@ -298,6 +298,16 @@ class ChunkDataset:
         local = window.get(INDEX_KEY)[..., 0]  # (B, H+1), padded steps repeat the last real row
         return self._assemble(local, window.get(_MASK_KEY), window.get(ACTION_KEY)[:, :H])
 
+    def starts_at_step(self, step: int) -> torch.Tensor:
+        """Local frame indices of step ``step`` of every episode that reaches it, for :meth:`chunks_at`.
+
+        ``starts_at_step(0)`` is every episode's first frame: on a benchmark whose robot starts each episode in
+        the same pose, the chunks there differ only by the scene.
+        """
+        if step < 0:
+            raise ValueError(f"step must be >= 0 (a step within an episode), got {step}.")
+        return torch.nonzero(self._step == int(step)).flatten()
+
     def chunks_at(self, starts: torch.Tensor) -> TensorDict:
         """The chunks that start at these frames, as :meth:`sample` returns them (no randomness).
 

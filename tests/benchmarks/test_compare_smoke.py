@@ -106,6 +106,13 @@ def test_toy_comparison_end_to_end_and_resume(tmp_path):
     assert "reconstruction" not in probe["cells"]["raw_chunk"]["seed0"]
     assert probe["cells"]["edar"]["seed0"]["prediction"]["per_task"]["reach-v3"] >= 0.0
     assert "| EDAR (ours) |" in (tmp_path / "probe" / "probe.md").read_text()
+    # --episode-step: the chunk at that step of every demonstration (the toy run's 2 demonstrations of reach)
+    first = action_error_probe.main(["--compare-dir", str(out), "--episode-step", "0", "--out", str(tmp_path / "first")])
+    assert first["num_chunks"] == 2 and first["episode_step"] == 0
+    assert first["cells"]["mlp"]["seed0"]["prediction"]["all"] != probe["cells"]["mlp"]["seed0"]["prediction"]["all"]
+    assert "the chunk at step 0 of every demonstration" in (tmp_path / "first" / "probe.md").read_text()
+    with pytest.raises(ValueError, match="--episode-step 100000: no demonstration"):
+        action_error_probe.main(["--compare-dir", str(out), "--episode-step", "100000", "--out", str(tmp_path / "x")])
     # the root-cause measurements read the same cells (the MLP peer is not among their rows)
     from benchmarks import latent_rootcause
 

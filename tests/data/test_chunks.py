@@ -76,6 +76,19 @@ class TestChunkDataset:
         with pytest.raises(IndexError, match="chunk starts must be in"):
             ds.chunks_at(torch.tensor([len(ds)]))
 
+    @pytest.mark.parametrize("episodes", [None, [2, 3, 5]])
+    def test_starts_at_step_are_that_step_of_each_episode(self, dataset_dir, episodes):
+        ds = ChunkDataset(dataset_dir, chunk_size=4, episodes=episodes)
+        first = ds.chunks_at(ds.starts_at_step(0))
+        assert first[STEP_KEY].tolist() == [0] * len(ds.episodes)
+        assert first[EPISODE_KEY].tolist() == list(ds.episodes)  # one per episode, in order
+        third = ds.chunks_at(ds.starts_at_step(3))  # the episodes of 3 frames and of 1 do not reach step 3
+        assert third[EPISODE_KEY].tolist() == [e for e in ds.episodes if LENGTHS[e] > 3]
+        assert third[STEP_KEY].tolist() == [3] * third.shape[0]
+        assert ds.starts_at_step(10**6).numel() == 0  # no episode that long
+        with pytest.raises(ValueError, match="step must be >= 0"):
+            ds.starts_at_step(-1)
+
     def test_every_frame_starts_a_chunk_and_no_cross_episode(self, dataset_dir):
         H = 8
         ds = ChunkDataset(dataset_dir, chunk_size=H, normalize=False, context="sim_state")
