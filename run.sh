@@ -67,11 +67,13 @@ setup_docs() {
   fi
 }
 
-# pytest-xdist workers for the test commands: EDAR_TEST_WORKERS, else one per core up to 4.
+# pytest-xdist workers for the test commands: EDAR_TEST_WORKERS, else one per core up to 4. GNU nproc
+# answers OMP_NUM_THREADS when it is set, and the test commands set it to 1 before asking: without the
+# env -u, every run had one worker and one of two cores idle.
 test_workers() {
   if [ -n "${EDAR_TEST_WORKERS:-}" ]; then echo "$EDAR_TEST_WORKERS"; return; fi
   local n
-  n=$(nproc 2>/dev/null || echo 2)
+  n=$(env -u OMP_NUM_THREADS -u OMP_THREAD_LIMIT nproc 2>/dev/null || echo 2)
   [ "$n" -gt 4 ] && n=4
   echo "$n"
 }

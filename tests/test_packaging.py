@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import re
 import shutil
 import subprocess
@@ -9,6 +10,8 @@ import sys
 import tomllib
 import zipfile
 from pathlib import Path
+
+import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -94,3 +97,18 @@ def test_torch_range_and_the_api_its_lower_end_must_have():
     from torch.utils._foreach_utils import _get_fused_kernels_supported_devices
 
     assert {"cpu", "cuda"} <= set(_get_fused_kernels_supported_devices())
+
+
+def test_test_commands_get_one_worker_per_core_under_their_own_omp_setting():
+    """run.sh sets OMP_NUM_THREADS=1 before it counts the cores for pytest-xdist, and GNU nproc answers that
+    variable: counted plainly, every test run got one worker and left the other cores idle."""
+    cores = int(subprocess.run(["env", "-u", "OMP_NUM_THREADS", "-u", "OMP_THREAD_LIMIT", "nproc"],
+                               capture_output=True, text=True, check=True).stdout)
+    if cores < 2:
+        pytest.skip("one core: one worker either way")
+    text = (ROOT / "run.sh").read_text()
+    start = text.index("test_workers() {")
+    function = text[start:text.index("\n}\n", start) + 3]
+    out = subprocess.run(["bash", "-c", function + "test_workers"], capture_output=True, text=True, check=True,
+                         env={**os.environ, "OMP_NUM_THREADS": "1", "EDAR_TEST_WORKERS": ""}).stdout
+    assert int(out) == min(cores, 4)
