@@ -411,15 +411,17 @@ def _stage_step(run: Path) -> int | None:
     ``log_every`` steps) and its resumable state (every ``save_every``); ``None`` before it starts."""
     if (run / "summary.json").exists():
         return int(_read(run / "summary.json").get("steps", 0))
-    steps = []
-    loss = run / "metrics" / "scalars" / "train" / "loss.csv"
+    from edar_rl.trainer import METRICS_DIR
+    from edar_rl.training_state import TRAINING_STATE_DIR, saved_step
+
+    # the loss file's last line only, and tolerantly: the run may be writing it (read_scalars is for finished runs)
+    steps = [saved_step(run / TRAINING_STATE_DIR)]
+    loss = run / METRICS_DIR / "scalars" / "train" / "loss.csv"
     if loss.exists():
         lines = loss.read_text().strip().splitlines()
         if lines and lines[-1].split(",")[0].isdigit():
             steps.append(int(lines[-1].split(",")[0]))
-    state = run / "training_state" / "state.json"
-    if state.exists():
-        steps.append(int(_read(state).get("step", 0)))
+    steps = [s for s in steps if s is not None]
     return max(steps) if steps else None
 
 

@@ -733,7 +733,8 @@ def train_policy(
 
     trainer = Trainer(
         model=policy, loss_fn=train_loss, optimizer=optim, scheduler=sched, next_batch=next_batch, steps=int(steps),
-        out_dir=out_dir, generators=generators, grad_clip=1.0, log_every=log_every, checkpoint_every=checkpoint_every, tensorboard=tensorboard, progress=progress,
+        out_dir=out_dir, generators=generators, grad_clip=1.0, log_every=log_every, checkpoint_every=checkpoint_every,
+        tensorboard=tensorboard, progress=progress,
         desc=f"train-policy[{interface}]", distributed=dctx, seed=int(seed),
         periodic_eval=evaluate if periodic_eval is not None and eval_every > 0 else None, eval_every=eval_every,
         precision=precision, compile=compile, device=device, ema_decay=ema_decay,

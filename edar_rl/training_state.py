@@ -23,7 +23,7 @@ from safetensors.torch import load_file, save_file
 
 from edar_rl.checkpoint import CheckpointError, atomic_write_json
 
-__all__ = ["save_training_state", "load_training_state", "TRAINING_STATE_DIR"]
+__all__ = ["save_training_state", "load_training_state", "saved_step", "TRAINING_STATE_DIR"]
 
 logger = logging.getLogger(__name__)
 
@@ -101,6 +101,13 @@ def save_training_state(
         },
     )
     return path
+
+
+def saved_step(path: str | os.PathLike) -> int | None:
+    """The step a state written by :func:`save_training_state` holds, read without loading its tensors (for
+    progress reports on a run that is still writing it); ``None`` when ``path`` holds no state yet."""
+    info = Path(path) / _JSON
+    return int(json.loads(info.read_text()).get("step", 0)) if info.exists() else None
 
 
 def load_training_state(

@@ -309,3 +309,15 @@ def test_train_policy_rejects_unknown_target_statistics(tmp_path):
     with pytest.raises(ValueError, match="target_statistics must be one of"):
         train_policy(ds, context=ContextSpec(kind="sim_state"), out_dir=tmp_path / "x", interface="raw_chunk",
                      target_statistics="whitened")
+
+
+def test_saved_step_reads_a_state_without_loading_it(tmp_path):
+    from edar_rl.training_state import TRAINING_STATE_DIR, load_training_state, save_training_state, saved_step
+
+    model = nn.Linear(2, 2)
+    optim = torch.optim.AdamW(model.parameters())
+    path = tmp_path / TRAINING_STATE_DIR
+    assert saved_step(path) is None  # nothing written yet
+    save_training_state(path, model=model, optimizer=optim, scheduler=None, step=1500)
+    assert saved_step(path) == 1500
+    assert load_training_state(path, model=model, optimizer=optim, scheduler=None)["step"] == 1500
